@@ -1,0 +1,51 @@
+"""The ``macif`` command: a thin layer that parses, calls the library, writes and exits.
+
+Each subcommand lives in its own module of this package and is loaded only when it is run, so
+``macif --help`` and ``macif stem`` start fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import click
+
+from .._version import __version__
+
+# subcommand -> (module, function name, one-line help)
+_COMMANDS: dict[str, tuple[str, str, str]] = {
+    "stem": ("stem", "stem", "Measure one stem: DBH and the stem profile."),
+    "run": ("run", "run", "Process plot clouds into a tree table, GIS layer, clouds and a report."),
+    "demo": ("demo", "demo", "Run the whole job on an embedded synthetic plot with known truth."),
+    "simulate": ("simulate", "simulate", "Write synthetic stems or plots with known truth."),
+    "evaluate": ("evaluate", "evaluate", "Compare every method against reference diameters."),
+}
+
+
+class _LazyGroup(click.Group):
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(_COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in _COMMANDS:
+            return None
+        module, function, _ = _COMMANDS[cmd_name]
+        command: click.Command = getattr(importlib.import_module(f"{__name__}.{module}"), function)
+        return command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = [(name, help_) for name, (_, _, help_) in _COMMANDS.items()]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
+
+@click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="macif")
+def cli() -> None:
+    """macif: tree stem diameters (DBH) and stem profiles from noisy point clouds."""
+
+
+def main(argv: list[str] | None = None) -> Any:
+    """Entry point of the ``macif`` console script."""
+    return cli.main(args=argv, prog_name="macif")

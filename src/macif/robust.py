@@ -1,0 +1,45 @@
+"""Robust statistics: median absolute deviation and the robust z-score.
+
+References
+----------
+Nurunnabi, A., West, G., Belton, D. (2015). Outlier detection and robust normal-curvature
+estimation in mobile laser scanning 3D point cloud data. Pattern Recognition 48(4), 1404-1419.
+https://doi.org/10.1016/j.patcog.2014.10.014
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from ._typing import FloatArray
+
+#: 1 / Phi^-1(0.75): makes the MAD a consistent estimator of a Gaussian sigma.
+MAD_NORMAL_SCALE = 1.4826
+
+
+def mad(values: npt.ArrayLike, *, scale: Literal["normal"] | float = "normal") -> float:
+    """Median absolute deviation of ``values``.
+
+    ``scale="normal"`` multiplies by 1.4826 (consistent with a Gaussian sigma); pass ``scale=1``
+    for the raw MAD.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    factor = MAD_NORMAL_SCALE if scale == "normal" else float(scale)
+    return float(factor * np.median(np.abs(v - np.median(v))))
+
+
+def robust_z(values: npt.ArrayLike) -> FloatArray:
+    """Robust z-score ``|v - median(v)| / MAD(v)`` with the 1.4826 normal scale.
+
+    When the MAD is zero (half or more of the values identical) the score is 0 for values equal
+    to the median and +inf for every other value, so those are flagged by any cutoff.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    deviation = np.abs(v - np.median(v))
+    spread = MAD_NORMAL_SCALE * np.median(deviation)
+    if spread > 0:
+        return deviation / spread
+    return np.where(deviation > 0, np.inf, 0.0)

@@ -1,0 +1,41 @@
+"""Shared fixtures: seeded generators, synthetic circles, and the real data in ../shared/data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+def shared_data(*parts: str) -> Path:
+    """Path to a file of ../shared/data; skips the test when the folder is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} not available (the shared data folder is beside the repository in CI)")
+    return path
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+def circle_points(
+    n: int,
+    *,
+    x_m: float = 0.0,
+    y_m: float = 0.0,
+    radius_m: float = 0.15,
+    sigma_m: float = 0.0,
+    arc_rad: float = 2 * np.pi,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """n points on a circle (optionally a partial arc) with Gaussian radial noise."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    t = rng.uniform(0, arc_rad, n) if sigma_m > 0 else np.linspace(0, arc_rad, n, endpoint=arc_rad < 2 * np.pi)
+    r = radius_m + (rng.normal(0, sigma_m, n) if sigma_m > 0 else 0.0)
+    return np.c_[x_m + r * np.cos(t), y_m + r * np.sin(t)]
