@@ -71,7 +71,7 @@ def section_grid(
     Examples
     --------
     >>> g = section_grid(1.2, 1.4)
-    >>> [round(c, 3) for c in g.centers_m]
+    >>> [round(float(c), 3) for c in g.centers_m]
     [1.23, 1.265, 1.3, 1.335, 1.37]
     >>> g.breast_height_index
     2
