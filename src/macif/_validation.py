@@ -59,5 +59,7 @@ def check_positive(value: float, name: str) -> float:
 def check_choice(value: str, choices: tuple[str, ...] | list[str], name: str) -> str:
     """One of ``choices`` (case-sensitive)."""
     if value not in choices:
-        raise InvalidInputError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+        raise InvalidInputError(
+            f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}"
+        )
     return value

@@ -82,8 +82,10 @@ def circle_iou(
         cos1 = np.clip((dp**2 + r1s**2 - r2s**2) / (2 * dp * r1s), -1.0, 1.0)
         cos2 = np.clip((dp**2 + r2s**2 - r1s**2) / (2 * dp * r2s), -1.0, 1.0)
         kite = (-dp + r1s + r2s) * (dp + r1s - r2s) * (dp - r1s + r2s) * (dp + r1s + r2s)
-        lens = r1s**2 * np.arccos(cos1) + r2s**2 * np.arccos(cos2) - 0.5 * np.sqrt(
-            np.maximum(kite, 0.0)
+        lens = (
+            r1s**2 * np.arccos(cos1)
+            + r2s**2 * np.arccos(cos2)
+            - 0.5 * np.sqrt(np.maximum(kite, 0.0))
         )
     inter = np.where(contained, np.pi * np.minimum(r1s, r2s) ** 2, np.where(disjoint, 0.0, lens))
     union = np.pi * r1s**2 + np.pi * r2s**2 - inter

@@ -61,7 +61,9 @@ class Table(Mapping[str, np.ndarray]):
         self._n = n or 0
 
     @classmethod
-    def from_rows(cls, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None) -> Table:
+    def from_rows(
+        cls, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None
+    ) -> Table:
         """Build from a list of dicts; missing values become NaN (numbers) or empty strings."""
         names: list[str] = list(columns) if columns is not None else []
         if columns is None:
@@ -70,7 +72,9 @@ class Table(Mapping[str, np.ndarray]):
         out: dict[str, Any] = {}
         for name in names:
             values = [row.get(name) for row in rows]
-            if all(isinstance(v, str) or v is None for v in values) and any(isinstance(v, str) for v in values):
+            if all(isinstance(v, str) or v is None for v in values) and any(
+                isinstance(v, str) for v in values
+            ):
                 out[name] = np.array(["" if v is None else v for v in values], dtype=object)
             else:
                 out[name] = np.array([np.nan if v is None else v for v in values])
@@ -132,7 +136,10 @@ class Table(Mapping[str, np.ndarray]):
         writer.writerow(self.columns)
         for row in self.rows():
             writer.writerow(
-                ["" if v is None else float_format.format(v) if isinstance(v, float) else v for v in row.values()]
+                [
+                    "" if v is None else float_format.format(v) if isinstance(v, float) else v
+                    for v in row.values()
+                ]
             )
         text = buf.getvalue()
         if path is None:

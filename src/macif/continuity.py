@@ -1,0 +1,541 @@
+"""MACiF's stem-continuity correction over the sections of one stem.
+
+Stems change gradually in diameter and in centre position, so a good group of adjacent section
+circles can correct the bad ones (MACiF paper, section 3.4; ALGORITHMS.md 1.1-1.4):
+
+1. **Reference group.** A window of ``window`` (10) consecutive sections slides along the stem;
+   each window is scored by the RelMSE of its centres and radii against straight-line models of
+   ``x``, ``y`` and ``R`` over height (paper Eq. 2); the lowest score wins.
+2. **Repair.** Inside the group, values of ``x``, ``y`` or ``R`` with a robust z-score above
+   ``rz_cutoff`` (2.5) are replaced by linear interpolation over height (Nurunnabi et al. 2015).
+3. **Propagation.** Up from the top of the group and down from its bottom, each adjacent circle is
+   accepted when its IoU with the last reference circle is at least ``iou_threshold`` (0.75);
+   otherwise the section is cropped to ``k * R`` around the last reference centre for each crop
+   factor, refitted ``n_mc`` times with HyperRLTS, and among the ``top_k`` (5) lowest-MSE
+   candidates the one with the highest IoU wins. With no usable candidate the last reference
+   circle is carried.
+
+Where the paper leaves a choice, :class:`MacifParams` names it, with ALGORITHMS.md's recommended
+default and its source. Three guards that the paper does not have are on by default (``guards``):
+the literal "lowest MSE, then highest IoU" rule picks small circles fitted to the dense base of a
+branch inside the crop and shrinks the stem section by section, and HyperRLTS alone can lock onto
+a sub-arc with a tiny MSE on a clean stem. ``MacifParams(guards=(), refine=False,
+ref_min_arc_coverage=0.0, ref_max_radius_spread=math.inf)`` is the paper's rule.
+
+References
+----------
+MACiF paper: "Tree stem diameter estimation using inexpensive UAV photogrammetric data and Monte
+Carlo methods", sections 3.4-3.5 (text in ``paper/MACiF-paper.md``).
+Nurunnabi, A., West, G., Belton, D. (2015). Outlier detection and robust normal-curvature
+estimation in mobile laser scanning 3D point cloud data. Pattern Recognition 48(4), 1404-1419.
+https://doi.org/10.1016/j.patcog.2014.10.014
+Nurunnabi, A., Sadahiro, Y., Laefer, D. F. (2018). Robust statistical approaches for circle
+fitting in laser scanning three-dimensional point cloud data. Pattern Recognition 81, 417-431.
+https://doi.org/10.1016/j.patcog.2018.04.010
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+import numpy as np
+
+from ._typing import FloatArray
+from ._validation import check_choice
+from .errors import InvalidInputError
+from .fit import CircleFit, fit_circle
+from .fit.hyper_rlts import fit_circle_hyper_rlts
+from .fit.quality import section_quality
+from .geometry import circle_iou
+from .robust import mad, robust_z
+
+logger = logging.getLogger(__name__)
+
+#: Guards of the default candidate rule (see :class:`MacifParams`); ``()`` is the paper's rule.
+GUARDS: tuple[str, ...] = ("taper", "coverage", "prediction")
+
+#: Section statuses of the MACiF profile.
+STATUSES: tuple[str, ...] = ("reference", "accepted", "corrected", "carried", "empty", "failed")
+
+
+@dataclass(frozen=True)
+class MacifParams:
+    """Every parameter of MACiF, with its default and where the default comes from.
+
+    Attributes
+    ----------
+    window : int, default=10
+        Sections per reference window, moved one section at a time [paper 3.4].
+    relmse : {"literal", "ratio"}, default="literal"
+        RelMSE of a window: paper Eq. 2 with per-sample denominators ``(y - mean_window)^2``
+        guarded by ``relmse_eps_m2``, or ``sum (y - yhat)^2 / sum (y - mean)^2`` [ALGORITHMS 1.2].
+    relmse_eps_m2 : float, default=1e-12
+        Floor of the RelMSE denominators, m^2 [ALGORITHMS 1.2].
+    regression : {"global", "window"}, default="global"
+        Straight-line models of ``x``, ``y``, ``R`` over height fitted once on all eligible
+        sections ("adjusted from the circles fitted across the entire stem", paper 3.4), or inside
+        each window [ALGORITHMS 1.2].
+    ref_min_arc_coverage : float, default=0.3
+        A section is eligible for the reference window only when its initial circle has at least
+        this arc coverage (FSCT CCI, 0-1, :func:`macif.fit.quality.section_quality`) [not in the
+        paper: excludes sub-arc and branch fits from the reference group].
+    ref_max_radius_spread : float, default=0.1
+        ... and a window only when ``MAD(R) / median(R)`` of its radii is at most this [not in the
+        paper: consistent radii].
+    rz_cutoff : float, default=2.5
+        Robust z-score above which ``x``, ``y`` or ``R`` of a reference circle is replaced by
+        linear interpolation over height [paper 3.4; Nurunnabi et al. 2015].
+    iou_threshold : float, default=0.75
+        IoU with the last reference circle at or above which a circle is accepted [paper 3.4].
+    crop_factors : tuple of float, default=(1.1, 1.3, 1.5)
+        Crop radii as multiples of the last reference radius ("three cropping radii ... between
+        1.1 and 1.5 times", paper 3.4) [ALGORITHMS 1.2].
+    n_mc : int, default=10
+        HyperRLTS refits per crop radius (Monte Carlo repetitions; not stated) [ALGORITHMS 1.2].
+    top_k : int, default=5
+        Lowest-MSE candidates among which the highest IoU wins [paper 3.4].
+    min_points : int, default=10
+        Fewer points in a section make it "empty"; fewer in a crop, no candidate
+        [ALGORITHMS 1.2].
+    n_iter : int or None, default=None
+        HyperRLTS random triples (None: 69) [paper 3.4; ALGORITHMS 2.2].
+    h_frac : float, default=0.5
+        HyperRLTS h-subset share [paper 3.4].
+    r_max_m : float, default=1.0
+        HyperRLTS rejects refits with a larger radius (a straight branch fits a huge circle)
+        [ALGORITHMS 2.1, optional guard].
+    guards : tuple of str, default=("taper", "coverage", "prediction")
+        Guards of acceptance and of the candidate choice, not in the paper; ``()`` is the paper's
+        rule. ``"taper"``: a circle's radius must lie within the radius tolerance of the taper
+        model of the last reference circles; ``"coverage"``: its arc coverage over the section
+        must be at least ``min_arc_coverage``; ``"prediction"``: candidates are scored by IoU
+        against the centre-line and taper prediction instead of the last reference circle.
+    radius_tolerance : float, default=0.08
+        Taper guard: relative tolerance of the radius around the prediction.
+    radius_tolerance_m : float, default=0.005
+        Taper guard: absolute floor of that tolerance, metres.
+    min_arc_coverage : float, default=0.25
+        Coverage guard: the minimum arc coverage (0-1).
+    prediction_span_m : float, default=1.0
+        Height span of the last reference circles whose radius slope gives the taper prediction,
+        metres; the level is the mean of the last ``window`` reference circles.
+    refine : bool, default=True
+        Refit every final circle with the Hyper fit on the section points within
+        ``refine_band_m`` of it (the reweighting step of reweighted LTS, ALGORITHMS 2.6; not in
+        the paper). HyperRLTS keeps half of the points, so its radius is noisy; the refit uses the
+        whole perimeter. A refit is kept only when its IoU with the circle is at least
+        ``refine_min_iou``.
+    refine_band_m : float, default=0.01
+        Half-width of the band of points the refinement uses, metres.
+    refine_min_iou : float, default=0.9
+        IoU a refinement must keep with the circle it refines.
+    """
+
+    window: int = 10
+    relmse: Literal["literal", "ratio"] = "literal"
+    relmse_eps_m2: float = 1e-12
+    regression: Literal["global", "window"] = "global"
+    ref_min_arc_coverage: float = 0.3
+    ref_max_radius_spread: float = 0.1
+    rz_cutoff: float = 2.5
+    iou_threshold: float = 0.75
+    crop_factors: tuple[float, ...] = (1.1, 1.3, 1.5)
+    n_mc: int = 10
+    top_k: int = 5
+    min_points: int = 10
+    n_iter: int | None = None
+    h_frac: float = 0.5
+    r_max_m: float = 1.0
+    guards: tuple[str, ...] = GUARDS
+    radius_tolerance: float = 0.08
+    radius_tolerance_m: float = 0.005
+    min_arc_coverage: float = 0.25
+    prediction_span_m: float = 1.0
+    refine: bool = True
+    refine_band_m: float = 0.01
+    refine_min_iou: float = 0.9
+
+    def __post_init__(self) -> None:
+        check_choice(self.relmse, ("literal", "ratio"), "relmse")
+        check_choice(self.regression, ("global", "window"), "regression")
+        object.__setattr__(self, "crop_factors", tuple(float(k) for k in self.crop_factors))
+        object.__setattr__(self, "guards", tuple(self.guards))
+        for guard in self.guards:
+            check_choice(guard, GUARDS, "each of guards")
+        for name in ("window", "n_mc", "top_k", "min_points"):
+            if int(getattr(self, name)) < 1:
+                raise InvalidInputError(
+                    f"{name} must be a positive integer, got {getattr(self, name)!r}"
+                )
+        if not self.crop_factors or min(self.crop_factors) <= 0:
+            raise InvalidInputError(
+                f"crop_factors must be positive numbers, got {self.crop_factors!r}"
+            )
+        if not 0 < self.iou_threshold <= 1:
+            raise InvalidInputError(f"iou_threshold must be in (0, 1], got {self.iou_threshold!r}")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> MacifParams:
+        """The paper's rule: no guards, no refinement, every window eligible."""
+        base: dict[str, Any] = {
+            "guards": (),
+            "refine": False,
+            "ref_min_arc_coverage": 0.0,
+            "ref_max_radius_spread": math.inf,
+        }
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def from_any(cls, params: MacifParams | dict[str, Any] | None) -> MacifParams:
+        """``params`` as MacifParams: None gives the defaults, a dict overrides them."""
+        if params is None:
+            return cls()
+        if isinstance(params, cls):
+            return params
+        if isinstance(params, dict):
+            known = {f.name for f in fields(cls)}
+            unknown = sorted(set(params) - known)
+            if unknown:
+                raise InvalidInputError(
+                    f"unknown MACiF parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+                )
+            return cls(**params)
+        raise InvalidInputError(
+            f"params must be a MacifParams, a dict or None, got {type(params).__name__}"
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain dictionary (tuples as lists), for JSON run records."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class Correction:
+    """The corrected circles of a stem's sections (arrays of shape (n_sections,)).
+
+    Attributes
+    ----------
+    x_m, y_m, radius_m : ndarray
+        Final circles, metres; NaN for "empty" and "failed" sections.
+    status : ndarray of str
+        One of :data:`STATUSES` per section.
+    iou_ref : ndarray
+        IoU of the section's initial circle with the reference circle it was compared with (the
+        last reference circle); NaN inside the reference group and for empty sections.
+    reference : tuple of int
+        Indices of the reference window's sections.
+    """
+
+    x_m: FloatArray
+    y_m: FloatArray
+    radius_m: FloatArray
+    status: np.ndarray
+    iou_ref: FloatArray
+    reference: tuple[int, ...]
+
+
+def _line(z: FloatArray, v: FloatArray) -> tuple[float, float]:
+    """Least-squares line ``v = c0 + c1 z`` (c1 = 0 with fewer than 2 distinct heights)."""
+    if len(z) < 2 or np.ptp(z) == 0:
+        return float(np.mean(v)) if len(v) else math.nan, 0.0
+    c1, c0 = np.polyfit(z, v, 1)
+    return float(c0), float(c1)
+
+
+def _relmse(
+    z: FloatArray, values: FloatArray, models: FloatArray | None, params: MacifParams
+) -> float:
+    """RelMSE (paper Eq. 2) of one window: ``values`` (3, N) of x, y, R at heights ``z``."""
+    total = 0.0
+    for m in range(values.shape[0]):
+        y = values[m]
+        c0, c1 = _line(z, y) if models is None else models[m]
+        resid2 = (y - (c0 + c1 * z)) ** 2
+        dev2 = (y - y.mean()) ** 2
+        if params.relmse == "literal":
+            total += float(np.sum(resid2 / np.maximum(dev2, params.relmse_eps_m2)))
+        else:
+            total += float(np.sum(resid2) / max(float(np.sum(dev2)), params.relmse_eps_m2))
+    return total / values.shape[0]
+
+
+def reference_window(
+    z_m: FloatArray, circles: FloatArray, eligible: np.ndarray, params: MacifParams
+) -> tuple[int, ...]:
+    """Indices of the reference group: the lowest-RelMSE window of eligible sections.
+
+    Parameters
+    ----------
+    z_m : ndarray of shape (n,)
+        Section heights, metres.
+    circles : ndarray of shape (n, 3)
+        Initial circles ``x, y, R``, metres (NaN where the fit failed).
+    eligible : ndarray of bool, shape (n,)
+        Sections that may belong to the reference group.
+    params : MacifParams
+
+    Returns
+    -------
+    tuple of int
+        ``window`` consecutive section indices; with fewer eligible sections than ``window`` in a
+        row anywhere, the longest run of eligible sections (ties: the lowest). Empty if no section
+        is eligible. Ties between windows go to the lowest index.
+    """
+    n = len(z_m)
+    w = params.window
+    idx = np.flatnonzero(eligible)
+    if idx.size == 0:
+        return ()
+    models = None
+    if params.regression == "global":
+        models = np.array([_line(z_m[idx], circles[idx, m]) for m in range(3)])
+    best: tuple[float, int] | None = None
+    run = np.zeros(n + 1, dtype=np.int64)  # run[i + 1] = eligible sections in a row ending at i
+    for i in range(n):
+        run[i + 1] = run[i] + 1 if eligible[i] else 0
+    for end in range(w - 1, n):
+        if run[end + 1] < w:
+            continue
+        sel = slice(end - w + 1, end + 1)
+        radii = circles[sel, 2]
+        if mad(radii) / np.median(radii) > params.ref_max_radius_spread:
+            continue
+        score = _relmse(z_m[sel], circles[sel].T, models, params)
+        if best is None or score < best[0]:
+            best = (score, end - w + 1)
+    if best is not None:
+        return tuple(range(best[1], best[1] + w))
+    # no full window of consistent eligible sections: the longest run of eligible sections
+    end = int(np.argmax(run[1:]))
+    length = int(run[end + 1])
+    if length >= w:  # full windows exist but none has consistent radii: take the best score
+        scores = [
+            (_relmse(z_m[e - w + 1 : e + 1], circles[e - w + 1 : e + 1].T, models, params), e)
+            for e in range(w - 1, n)
+            if run[e + 1] >= w
+        ]
+        end = min(scores)[1]
+        length = w
+    return tuple(range(end - length + 1, end + 1))
+
+
+def repair_reference(
+    z_m: FloatArray, circles: FloatArray, *, rz_cutoff: float
+) -> tuple[FloatArray, np.ndarray]:
+    """Replace robust-z outliers of ``x``, ``y``, ``R`` in the group by linear interpolation.
+
+    Per variable: values with ``robust_z > rz_cutoff`` are replaced by ``np.interp`` over height
+    from the others (end values held); with fewer than 2 unflagged values nothing changes.
+
+    Returns
+    -------
+    repaired : ndarray of shape (n, 3)
+        The group's circles after repair (a new array).
+    changed : ndarray of bool, shape (n,)
+        Sections with at least one repaired value.
+    """
+    out = circles.copy()
+    changed = np.zeros(len(z_m), dtype=bool)
+    for m in range(3):
+        flagged = robust_z(circles[:, m]) > rz_cutoff
+        if flagged.any() and (~flagged).sum() >= 2:
+            out[flagged, m] = np.interp(z_m[flagged], z_m[~flagged], circles[~flagged, m])
+            changed |= flagged
+    return out, changed
+
+
+class _Chain:
+    """The growing reference chain of one propagation direction; gives predictions."""
+
+    def __init__(self, z: FloatArray, circles: FloatArray, params: MacifParams) -> None:
+        self.z = list(z)
+        self.c = [tuple(c) for c in circles]
+        self.params = params
+
+    @property
+    def last(self) -> tuple[float, float, float]:
+        return self.c[-1]  # type: ignore[return-value]
+
+    def append(self, z: float, circle: tuple[float, float, float]) -> None:
+        self.z.append(z)
+        self.c.append(circle)
+
+    def predict(self, z: float) -> tuple[float, float, float]:
+        """Centre and radius at height ``z``: the mean of the last ``window`` circles plus the
+        slope over the last ``prediction_span_m``."""
+        zs = np.asarray(self.z)
+        cs = np.asarray(self.c)
+        recent = slice(max(0, len(zs) - self.params.window), len(zs))
+        span = np.abs(zs - zs[-1]) <= self.params.prediction_span_m
+        z_bar = float(zs[recent].mean())
+        out = []
+        for m in range(3):
+            slope = _line(zs[span], cs[span, m])[1]
+            out.append(float(cs[recent, m].mean() + slope * (z - z_bar)))
+        return out[0], out[1], max(out[2], 1e-6)
+
+
+def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:
+    return float(circle_iou(c1[0], c1[1], c1[2], c2[0], c2[1], c2[2]))
+
+
+def _plausible(
+    xy: FloatArray, circle: Sequence[float], predicted: Sequence[float], params: MacifParams
+) -> bool:
+    """The taper and coverage guards (always True without them)."""
+    if "taper" in params.guards:
+        tol = max(params.radius_tolerance * predicted[2], params.radius_tolerance_m)
+        if abs(circle[2] - predicted[2]) > tol:
+            return False
+    if "coverage" in params.guards:
+        cov = section_quality(xy, circle[0], circle[1], circle[2])["arc_coverage"]
+        if not cov >= params.min_arc_coverage:
+            return False
+    return True
+
+
+def _monte_carlo(
+    xy: FloatArray,
+    last: Sequence[float],
+    predicted: Sequence[float],
+    rng: np.random.Generator,
+    params: MacifParams,
+) -> tuple[float, float, float] | None:
+    """The paper's Monte Carlo cropping for one section; None when no candidate is usable."""
+    d = np.hypot(xy[:, 0] - last[0], xy[:, 1] - last[1])
+    cands: list[tuple[float, float, float, float]] = []  # mse, x, y, r
+    for k in params.crop_factors:
+        crop = xy[d <= k * last[2]]
+        if len(crop) < params.min_points:
+            continue
+        for _ in range(params.n_mc):
+            f = fit_circle_hyper_rlts(
+                crop, n_iter=params.n_iter, h_frac=params.h_frac, r_max_m=params.r_max_m, rng=rng
+            )
+            if f.success and f.radius_m > 0:
+                cands.append((f.quality["mse_m2"], f.x_m, f.y_m, f.radius_m))
+    if params.guards:
+        cands = [c for c in cands if _plausible(xy, c[1:], predicted, params)]
+    if not cands:
+        return None
+    cands.sort(key=lambda c: c[0])
+    target = predicted if "prediction" in params.guards else last
+    top = cands[: params.top_k]
+    best = max(top, key=lambda c: _iou(target, c[1:]))
+    return best[1], best[2], best[3]
+
+
+def _refine(
+    xy: FloatArray, circle: Sequence[float], params: MacifParams
+) -> tuple[float, float, float]:
+    """Hyper refit on the points within ``refine_band_m`` of ``circle`` (kept if consistent)."""
+    resid = np.abs(np.hypot(xy[:, 0] - circle[0], xy[:, 1] - circle[1]) - circle[2])
+    band = xy[resid <= params.refine_band_m]
+    if len(band) < params.min_points:
+        return circle[0], circle[1], circle[2]
+    f = fit_circle(band, "hyper")
+    new = (f.x_m, f.y_m, f.radius_m)
+    if f.success and _iou(circle, new) >= params.refine_min_iou:
+        return new
+    return circle[0], circle[1], circle[2]
+
+
+def correct_sections(
+    sections_xy: Sequence[FloatArray],
+    z_m: FloatArray,
+    initial: Sequence[CircleFit],
+    *,
+    arc_coverage: FloatArray,
+    rngs: Sequence[np.random.Generator],
+    params: MacifParams | None = None,
+) -> Correction:
+    """MACiF's correction of the initial circles of a stem's sections.
+
+    Parameters
+    ----------
+    sections_xy : sequence of ndarray of shape (n_i, 2)
+        Each section's planar points (stem straightened), metres.
+    z_m : ndarray of shape (n_sections,)
+        Section centre heights, metres, ascending.
+    initial : sequence of CircleFit
+        The initial (HyperRLTS) fit of each section.
+    arc_coverage : ndarray of shape (n_sections,)
+        Arc coverage (0-1) of each initial circle over its section (NaN for failed fits).
+    rngs : sequence of numpy.random.Generator
+        One generator per section for its Monte Carlo refits, so a section's result does not
+        depend on the order in which sections are processed.
+    params : MacifParams, optional
+        Defaults: :class:`MacifParams` ``()``.
+
+    Returns
+    -------
+    Correction
+        Never raises on bad data: sections without a usable circle become "empty" or "failed";
+        with no reference circle at all every non-empty section is "failed".
+    """
+    params = MacifParams() if params is None else params
+    z_m = np.asarray(z_m, dtype=np.float64)
+    n = len(z_m)
+    init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(n, 3)
+    n_pts = np.array([len(s) for s in sections_xy])
+    empty = n_pts < params.min_points
+    valid = ~empty & np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
+    eligible = valid & (np.nan_to_num(arc_coverage, nan=-1.0) >= params.ref_min_arc_coverage)
+    out = np.full((n, 3), np.nan)
+    status = np.array(["failed"] * n, dtype=object)
+    status[empty] = "empty"
+    iou_ref = np.full(n, np.nan)
+    ref = reference_window(z_m, init, eligible, params)
+    if not ref:
+        logger.info("no section is eligible for a reference group: nothing to correct from")
+        return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ())
+    ref_idx = np.array(ref)
+    repaired, changed = repair_reference(z_m[ref_idx], init[ref_idx], rz_cutoff=params.rz_cutoff)
+    if params.refine:
+        repaired = np.array([_refine(sections_xy[i], c, params) for i, c in zip(ref, repaired)])
+    out[ref_idx] = repaired
+    status[ref_idx] = np.where(changed, "corrected", "reference")
+    for direction in (1, -1):
+        chain = _Chain(z_m[ref_idx][::direction], repaired[::direction], params)
+        j = (ref[-1] + 1) if direction == 1 else (ref[0] - 1)
+        while 0 <= j < n:
+            if not empty[j]:
+                last = chain.last
+                predicted = chain.predict(float(z_m[j]))
+                xy = sections_xy[j]
+                circle: tuple[float, float, float] | None = None
+                if valid[j]:
+                    c = (float(init[j, 0]), float(init[j, 1]), float(init[j, 2]))
+                    iou_ref[j] = _iou(last, c)
+                    if iou_ref[j] >= params.iou_threshold and _plausible(xy, c, predicted, params):
+                        circle = c
+                        status[j] = "accepted"
+                if circle is None:
+                    circle = _monte_carlo(xy, last, predicted, rngs[j], params)
+                    status[j] = "corrected"
+                if circle is None:
+                    out[j] = last
+                    status[j] = "carried"
+                else:
+                    if params.refine:
+                        circle = _refine(xy, circle, params)
+                    out[j] = circle
+                    chain.append(float(z_m[j]), circle)
+            j += direction
+    return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ref)
+
+
+__all__ = [
+    "GUARDS",
+    "STATUSES",
+    "Correction",
+    "MacifParams",
+    "correct_sections",
+    "reference_window",
+    "repair_reference",
+]

@@ -1,0 +1,260 @@
+"""Writing a plot run's outputs: tables, GIS layer, point clouds, figures, report, run record.
+
+Every file is written under a temporary name and renamed when complete (:mod:`macif._atomic`),
+so an interrupted run never leaves a half-written file under a final name.
+
+Files in ``OUTDIR`` (``<name>`` is the input's file stem):
+
+``trees.csv``, ``sections.csv``
+    The tree table and the long section table (UTF-8 CSV, metres).
+``trees.geojson`` (always) and ``trees.gpkg`` (when ``pyogrio`` is installed: ``macif[gis]``)
+    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member.
+``<name>_trees.laz``
+    The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions, in the input's
+    CRS, scale and offset.
+``<name>_circles.laz``
+    Every fitted circle as a ring of points, with its quality values, for CloudCompare.
+``figures/plot_map.png``, ``figures/profiles.png``
+    A plot map with DBH and a sheet of stem profiles.
+``report.html``
+    A page a forester can open: summary, tree table, figures, failures.
+``run.json``
+    Configuration, seed, version, time per stage, failures with reasons.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_path, atomic_write_text
+from .cloud import PointCloud
+from .table import Table
+
+logger = logging.getLogger(__name__)
+
+#: Section status -> integer code in ``<name>_circles.laz`` (documented in its VLR description).
+STATUS_CODES: dict[str, int] = {
+    "reference": 1,
+    "accepted": 2,
+    "corrected": 3,
+    "carried": 4,
+    "fitted": 5,
+    "failed": 8,
+    "empty": 9,
+}
+#: Points per circle ring in ``<name>_circles.laz``.
+RING_POINTS = 64
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
+def dumps_json(obj: Any) -> str:
+    """JSON text with numpy values converted and NaN/inf written as null."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, float | np.floating):
+            return float(v) if np.isfinite(v) else None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(obj), indent=2, default=_json_default, allow_nan=False)
+
+
+def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> None:
+    """Tree positions as a GeoJSON FeatureCollection (file-frame x/y; ``crs`` member if known)."""
+    features = []
+    for row in trees.rows():
+        x, y = row.get("x_m"), row.get("y_m")
+        if x is None or y is None:
+            continue
+        features.append(
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": [x, y]},
+                "properties": {k: v for k, v in row.items() if k not in ("x_m", "y_m")},
+            }
+        )
+    doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
+    epsg = _epsg_code(crs_wkt)
+    if epsg is not None:
+        doc["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{epsg}"}}
+    elif crs_wkt:
+        doc["crs_wkt"] = crs_wkt
+    atomic_write_text(path, dumps_json(doc))
+
+
+def _epsg_code(crs_wkt: str | None) -> int | None:
+    """The EPSG code of a CRS given as ``EPSG:n`` or as WKT whose last ID/AUTHORITY is EPSG."""
+    if not crs_wkt:
+        return None
+    import re
+
+    text = crs_wkt.strip()
+    m = re.fullmatch(r"EPSG:(\d+)", text, flags=re.IGNORECASE)
+    if m:
+        return int(m.group(1))
+    ids = re.findall(r'(?:AUTHORITY|ID)\["EPSG",\s*"?(\d+)"?\]', text)
+    return int(ids[-1]) if ids else None
+
+
+def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> bool:
+    """Tree positions as a GeoPackage point layer through pyogrio (GDAL); False if unavailable."""
+    try:
+        from pyogrio.raw import write as ogr_write
+    except ImportError:
+        logger.info("pyogrio not installed: skipping trees.gpkg (pip install 'macif[gis]')")
+        return False
+    ok = np.isfinite(np.asarray(trees["x_m"], dtype=float)) if len(trees) else np.zeros(0, bool)
+    sel = trees.select(ok)
+    geometry = np.array(
+        [struct.pack("<BIdd", 1, 1, float(x), float(y)) for x, y in zip(sel["x_m"], sel["y_m"])],
+        dtype=object,
+    )
+    names = [c for c in sel.columns if c not in ("x_m", "y_m")]
+    field_data = [
+        np.asarray(sel[c], dtype=object).astype(str)
+        if sel[c].dtype == object
+        else np.asarray(sel[c])
+        for c in names
+    ]
+    epsg = _epsg_code(crs_wkt)
+    crs = f"EPSG:{epsg}" if epsg else crs_wkt
+    with atomic_path(path) as tmp:
+        tmp.unlink()
+        ogr_write(
+            str(tmp),
+            geometry,
+            field_data,
+            names,
+            driver="GPKG",
+            geometry_type="Point",
+            crs=crs,
+            layer="trees",
+        )
+    return True
+
+
+def write_tree_cloud(result: Any, path: str | Path) -> None:
+    """The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions."""
+    from .io import write_cloud
+
+    attrs = {k: v for k, v in result.cloud.attributes.items()}
+    attrs["treeID"] = np.asarray(result.tree_id, dtype=np.int32)
+    attrs["HeightAboveGround"] = np.asarray(result.height_above_ground_m, dtype=np.float32)
+    write_cloud(result.cloud.with_attributes(**attrs), path)
+
+
+def circle_cloud(result: Any) -> PointCloud | None:
+    """Every fitted section circle as a ring of points (file-frame z), with quality attributes."""
+    sec = result.sections
+    if not len(sec):
+        return None
+    r = np.asarray(sec["radius_m"], dtype=float)
+    ok = np.isfinite(r) & (r > 0)
+    if not ok.any():
+        return None
+    sec = sec.select(ok)
+    r = r[ok]
+    offset = result.cloud.offset
+    xc = np.asarray(sec["x_m"], dtype=float) - offset[0]
+    yc = np.asarray(sec["y_m"], dtype=float) - offset[1]
+    zc = np.asarray(sec["z_m"], dtype=float)
+    trees = result.trees
+    z_ground = dict(
+        zip(np.asarray(trees["tree_id"]).tolist(), np.asarray(trees["z_ground_m"], dtype=float))
+    )
+    ground = np.array([z_ground.get(int(t), 0.0) for t in sec["tree_id"]])
+    ground = np.where(np.isfinite(ground), ground, 0.0)
+    t = np.linspace(0, 2 * np.pi, RING_POINTS, endpoint=False)
+    xyz = np.stack(
+        [
+            (xc[:, None] + r[:, None] * np.cos(t)).ravel(),
+            (yc[:, None] + r[:, None] * np.sin(t)).ravel(),
+            np.repeat(zc + ground, RING_POINTS),
+        ],
+        axis=1,
+    )
+
+    def per_point(values: Any, dtype: Any) -> np.ndarray:
+        return np.repeat(np.asarray(values, dtype=float), RING_POINTS).astype(dtype)
+
+    status = np.array([STATUS_CODES.get(str(s), 0) for s in sec["status"]])
+    attributes = {
+        "treeID": per_point(sec["tree_id"], np.int32),
+        "Z0": per_point(zc, np.float32),
+        "diameter_m": per_point(2 * r, np.float32),
+        "status_code": per_point(status, np.uint8),
+    }
+    for name in ("rmse_m", "iou_ref", "sector_occupancy_pct", "arc_coverage", "inner_points"):
+        if name in sec.columns:
+            attributes[name] = per_point(
+                np.nan_to_num(np.asarray(sec[name], dtype=float), nan=-1), np.float32
+            )
+    return PointCloud(
+        xyz,
+        offset=offset,
+        attributes=attributes,
+        scale=result.cloud.scale,
+        crs_wkt=result.cloud.crs_wkt,
+        source=None,
+    )
+
+
+def write_outputs(result: Any, outdir: str | Path, *, figures: bool = True) -> dict[str, Path]:
+    """Write every output of a :class:`macif.pipeline.PlotResult` into ``outdir``.
+
+    Returns the written files by kind.
+    """
+    from .io import write_cloud
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    name = result.cloud.name
+    written: dict[str, Path] = {}
+
+    written["trees_csv"] = out / "trees.csv"
+    result.trees.to_csv(written["trees_csv"])
+    written["sections_csv"] = out / "sections.csv"
+    result.sections.to_csv(written["sections_csv"])
+    written["geojson"] = out / "trees.geojson"
+    write_geojson(result.trees, written["geojson"], crs_wkt=result.cloud.crs_wkt)
+    if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.cloud.crs_wkt):
+        written["gpkg"] = out / "trees.gpkg"
+    written["trees_laz"] = out / f"{name}_trees.laz"
+    write_tree_cloud(result, written["trees_laz"])
+    circles = circle_cloud(result)
+    if circles is not None:
+        written["circles_laz"] = out / f"{name}_circles.laz"
+        write_cloud(circles, written["circles_laz"])
+    if figures:
+        from .report import write_figures, write_report
+
+        written.update(write_figures(result, out / "figures"))
+        written["report"] = out / "report.html"
+        write_report(
+            result,
+            written["report"],
+            figures={k: v for k, v in written.items() if k.startswith("fig_")},
+        )
+    written["run_json"] = out / "run.json"
+    record = result.run_record()
+    record["outputs"] = {k: str(v.relative_to(out)) for k, v in written.items()}
+    atomic_write_text(written["run_json"], dumps_json(record))
+    return written

@@ -1,0 +1,97 @@
+"""One map over work units (trees, tiles, files): a loop, local processes, or a Dask cluster.
+
+Every unit's randomness comes from its own seed (see :func:`macif.pipeline.tree_seed`), so the
+results are identical, seed for seed, whichever way the map runs.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+from .errors import InvalidInputError, MissingDependencyError
+
+logger = logging.getLogger(__name__)
+
+TaskMap = Callable[[Callable[..., Any], Sequence[tuple[Any, ...]]], list[Any]]
+
+
+def _star(args: tuple[Callable[..., Any], tuple[Any, ...]]) -> Any:
+    function, task = args
+    return function(*task)
+
+
+def serial_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
+    """Run ``function(*task)`` for every task in this process."""
+    return [function(*task) for task in tasks]
+
+
+class ProcessMap:
+    """``function(*task)`` over a local pool of ``workers`` processes, results in task order."""
+
+    def __init__(self, workers: int, *, progress: Callable[[int, int], None] | None = None) -> None:
+        if workers < 1:
+            raise InvalidInputError(f"workers must be at least 1, got {workers}")
+        self.workers = workers
+        self.progress = progress
+
+    def __call__(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
+        if self.workers == 1 or len(tasks) <= 1:
+            out = []
+            for i, task in enumerate(tasks, 1):
+                out.append(function(*task))
+                if self.progress:
+                    self.progress(i, len(tasks))
+            return out
+        chunksize = max(1, len(tasks) // (self.workers * 8))
+        results = []
+        with ProcessPoolExecutor(max_workers=self.workers) as pool:
+            for i, res in enumerate(
+                pool.map(_star, [(function, t) for t in tasks], chunksize=chunksize), 1
+            ):
+                results.append(res)
+                if self.progress:
+                    self.progress(i, len(tasks))
+        return results
+
+
+class DaskMap:
+    """``function(*task)`` on a ``dask.distributed`` cluster at ``address``, results in task order."""
+
+    def __init__(self, address: Any, *, progress: Callable[[int, int], None] | None = None) -> None:
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise MissingDependencyError(
+                "running on a Dask scheduler needs dask.distributed: pip install 'macif[dask]'"
+            ) from None
+        self._client_factory = Client
+        self.address = address
+        self.progress = progress
+
+    def __call__(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
+        from dask.distributed import as_completed
+
+        client = (
+            self.address if hasattr(self.address, "submit") else self._client_factory(self.address)
+        )
+        try:
+            futures = [client.submit(function, *task, pure=False) for task in tasks]
+            for done, _ in enumerate(as_completed(futures), 1):
+                if self.progress:
+                    self.progress(done, len(tasks))
+            return client.gather(futures)
+        finally:
+            if client is not self.address:
+                client.close()
+
+
+def make_map(
+    *, workers: int = 1, scheduler: Any = None, progress: Callable[[int, int], None] | None = None
+) -> TaskMap:
+    """The map for the given settings: Dask if ``scheduler`` is set, else ``workers`` processes."""
+    if scheduler is not None:
+        return DaskMap(scheduler, progress=progress)
+    return ProcessMap(workers, progress=progress)

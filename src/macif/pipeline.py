@@ -1,0 +1,457 @@
+"""The main job: a plot's point cloud in, a tree table and stem profiles out.
+
+``process_plot`` chains the stages — read, height above ground (CSF ground and a DTM, or an
+existing normalised-height field), stem detection and tree individualisation (or an existing
+tree-id field), then :func:`macif.fit_stem` per tree — and returns a :class:`PlotResult`. One tree
+that fails is recorded with its reason; the plot goes on.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._typing import FloatArray
+from ._version import __version__
+from .cloud import PointCloud
+from .errors import InvalidInputError, NoTreesFoundError
+from .table import Table
+
+logger = logging.getLogger(__name__)
+
+#: Columns of ``trees.csv`` in order (DESIGN.md contract plus quality and bookkeeping columns).
+TREE_COLUMNS: tuple[str, ...] = (
+    "tree_id",
+    "x_m",
+    "y_m",
+    "z_ground_m",
+    "dbh_m",
+    "dbh_status",
+    "height_m",
+    "lean_deg",
+    "taper_m_per_m",
+    "volume_m3",
+    "n_points",
+    "n_sections",
+    "n_sections_ok",
+    "method",
+    "seed",
+    "message",
+)
+
+ProgressCallback = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class PlotConfig:
+    """Every setting of a plot run, recorded in ``run.json``.
+
+    Attributes
+    ----------
+    method : str, default="macif"
+        Section method: ``macif`` or a baseline (``lsq``, ``rht``, ``3dfin``, ``hyper_rlts``).
+    seed : int, default=0
+        Random seed; each tree's generator is derived from it and the tree id, so results do
+        not depend on the order or the machine trees are processed on.
+    breast_height_m : float, default=1.3
+        Height of the DBH section above ground, metres.
+    height_field, tree_id_field : str or None
+        Use these attributes as height above ground / tree ids instead of computing them
+        (default: detected by alias, see :data:`macif.cloud.HEIGHT_ALIASES`).
+    stripe_m : (float, float), default=(0.7, 2.7)
+        Height band for stem detection (the paper used a 2 m stripe), metres above ground.
+    stem_radius_m : float, default=1.0
+        Points within this horizontal distance of a stem axis are given to the circle fits.
+    cloth_resolution_m, class_threshold_m : float
+        CSF ground-filter settings (class threshold 0.1 m as in the paper).
+    max_height_m : float, default=60.0
+        Points higher than this above ground are ignored as noise.
+    """
+
+    method: str = "macif"
+    seed: int = 0
+    breast_height_m: float = 1.3
+    height_field: str | None = None
+    tree_id_field: str | None = None
+    stripe_m: tuple[float, float] = (0.7, 2.7)
+    stem_radius_m: float = 1.0
+    cloth_resolution_m: float = 0.5
+    class_threshold_m: float = 0.1
+    max_height_m: float = 60.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dictionary for JSON."""
+        out = asdict(self)
+        out["stripe_m"] = list(self.stripe_m)
+        return out
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> PlotConfig:
+        """Build from a mapping (a parsed config file); unknown keys are an error."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InvalidInputError(
+                f"unknown configuration key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(known))}"
+            )
+        data = dict(values)
+        if "stripe_m" in data:
+            data["stripe_m"] = tuple(float(v) for v in data["stripe_m"])
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class TreeFailure:
+    """A tree (or stage) that could not be measured, and why."""
+
+    tree_id: int
+    stage: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class PlotResult:
+    """Everything a plot run produced.
+
+    Attributes
+    ----------
+    trees : Table
+        One row per tree (:data:`TREE_COLUMNS`); x/y in the input file's frame, metres.
+    sections : Table
+        Long table of every tree's sections (``tree_id`` first), x/y in the file's frame.
+    cloud : PointCloud
+        The input cloud.
+    tree_id : ndarray of shape (n_points,)
+        Tree id of every point (0 = none).
+    height_above_ground_m : ndarray of shape (n_points,)
+        Normalised height of every point, metres.
+    ground_height_at : callable or None
+        ``f(xy_local (n, 2)) -> z`` giving ground elevation (file frame z) under local x/y.
+    failures : tuple of TreeFailure
+    timings_s : mapping of stage name to seconds
+    config : PlotConfig
+    version : str
+    """
+
+    trees: Table
+    sections: Table
+    cloud: PointCloud
+    tree_id: np.ndarray
+    height_above_ground_m: FloatArray
+    ground_height_at: Callable[[FloatArray], FloatArray] | None
+    failures: tuple[TreeFailure, ...]
+    timings_s: Mapping[str, float]
+    config: PlotConfig
+    version: str = __version__
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_trees(self) -> int:
+        """Number of trees in the table."""
+        return len(self.trees)
+
+    def run_record(self) -> dict[str, Any]:
+        """The run record written as ``run.json``: configuration, seed, version, timings, failures."""
+        return {
+            "macif_version": self.version,
+            "input": self.cloud.source,
+            "n_points": len(self.cloud),
+            "crs_wkt": self.cloud.crs_wkt,
+            "offset_m": [float(v) for v in self.cloud.offset],
+            "config": self.config.to_dict(),
+            "seed": self.config.seed,
+            "n_trees": self.n_trees,
+            "n_dbh_measured": int(np.isfinite(np.asarray(self.trees["dbh_m"], dtype=float)).sum())
+            if self.n_trees
+            else 0,
+            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+            "failures": [asdict(f) for f in self.failures],
+            **dict(self.extra),
+        }
+
+
+def tree_seed(seed: int, tree_id: int) -> np.random.SeedSequence:
+    """The random seed sequence of one tree: independent of processing order and machine."""
+    return np.random.SeedSequence([int(seed), int(tree_id)])
+
+
+def _check_projected(cloud: PointCloud) -> None:
+    from .io import crs_is_geographic
+
+    if crs_is_geographic(cloud.crs_wkt):
+        raise InvalidInputError(
+            f"{cloud.source or 'cloud'}: coordinates are in a geographic CRS (degrees); "
+            "reproject the cloud to a projected metric CRS (e.g. UTM) first"
+        )
+    if cloud.crs_wkt is None and len(cloud):
+        xy = cloud.xyz[:, :2] + cloud.offset[:2]
+        xy_extent = float(np.ptp(xy, axis=0).max())
+        z_extent = float(np.ptp(cloud.xyz[:, 2]))
+        looks_like_degrees = (
+            np.all(np.abs(xy[:, 0]) <= 180)
+            and np.all(np.abs(xy[:, 1]) <= 90)
+            and xy_extent < 0.05
+            and z_extent > 10 * xy_extent
+        )
+        if looks_like_degrees:
+            raise InvalidInputError(
+                f"{cloud.source or 'cloud'}: x/y span {xy_extent:.5f} units against {z_extent:.1f} "
+                "in z, so x/y look like degrees; reproject the cloud to a projected metric CRS"
+            )
+
+
+def _heights(
+    cloud: PointCloud, config: PlotConfig, timings: dict[str, float]
+) -> tuple[FloatArray, Any]:
+    name = config.height_field or cloud.height_field
+    if name is not None:
+        if name not in cloud.attributes:
+            raise InvalidInputError(f"{cloud.source}: no attribute named {name!r} for heights")
+        logger.info("using the existing height field %r", name)
+        return np.asarray(cloud.attributes[name], dtype=np.float64), None
+    from .segmentation import height_above_ground
+
+    t0 = time.perf_counter()
+    hag, dtm = height_above_ground(
+        cloud.xyz,
+        cloth_resolution_m=config.cloth_resolution_m,
+        class_threshold_m=config.class_threshold_m,
+    )
+    timings["ground"] = time.perf_counter() - t0
+    return hag, dtm
+
+
+def _segment(
+    cloud: PointCloud, hag: FloatArray, config: PlotConfig, timings: dict[str, float]
+) -> tuple[np.ndarray, dict[int, np.ndarray], dict[int, float]]:
+    """Tree id per point, stem point indices per tree, height per tree."""
+    id_field = config.tree_id_field or cloud.tree_id_field
+    if id_field is not None:
+        if id_field not in cloud.attributes:
+            raise InvalidInputError(f"{cloud.source}: no attribute named {id_field!r} for tree ids")
+        ids = np.asarray(cloud.attributes[id_field]).astype(np.int64)
+        logger.info("using the existing tree-id field %r", id_field)
+        stems = {int(t): np.flatnonzero(ids == t) for t in np.unique(ids) if t > 0}
+        heights = {t: float(np.max(hag[idx])) for t, idx in stems.items()}
+        return ids, stems, heights
+    from .segmentation import detect_stems, individualize_trees
+
+    t0 = time.perf_counter()
+    axes = detect_stems(cloud.xyz, hag, stripe_m=config.stripe_m, rng=config.seed)
+    timings["stem_detection"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    seg = individualize_trees(cloud.xyz, hag, axes, stem_radius_m=config.stem_radius_m)
+    timings["individualisation"] = time.perf_counter() - t0
+    stems = {int(a.stem_id): seg.stem_points(a.stem_id) for a in seg.stems}
+    heights = {int(a.stem_id): float(h) for a, h in zip(seg.stems, seg.height_m)}
+    return seg.tree_id, stems, heights
+
+
+def measure_tree(
+    xyz_local: FloatArray,
+    hag: FloatArray,
+    tree_id: int,
+    config: PlotConfig,
+) -> Any:
+    """Fit one tree's stem: its points in the local frame with z replaced by height above ground.
+
+    Returns the :class:`macif.stem.StemResult`. This is the unit of work the parallel map ships
+    to workers; it depends only on its arguments.
+    """
+    from .stem import fit_stem
+
+    pts = np.column_stack([xyz_local[:, 0], xyz_local[:, 1], hag])
+    return fit_stem(
+        pts,
+        method=config.method,
+        seed=tree_seed(config.seed, tree_id),
+        breast_height=config.breast_height_m,
+    )
+
+
+def _tree_row(
+    tree_id: int,
+    stem: Any,
+    offset: FloatArray,
+    height_m: float,
+    n_points: int,
+    z_ground: float,
+    config: PlotConfig,
+) -> dict[str, Any]:
+    status = np.asarray(stem.sections["status"]) if len(stem.sections) else np.array([])
+    ok = np.isin(status, ["reference", "accepted", "corrected", "fitted"])
+    return {
+        "tree_id": tree_id,
+        "x_m": stem.x_m + offset[0],
+        "y_m": stem.y_m + offset[1],
+        "z_ground_m": z_ground,
+        "dbh_m": stem.dbh_m,
+        "dbh_status": stem.dbh_status,
+        "height_m": height_m,
+        "lean_deg": stem.lean_deg,
+        "taper_m_per_m": stem.taper_m_per_m,
+        "volume_m3": stem.volume_m3,
+        "n_points": n_points,
+        "n_sections": len(stem.sections),
+        "n_sections_ok": int(ok.sum()),
+        "method": config.method,
+        "seed": config.seed,
+        "message": stem.message,
+    }
+
+
+def process_plot(
+    path_or_cloud: str | Path | PointCloud,
+    *,
+    method: str | None = None,
+    seed: int | None = None,
+    breast_height: float | None = None,
+    config: PlotConfig | None = None,
+    progress: ProgressCallback | None = None,
+    tree_map: Callable[..., list[Any]] | None = None,
+) -> PlotResult:
+    """Measure every tree of a plot cloud.
+
+    Parameters
+    ----------
+    path_or_cloud : str, Path or PointCloud
+        A point-cloud file (any format :func:`macif.read_cloud` reads) or a cloud.
+    method : str, optional
+        Section method (``macif``, ``lsq``, ``rht``, ``3dfin``, ``hyper_rlts``); default macif.
+    seed : int, optional
+        Random seed, recorded in every output; default 0.
+    breast_height : float, optional
+        Breast height above ground, metres; default 1.3.
+    config : PlotConfig, optional
+        Full settings; ``method``, ``seed`` and ``breast_height`` override its fields when given.
+    progress : callable ``(done, total)``, optional
+        Called after each tree.
+    tree_map : callable, optional
+        ``tree_map(function, list_of_argument_tuples) -> list`` used to run the per-tree fits
+        (see :mod:`macif.parallel`); default: a plain loop in this process.
+
+    Returns
+    -------
+    PlotResult
+
+    Raises
+    ------
+    InvalidInputError
+        Unreadable input, geographic coordinates, no usable heights.
+    NoTreesFoundError
+        No stem found; the message says what was measured and which setting to change.
+    """
+    from .fit import canonical_method
+
+    overrides: dict[str, Any] = {}
+    if method is not None:
+        overrides["method"] = canonical_method(method) if method != "macif" else "macif"
+    if seed is not None:
+        overrides["seed"] = int(seed)
+    if breast_height is not None:
+        overrides["breast_height_m"] = float(breast_height)
+    cfg = replace(config or PlotConfig(), **overrides)
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    if isinstance(path_or_cloud, PointCloud):
+        cloud = path_or_cloud
+    else:
+        from .io import read_cloud
+
+        t0 = time.perf_counter()
+        cloud = read_cloud(path_or_cloud)
+        timings["read"] = time.perf_counter() - t0
+    if len(cloud) < 100:
+        raise InvalidInputError(
+            f"{cloud.source or 'cloud'}: only {len(cloud)} points; a plot needs thousands"
+        )
+    _check_projected(cloud)
+    hag, dtm = _heights(cloud, cfg, timings)
+    ids, stems, heights = _segment(cloud, hag, cfg, timings)
+    if not stems:
+        raise NoTreesFoundError(f"{cloud.source or 'cloud'}: no trees in the tree-id field")
+
+    tree_ids = sorted(stems)
+    tasks = [(cloud.xyz[stems[t]], hag[stems[t]], t, cfg) for t in tree_ids]
+    t0 = time.perf_counter()
+    results = _run_trees(tasks, tree_map, progress)
+    timings["stem_fitting"] = time.perf_counter() - t0
+
+    rows: list[dict[str, Any]] = []
+    section_tables: list[Table] = []
+    failures: list[TreeFailure] = []
+    ground_at = dtm.height_at if dtm is not None else None
+    for t, outcome in zip(tree_ids, results):
+        if isinstance(outcome, BaseException):
+            failures.append(TreeFailure(t, "stem_fitting", f"{type(outcome).__name__}: {outcome}"))
+            continue
+        stem = outcome
+        z_ground = (
+            float(ground_at(np.array([[stem.x_m, stem.y_m]]))[0])
+            if ground_at and np.isfinite(stem.x_m)
+            else float("nan")
+        )
+        rows.append(
+            _tree_row(
+                t, stem, cloud.offset, heights.get(t, float("nan")), len(stems[t]), z_ground, cfg
+            )
+        )
+        if stem.dbh_status == "failed":
+            failures.append(TreeFailure(t, "dbh", stem.message or "no DBH"))
+        if len(stem.sections):
+            sec = stem.sections
+            section_tables.append(
+                Table(
+                    {"tree_id": np.full(len(sec), t), **{c: sec[c] for c in sec.columns}}
+                ).with_columns(
+                    x_m=np.asarray(sec["x_m"]) + cloud.offset[0],
+                    y_m=np.asarray(sec["y_m"]) + cloud.offset[1],
+                    initial_x_m=np.asarray(sec["initial_x_m"]) + cloud.offset[0],
+                    initial_y_m=np.asarray(sec["initial_y_m"]) + cloud.offset[1],
+                )
+            )
+    timings["total"] = time.perf_counter() - t_start
+    trees = Table.from_rows(rows, columns=TREE_COLUMNS)
+    logger.info("%s: %d trees, %d failures", cloud.name, len(trees), len(failures))
+    return PlotResult(
+        trees=trees,
+        sections=Table.concat(section_tables),
+        cloud=cloud,
+        tree_id=np.asarray(ids),
+        height_above_ground_m=hag,
+        ground_height_at=ground_at,
+        failures=tuple(failures),
+        timings_s=timings,
+        config=cfg,
+    )
+
+
+def _run_trees(
+    tasks: list[tuple[Any, ...]],
+    tree_map: Callable[..., list[Any]] | None,
+    progress: ProgressCallback | None,
+) -> list[Any]:
+    """Run :func:`measure_tree` over the tasks; a failing tree yields its exception, not a crash."""
+    if tree_map is not None:
+        return tree_map(safe_measure_tree, tasks)
+    out = []
+    for i, task in enumerate(tasks, 1):
+        out.append(safe_measure_tree(*task))
+        if progress is not None:
+            progress(i, len(tasks))
+    return out
+
+
+def safe_measure_tree(*args: Any) -> Any:
+    """:func:`measure_tree` that returns the exception of a failing tree instead of raising."""
+    try:
+        return measure_tree(*args)
+    except Exception as exc:  # one bad tree never stops a plot
+        logger.warning("tree %s failed: %s", args[2], exc)
+        return exc

@@ -1,0 +1,199 @@
+"""Plot-level figures and the HTML report a forester opens after a run."""
+
+from __future__ import annotations
+
+import html
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._atomic import atomic_path, atomic_write_text
+
+#: Trees per profile sheet (a grid of small diameter-over-height panels).
+PROFILES_PER_SHEET = 30
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
+    """Tree positions as circles scaled by DBH (x10 for visibility), labelled with id and DBH.
+
+    Returns the matplotlib Axes.
+    """
+    plt = _pyplot()
+    if ax is None:
+        _, ax = plt.subplots(figsize=(7, 7))
+    x = np.asarray(trees["x_m"], dtype=float) - offset_m[0]
+    y = np.asarray(trees["y_m"], dtype=float) - offset_m[1]
+    dbh = np.asarray(trees["dbh_m"], dtype=float)
+    status = np.asarray(trees["dbh_status"]).astype(str)
+    colours = {"measured": "tab:green", "corrected": "tab:blue", "interpolated": "tab:orange"}
+    for xi, yi, d, s, t in zip(x, y, dbh, status, trees["tree_id"]):
+        if not (np.isfinite(xi) and np.isfinite(yi)):
+            continue
+        radius = 5 * d if np.isfinite(d) else 0.1
+        ax.add_patch(
+            plt.Circle((xi, yi), radius, fill=False, lw=1.5, color=colours.get(s, "tab:red"))
+        )
+        label = f"{int(t)}\n{100 * d:.1f} cm" if np.isfinite(d) else f"{int(t)}\n–"
+        ax.annotate(label, (xi, yi), ha="center", va="center", fontsize=6)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    if np.isfinite(x).any():
+        pad = 1.0
+        ax.set_xlim(np.nanmin(x) - pad, np.nanmax(x) + pad)
+        ax.set_ylim(np.nanmin(y) - pad, np.nanmax(y) + pad)
+    ax.set_xlabel(f"x - {offset_m[0]:.0f} (m)")
+    ax.set_ylabel(f"y - {offset_m[1]:.0f} (m)")
+    ax.set_title(
+        "Trees (circle = 10 x DBH; green measured, blue corrected, orange interpolated)", fontsize=8
+    )
+    return ax
+
+
+def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
+    """A grid of stem profiles (diameter against height above ground), initial and final."""
+    plt = _pyplot()
+    tree_ids = list(tree_ids)
+    n = max(len(tree_ids), 1)
+    cols = min(6, n)
+    rows = math.ceil(n / cols)
+    if fig is None:
+        fig = plt.figure(figsize=(2.2 * cols, 2.4 * rows))
+    sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
+    for k, t in enumerate(tree_ids):
+        ax = fig.add_subplot(rows, cols, k + 1)
+        m = sec_tree == t
+        z = np.asarray(sections["z_m"], dtype=float)[m]
+        d = np.asarray(sections["diameter_m"], dtype=float)[m]
+        d0 = 2 * np.asarray(sections["initial_radius_m"], dtype=float)[m]
+        ax.plot(100 * np.clip(d0, 0, 2), z, ".", ms=1.5, color="0.7", label="initial")
+        ax.plot(100 * d, z, "-", lw=1.0, color="tab:blue", label="final")
+        ax.set_title(f"tree {int(t)}", fontsize=7)
+        ax.tick_params(labelsize=6)
+        if k % cols == 0:
+            ax.set_ylabel("height (m)", fontsize=6)
+        ax.set_xlabel("diameter (cm)", fontsize=6)
+    fig.tight_layout()
+    return fig
+
+
+def _save(fig: Any, path: Path) -> Path:
+    plt = _pyplot()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_figures(result: Any, folder: str | Path) -> dict[str, Path]:
+    """The plot map and the profile sheets of a run; returns ``{"fig_...": path}``."""
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Path] = {}
+    fig, ax = plt.subplots(figsize=(7, 7))
+    plot_map(
+        result.trees, ax=ax, offset_m=(float(result.cloud.offset[0]), float(result.cloud.offset[1]))
+    )
+    out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
+    ids = [int(t) for t in result.trees["tree_id"]] if len(result.trees) else []
+    for sheet, start in enumerate(range(0, len(ids), PROFILES_PER_SHEET), 1):
+        fig = plot_profiles(result.sections, ids[start : start + PROFILES_PER_SHEET])
+        out[f"fig_profiles_{sheet}"] = _save(fig, folder / f"profiles_{sheet}.png")
+    return out
+
+
+def _cell(value: Any, column: str) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        if column == "dbh_m":
+            return f"{100 * value:.1f} cm"
+        return f"{value:.3f}" if abs(value) < 1e4 else f"{value:.2f}"
+    return html.escape(str(value))
+
+
+_REPORT_COLUMNS = (
+    "tree_id",
+    "x_m",
+    "y_m",
+    "dbh_m",
+    "dbh_status",
+    "height_m",
+    "lean_deg",
+    "volume_m3",
+    "n_sections_ok",
+    "message",
+)
+
+_STYLE = """
+body{font-family:system-ui,sans-serif;margin:2em;max-width:1100px;color:#222}
+table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}
+th{background:#eef}td.s{text-align:left}.fail{color:#a00}img{max-width:100%;border:1px solid #ddd}
+.kv td{text-align:left}
+"""
+
+
+def write_report(result: Any, path: str | Path, *, figures: dict[str, Path]) -> None:
+    """A self-contained HTML page: summary, tree table, figures (linked), failures."""
+    path = Path(path)
+    trees = result.trees
+    dbh = np.asarray(trees["dbh_m"], dtype=float) if len(trees) else np.array([])
+    measured = np.isfinite(dbh)
+    record = result.run_record()
+    summary = [
+        ("Input", result.cloud.source or "in-memory cloud"),
+        ("Points", f"{len(result.cloud):,}"),
+        ("Trees", str(len(trees))),
+        ("Trees with DBH", str(int(measured.sum()))),
+        ("Mean DBH", f"{100 * dbh[measured].mean():.1f} cm" if measured.any() else "–"),
+        ("Basal area in the table", f"{(np.pi / 4 * dbh[measured] ** 2).sum():.3f} m²"),
+        ("Method", result.config.method),
+        ("Seed", str(result.config.seed)),
+        ("macif version", result.version),
+        ("Time", ", ".join(f"{k} {v:.1f} s" for k, v in result.timings_s.items())),
+    ]
+    rows_html = []
+    for row in trees.rows():
+        cells = "".join(
+            f'<td class="{"s" if c in ("dbh_status", "message") else ""}">{_cell(row.get(c), c)}</td>'
+            for c in _REPORT_COLUMNS
+        )
+        rows_html.append(f"<tr>{cells}</tr>")
+    failures = (
+        "".join(
+            f"<li class=fail>tree {f.tree_id} ({html.escape(f.stage)}): {html.escape(f.reason)}</li>"
+            for f in result.failures
+        )
+        or "<li>none</li>"
+    )
+    imgs = "".join(
+        f"<h3>{html.escape(k.removeprefix('fig_').replace('_', ' '))}</h3>"
+        f'<img src="{html.escape(str(p.relative_to(path.parent)))}" alt="{html.escape(k)}">'
+        for k, p in figures.items()
+    )
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>macif report – {html.escape(result.cloud.name)}</title>
+<style>{_STYLE}</style></head><body>
+<h1>macif report: {html.escape(result.cloud.name)}</h1>
+<table class="kv">{"".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary)}</table>
+<h2>Trees</h2>
+<p>Positions in the input's coordinate frame (metres); DBH at {result.config.breast_height_m} m above ground.</p>
+<table><tr>{"".join(f"<th>{html.escape(c)}</th>" for c in _REPORT_COLUMNS)}</tr>{"".join(rows_html)}</table>
+<h2>Failures</h2><ul>{failures}</ul>
+<h2>Figures</h2>{imgs}
+<p style="font-size:11px;color:#777">Files: trees.csv, sections.csv, trees.geojson, LAZ clouds, run.json
+(config and timings). Seed {record["seed"]}.</p>
+</body></html>
+"""
+    atomic_write_text(path, page)
