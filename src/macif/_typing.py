@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Union
-
 import numpy as np
 import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
-RNGLike = Union[np.random.Generator, int, None]
+RNGLike = np.random.Generator | int | None
 
 __all__ = ["FloatArray", "IntArray", "RNGLike"]

@@ -51,6 +51,12 @@ def _central_moments(x: FloatArray, y: FloatArray) -> tuple[FloatArray, ...]:
     return xm[..., 0], ym[..., 0], mxx, myy, mxy, mxz, myz, mzz
 
 
+def degenerate_scatter(mxx: FloatArray, myy: FloatArray, mxy: FloatArray) -> FloatArray:
+    """True where centred points are collinear or coincident (singular 2x2 scatter matrix)."""
+    mz = mxx + myy
+    return (mxx * myy - mxy * mxy) <= 1e-12 * mz * mz  # type: ignore[no-any-return]
+
+
 def _newton_root(a0: FloatArray, a1: FloatArray, a2: FloatArray, a3: FloatArray, a4: float) -> FloatArray:
     """Root of ``a0 + a1 e + a2 e^2 + a3 e^3 + a4 e^4`` by Newton from 0, as Chernov stops it."""
     eta = np.zeros_like(a0)
@@ -79,8 +85,7 @@ def algebraic_circles(
     """
     xm, ym, mxx, myy, mxy, mxz, myz, mzz = _central_moments(x, y)
     mz = mxx + myy
-    # Collinear or coincident points: the 2x2 scatter matrix is (numerically) singular.
-    degenerate = (mxx * myy - mxy * mxy) <= 1e-12 * mz * mz
+    degenerate = degenerate_scatter(mxx, myy, mxy)
     with np.errstate(divide="ignore", invalid="ignore"):
         if variant == "kasa":
             det = mxx * myy - mxy * mxy
