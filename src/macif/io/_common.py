@@ -1,0 +1,143 @@
+"""Helpers shared by the format modules: local origin, spatial window, checks, output columns."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._typing import FloatArray
+from ..cloud import PointCloud
+from ..errors import InvalidInputError
+
+logger = logging.getLogger(__name__)
+
+#: Clouds whose x and y all lie within this distance of 0 keep ``offset = 0``, metres: float64
+#: still resolves 1e-12 m there, and local coordinates then equal the file's.
+LOCAL_ORIGIN_LIMIT_M = 1e4
+
+Bounds = tuple[float, float, float, float]
+
+
+def local_offset(xmin: float, ymin: float, xmax: float, ymax: float) -> FloatArray:
+    """The x/y shift of a file, metres: ``floor`` of the minimum, or 0 for small coordinates.
+
+    >>> local_offset(500123.7, 5200456.2, 500200.0, 5200500.0).tolist()
+    [500123.0, 5200456.0, 0.0]
+    >>> local_offset(-1.2, -1.2, 1.2, 1.2).tolist()
+    [0.0, 0.0, 0.0]
+    """
+    offset = np.zeros(3)
+    if max(abs(xmin), abs(ymin), abs(xmax), abs(ymax)) >= LOCAL_ORIGIN_LIMIT_M:
+        offset[:2] = np.floor([xmin, ymin])
+    return offset
+
+
+def window(bounds: Any, buffer_m: float, path: Path) -> Bounds | None:
+    """``bounds`` expanded by ``buffer_m`` (file coordinates, metres), checked; None for no window."""
+    buffer_m = float(buffer_m)
+    if not np.isfinite(buffer_m) or buffer_m < 0:
+        raise InvalidInputError(f"{path}: buffer_m must be a finite number >= 0, got {buffer_m!r}")
+    if bounds is None:
+        return None
+    try:
+        xmin, ymin, xmax, ymax = (float(v) for v in bounds)
+    except (TypeError, ValueError):
+        raise InvalidInputError(
+            f"{path}: bounds must be (xmin, ymin, xmax, ymax) in metres, got {bounds!r}"
+        ) from None
+    if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmin <= xmax and ymin <= ymax):
+        raise InvalidInputError(
+            f"{path}: bounds must be finite with xmin <= xmax and ymin <= ymax, got {bounds!r}"
+        )
+    return (xmin - buffer_m, ymin - buffer_m, xmax + buffer_m, ymax + buffer_m)
+
+
+def in_window(xyz: FloatArray, offset: FloatArray, win: Bounds) -> np.ndarray:
+    """Boolean mask of the local points ``xyz`` whose file x, y lie in ``win`` (edges included)."""
+    xmin, ymin, xmax, ymax = np.subtract(win, np.tile(offset[:2], 2))
+    x, y = xyz[:, 0], xyz[:, 1]
+    return (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
+
+
+def check_not_empty(n_points: int, path: Path) -> None:
+    """Refuse a file without points."""
+    if n_points == 0:
+        raise InvalidInputError(f"{path}: the file holds no points; check the export")
+
+
+def check_finite(xyz: np.ndarray, path: Path) -> None:
+    """Refuse NaN or infinite coordinates, saying how many points and what to do."""
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise InvalidInputError(
+            f"{path}: {int(bad.sum())} of {len(xyz)} points have NaN or infinite coordinates; "
+            "drop them (e.g. pcl::removeNaNFromPointCloud, or filter the rows) and re-export"
+        )
+
+
+def split_columns(name: str, values: np.ndarray) -> dict[str, np.ndarray]:
+    """A (n,) field as is, a (n, k) field as ``name_0 .. name_{k-1}``, so attributes are 1-D."""
+    if values.ndim == 1:
+        return {name: values}
+    flat = values.reshape(len(values), -1)
+    return {f"{name}_{i}": flat[:, i] for i in range(flat.shape[1])}
+
+
+def cloud_from_file_xyz(
+    xyz_file: np.ndarray,
+    attributes: Mapping[str, np.ndarray],
+    path: Path,
+    win: Bounds | None,
+) -> PointCloud:
+    """The cloud of a non-LAS file: checks, the data's local origin, then the window."""
+    check_not_empty(len(xyz_file), path)
+    check_finite(xyz_file, path)
+    xyz_file = np.asarray(xyz_file, dtype=np.float64)
+    mins, maxs = xyz_file[:, :2].min(axis=0), xyz_file[:, :2].max(axis=0)
+    offset = local_offset(mins[0], mins[1], maxs[0], maxs[1])
+    xyz = xyz_file - offset
+    attrs = dict(attributes)
+    if win is not None:
+        mask = in_window(xyz, offset, win)
+        xyz = xyz[mask]
+        attrs = {k: v[mask] for k, v in attrs.items()}
+        log_window(path, len(xyz), len(mask))
+    return PointCloud(xyz, offset=offset, attributes=attrs, source=str(path))
+
+
+def log_window(path: Path, n_kept: int, n_total: int) -> None:
+    """Log how many points a window kept."""
+    logger.debug("%s: %d of %d points inside the window", path, n_kept, n_total)
+    if n_kept == 0:
+        logger.info("%s: no point inside the requested bounds", path)
+
+
+def output_columns(
+    cloud: PointCloud, attributes: Mapping[str, Any] | None, path: Path
+) -> tuple[FloatArray, dict[str, np.ndarray]]:
+    """File-frame coordinates and the 1-D attributes to write (cloud's, then ``attributes``).
+
+    Booleans become uint8; names ``x``, ``y``, ``z`` are refused. Arrays are not modified.
+    """
+    merged = dict(cloud.attributes)
+    merged.update(attributes or {})
+    columns = {}
+    for name, values in merged.items():
+        arr = np.asarray(values)
+        if str(name).lower() in ("x", "y", "z"):
+            raise InvalidInputError(f"{path}: attribute name {name!r} clashes with a coordinate")
+        if arr.shape != (len(cloud),):
+            raise InvalidInputError(
+                f"{path}: attribute {name!r} has shape {arr.shape}, expected ({len(cloud)},)"
+            )
+        if arr.dtype.kind not in "biuf":
+            raise InvalidInputError(
+                f"{path}: attribute {name!r} has dtype {arr.dtype}; only numbers and booleans "
+                "can be written"
+            )
+        columns[str(name)] = arr.astype(np.uint8) if arr.dtype.kind == "b" else arr
+    return cloud.xyz + cloud.offset, columns

@@ -1,0 +1,223 @@
+"""LAS/LAZ 1.0-1.4, every point format, through laspy (+ lazrs for LAZ)."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import laspy
+import numpy as np
+from laspy.vlrs.known import (
+    GeoAsciiParamsVlr,
+    GeoDoubleParamsVlr,
+    GeoKeyDirectoryVlr,
+    WktCoordinateSystemVlr,
+)
+
+from .._atomic import atomic_path
+from ..cloud import PointCloud
+from ..errors import InvalidInputError, MacifError
+from ._common import (
+    Bounds,
+    check_not_empty,
+    in_window,
+    local_offset,
+    log_window,
+    output_columns,
+)
+from ._crs import crs_from_vlrs, epsg_code, geokey_vlr
+
+logger = logging.getLogger(__name__)
+
+#: Points per chunk when streaming a LAS/LAZ file (about 70 MB of point records for PF 6).
+DEFAULT_CHUNK_SIZE = 2_000_000
+#: Point format and coordinate quantum of written files without a source header (metres).
+DEFAULT_POINT_FORMAT = 6
+DEFAULT_SCALE_M = 0.001
+_CRS_VLR_TYPES = (WktCoordinateSystemVlr, GeoKeyDirectoryVlr, GeoDoubleParamsVlr, GeoAsciiParamsVlr)
+_INT32 = np.iinfo(np.int32)
+_LAS_ERRORS: tuple[type[BaseException], ...] = (
+    laspy.errors.LaspyException,
+    ValueError,
+    OSError,
+    EOFError,
+    IndexError,
+)
+try:
+    import lazrs
+
+    _LAS_ERRORS += (lazrs.LazrsError,)
+except ImportError:  # pragma: no cover - lazrs is a core dependency
+    pass
+
+
+def _corrupt(path: Path, exc: BaseException | str) -> InvalidInputError:
+    return InvalidInputError(f"{path}: corrupt or truncated LAS/LAZ ({exc}); re-export it")
+
+
+def _all_vlrs(header: laspy.LasHeader) -> list[Any]:
+    return [*header.vlrs, *(header.evlrs or [])]
+
+
+def _header_offset(header: laspy.LasHeader) -> np.ndarray:
+    return local_offset(header.mins[0], header.mins[1], header.maxs[0], header.maxs[1])
+
+
+def read_las_bounds(path: Path) -> tuple[float, float, float, float, int]:
+    """``(xmin, ymin, xmax, ymax, n_points)`` from the header, file coordinates, metres."""
+    try:
+        with laspy.open(path) as reader:
+            h = reader.header
+            return (float(h.mins[0]), float(h.mins[1]), float(h.maxs[0]), float(h.maxs[1]),
+                    int(h.point_count))
+    except _LAS_ERRORS as exc:
+        raise _corrupt(path, exc) from None
+
+
+def read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
+    """Stream ``path`` in chunks, keeping only the points in ``win`` (all when None)."""
+    try:
+        return _read_las(path, win=win, chunk_size=chunk_size)
+    except MacifError:
+        raise
+    except _LAS_ERRORS as exc:
+        raise _corrupt(path, exc) from None
+
+
+def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
+    with laspy.open(path) as reader:
+        header = reader.header
+        check_not_empty(header.point_count, path)
+        offset = _header_offset(header)
+        # Local coordinates straight from the integers: X * scale + (header offset - local offset).
+        shift = np.asarray(header.offsets, dtype=np.float64) - offset
+        scales = np.asarray(header.scales, dtype=np.float64)
+        names = [d for d in header.point_format.dimension_names if d not in ("X", "Y", "Z")]
+        xyz_parts: list[np.ndarray] = []
+        attr_parts: dict[str, list[np.ndarray]] = {name: [] for name in names}
+
+        def take(chunk: laspy.ScaleAwarePointRecord) -> None:
+            xyz = np.column_stack(
+                [np.asarray(chunk[d], dtype=np.float64) * scales[i] + shift[i]
+                 for i, d in enumerate("XYZ")]
+            )
+            mask = None if win is None else in_window(xyz, offset, win)
+            xyz_parts.append(xyz if mask is None else xyz[mask])
+            for name in names:
+                values = np.asarray(chunk[name])
+                attr_parts[name].append(values if mask is None else values[mask])
+
+        overlaps = win is None or (
+            win[0] <= header.maxs[0] and win[2] >= header.mins[0]
+            and win[1] <= header.maxs[1] and win[3] >= header.mins[1]
+        )
+        n_read = 0
+        for chunk in reader.chunk_iterator(chunk_size) if overlaps else ():
+            n_read += len(chunk)
+            take(chunk)
+        if overlaps and n_read != header.point_count:
+            raise _corrupt(path, f"{n_read} of {header.point_count} points readable")
+        if not xyz_parts:  # a window off the file: an empty cloud with the file's fields
+            take(laspy.ScaleAwarePointRecord.zeros(0, header=header))
+    xyz = _join(xyz_parts)
+    attributes = {name: _join(parts) for name, parts in attr_parts.items()}
+    if win is not None:
+        log_window(path, len(xyz), header.point_count)
+    return PointCloud(
+        xyz,
+        offset=offset,
+        attributes=attributes,
+        scale=np.array(header.scales, dtype=np.float64),
+        crs_wkt=crs_from_vlrs(_all_vlrs(header)),
+        source=str(path),
+        las_header=header,
+    )
+
+
+def _join(parts: list[np.ndarray]) -> np.ndarray:
+    """Concatenate chunks without copying a single one (PointCloud copies it anyway)."""
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def write_las(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | None) -> None:
+    """Write LAS 1.4 (LAZ when ``path`` ends in .laz); see :func:`macif.io.write_cloud`."""
+    xyz_file, columns = output_columns(cloud, attributes, path)
+    source = cloud.las_header
+    point_format = source.point_format.id if source is not None else DEFAULT_POINT_FORMAT
+    header = laspy.LasHeader(version="1.4", point_format=point_format)
+    standard = {
+        d.lower(): d for d in header.point_format.standard_dimension_names
+        if d not in ("X", "Y", "Z")
+    }
+    extra = {name: v for name, v in columns.items() if name.lower() not in standard}
+    for name, values in extra.items():
+        if len(name) > 32:
+            raise InvalidInputError(
+                f"{path}: attribute name {name!r} is longer than the 32 bytes LAS allows; rename it"
+            )
+        dtype = np.float32 if values.dtype == np.float16 else values.dtype
+        header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype)))
+
+    mins = xyz_file.min(axis=0) if len(xyz_file) else np.zeros(3)
+    header.scales = np.array(source.scales) if source is not None else np.full(3, DEFAULT_SCALE_M)
+    header.offsets = np.array(source.offsets) if source is not None else np.floor(mins)
+    ints = np.round((xyz_file - header.offsets) / header.scales)
+    if not _fits_int32(ints) and source is not None:
+        logger.warning("%s: points do not fit the source's LAS offsets; using the data minimum",
+                       path)
+        header.offsets = np.floor(mins)
+        ints = np.round((xyz_file - header.offsets) / header.scales)
+    if not _fits_int32(ints):
+        raise InvalidInputError(
+            f"{path}: coordinates span more than the LAS integer range at scale "
+            f"{header.scales.tolist()} m; split the cloud"
+        )
+    header.vlrs.extend(_crs_vlrs(source, cloud.crs_wkt, path))
+    header.global_encoding.wkt = any(isinstance(v, WktCoordinateSystemVlr) for v in header.vlrs)
+
+    las = laspy.LasData(header)
+    las.X, las.Y, las.Z = (ints[:, i].astype(np.int32) for i in range(3))
+    for name, values in columns.items():
+        dim = standard.get(name.lower())
+        if dim is not None:
+            _check_fits(header.point_format.dimension_by_name(dim), name, values, path)
+        las[dim or name] = values
+    with atomic_path(path) as tmp:
+        las.write(tmp, do_compress=path.suffix.lower() == ".laz")
+
+
+def _fits_int32(ints: np.ndarray) -> bool:
+    return not len(ints) or bool(ints.min() >= _INT32.min and ints.max() <= _INT32.max)
+
+
+def _check_fits(info: Any, name: str, values: np.ndarray, path: Path) -> None:
+    """Refuse values a standard integer field would wrap or truncate (laspy casts silently)."""
+    if info.kind == laspy.DimensionKind.FloatingPoint or not len(values):
+        return
+    if values.min() < info.min or values.max() > info.max or (
+        values.dtype.kind == "f" and not np.array_equal(values, np.round(values))
+    ):
+        raise InvalidInputError(
+            f"{path}: attribute {name!r} holds values that are not integers in "
+            f"{info.min}..{info.max} (LAS field {info.name!r}); rescale it, or rename it to "
+            "write an extra dimension"
+        )
+
+
+def _crs_vlrs(source: laspy.LasHeader | None, crs_wkt: str | None, path: Path) -> list[Any]:
+    """The source's CRS VLRs, or new ones for ``crs_wkt`` when they do not carry it.
+
+    WKT goes into an OGC WKT VLR. A bare ``"EPSG:NNNN"`` (from GeoTIFF keys; turning it into
+    WKT needs pyproj) goes into GeoTIFF keys, which LAS 1.4 reserves for point formats 0-5 but
+    which laspy, PDAL and lidR read for every format.
+    """
+    vlrs = [] if source is None else [v for v in _all_vlrs(source) if isinstance(v, _CRS_VLR_TYPES)]
+    if not crs_wkt or crs_from_vlrs(vlrs) == crs_wkt:
+        return vlrs
+    code = epsg_code(crs_wkt)
+    if code is None:
+        return [WktCoordinateSystemVlr(crs_wkt)]
+    logger.debug("%s: CRS %s written as GeoTIFF keys", path, crs_wkt)
+    return [geokey_vlr(code)]
