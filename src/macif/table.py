@@ -129,7 +129,7 @@ class Table(Mapping[str, np.ndarray]):
 
         return pd.DataFrame(dict(self._columns))
 
-    def to_csv(self, path: str | Path | None = None, *, float_format: str = "{:.6g}") -> str | None:
+    def to_csv(self, path: str | Path | None = None, *, float_format: str = "{:.12g}") -> str | None:
         """Write CSV (UTF-8, one header row); with no path, return the text."""
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
