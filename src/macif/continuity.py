@@ -113,8 +113,9 @@ class MacifParams:
         rule. ``"taper"``: a circle's radius must lie within the radius tolerance of the taper
         model of the last reference circles; ``"coverage"``: its arc coverage over the section
         must be at least ``min_arc_coverage``; ``"prediction"``: candidates are scored by IoU
-        against the centre-line and taper prediction instead of the last reference circle.
-    radius_tolerance : float, default=0.08
+        against the centre-line and taper prediction instead of the last reference circle, and
+        so is a circle's acceptance (a single wrong reference circle then cannot spoil the next).
+    radius_tolerance : float, default=0.1
         Taper guard: relative tolerance of the radius around the prediction.
     radius_tolerance_m : float, default=0.005
         Taper guard: absolute floor of that tolerance, metres.
@@ -122,17 +123,23 @@ class MacifParams:
         Coverage guard: the minimum arc coverage (0-1).
     prediction_span_m : float, default=1.0
         Height span of the last reference circles whose radius slope gives the taper prediction,
-        metres; the level is the mean of the last ``window`` reference circles.
+        metres; the level is the median of the last ``window`` reference circles.
+    max_carried : int, default=30
+        Propagation in a direction stops after this many consecutive carried sections (about
+        1 m: the crown or the stem top is reached); the sections beyond are "failed" [not in the
+        paper; bounds the run time and keeps extrapolated circles out of the profile].
     refine : bool, default=True
         Refit every final circle with the Hyper fit on the section points within
         ``refine_band_m`` of it (the reweighting step of reweighted LTS, ALGORITHMS 2.6; not in
         the paper). HyperRLTS keeps half of the points, so its radius is noisy; the refit uses the
         whole perimeter. A refit is kept only when its IoU with the circle is at least
         ``refine_min_iou``.
-    refine_band_m : float, default=0.01
+    refine_band_m : float, default=0.02
         Half-width of the band of points the refinement uses, metres.
-    refine_min_iou : float, default=0.9
+    refine_min_iou : float, default=0.6
         IoU a refinement must keep with the circle it refines.
+    refine_rounds : int, default=10
+        Most refinement rounds (band, refit, band again ...).
     """
 
     window: int = 10
@@ -151,13 +158,15 @@ class MacifParams:
     h_frac: float = 0.5
     r_max_m: float = 1.0
     guards: tuple[str, ...] = GUARDS
-    radius_tolerance: float = 0.08
+    radius_tolerance: float = 0.1
     radius_tolerance_m: float = 0.005
     min_arc_coverage: float = 0.25
     prediction_span_m: float = 1.0
+    max_carried: int = 30
     refine: bool = True
-    refine_band_m: float = 0.01
-    refine_min_iou: float = 0.9
+    refine_band_m: float = 0.02
+    refine_min_iou: float = 0.6
+    refine_rounds: int = 10
 
     def __post_init__(self) -> None:
         check_choice(self.relmse, ("literal", "ratio"), "relmse")
@@ -166,7 +175,7 @@ class MacifParams:
         object.__setattr__(self, "guards", tuple(self.guards))
         for guard in self.guards:
             check_choice(guard, GUARDS, "each of guards")
-        for name in ("window", "n_mc", "top_k", "min_points"):
+        for name in ("window", "n_mc", "top_k", "min_points", "max_carried"):
             if int(getattr(self, name)) < 1:
                 raise InvalidInputError(
                     f"{name} must be a positive integer, got {getattr(self, name)!r}"
@@ -366,7 +375,7 @@ class _Chain:
         self.c.append(circle)
 
     def predict(self, z: float) -> tuple[float, float, float]:
-        """Centre and radius at height ``z``: the mean of the last ``window`` circles plus the
+        """Centre and radius at height ``z``: the median of the last ``window`` circles plus the
         slope over the last ``prediction_span_m``."""
         zs = np.asarray(self.z)
         cs = np.asarray(self.c)
@@ -376,7 +385,7 @@ class _Chain:
         out = []
         for m in range(3):
             slope = _line(zs[span], cs[span, m])[1]
-            out.append(float(cs[recent, m].mean() + slope * (z - z_bar)))
+            out.append(float(np.median(cs[recent, m]) + slope * (z - z_bar)))
         return out[0], out[1], max(out[2], 1e-6)
 
 
@@ -406,7 +415,13 @@ def _monte_carlo(
     rng: np.random.Generator,
     params: MacifParams,
 ) -> tuple[float, float, float] | None:
-    """The paper's Monte Carlo cropping for one section; None when no candidate is usable."""
+    """The paper's Monte Carlo cropping for one section; None when no candidate is usable.
+
+    Candidates are the HyperRLTS refits of the crops; the ``top_k`` lowest-MSE ones are ranked by
+    IoU (against the prediction with the ``"prediction"`` guard, else the last reference circle).
+    The best one wins (refined when ``refine``); with the taper or coverage guard the first
+    one in that order whose (refined) circle passes them wins.
+    """
     d = np.hypot(xy[:, 0] - last[0], xy[:, 1] - last[1])
     cands: list[tuple[float, float, float, float]] = []  # mse, x, y, r
     for k in params.crop_factors:
@@ -419,30 +434,40 @@ def _monte_carlo(
             )
             if f.success and f.radius_m > 0:
                 cands.append((f.quality["mse_m2"], f.x_m, f.y_m, f.radius_m))
-    if params.guards:
-        cands = [c for c in cands if _plausible(xy, c[1:], predicted, params)]
-    if not cands:
-        return None
     cands.sort(key=lambda c: c[0])
     target = predicted if "prediction" in params.guards else last
-    top = cands[: params.top_k]
-    best = max(top, key=lambda c: _iou(target, c[1:]))
-    return best[1], best[2], best[3]
+    ranked = sorted(cands[: params.top_k], key=lambda c: -_iou(target, c[1:]))
+    for cand in ranked:
+        circle = _refine(xy, cand[1:], params) if params.refine else cand[1:]
+        if _plausible(xy, circle, predicted, params):
+            return circle[0], circle[1], circle[2]
+    return None
 
 
-def _refine(
-    xy: FloatArray, circle: Sequence[float], params: MacifParams
-) -> tuple[float, float, float]:
-    """Hyper refit on the points within ``refine_band_m`` of ``circle`` (kept if consistent)."""
-    resid = np.abs(np.hypot(xy[:, 0] - circle[0], xy[:, 1] - circle[1]) - circle[2])
-    band = xy[resid <= params.refine_band_m]
-    if len(band) < params.min_points:
-        return circle[0], circle[1], circle[2]
-    f = fit_circle(band, "hyper")
-    new = (f.x_m, f.y_m, f.radius_m)
-    if f.success and _iou(circle, new) >= params.refine_min_iou:
-        return new
-    return circle[0], circle[1], circle[2]
+def _refine(xy: FloatArray, circle: Sequence[float], params: MacifParams) -> tuple[float, float, float]:
+    """Hyper refits on the points within ``refine_band_m`` of the circle, until it settles.
+
+    Then the same with half the band, so branch points near the stem surface drop out. At most
+    ``refine_rounds`` rounds per band; a band stops when the circle moves less than 0.1 mm, when the band
+    has too few points, or when a refit is not consistent (IoU below ``refine_min_iou`` with the
+    circle it refines: the band jumped to something else). Returns the last consistent circle.
+    """
+    current = (float(circle[0]), float(circle[1]), float(circle[2]))
+    for band_m in (params.refine_band_m, params.refine_band_m / 2):
+        for _ in range(params.refine_rounds):
+            resid = np.abs(np.hypot(xy[:, 0] - current[0], xy[:, 1] - current[1]) - current[2])
+            band = xy[resid <= band_m]
+            if len(band) < params.min_points:
+                break
+            f = fit_circle(band, "hyper")
+            new = (f.x_m, f.y_m, f.radius_m)
+            if not (f.success and _iou(current, new) >= params.refine_min_iou):
+                break
+            moved = max(abs(new[0] - current[0]), abs(new[1] - current[1]), abs(new[2] - current[2]))
+            current = new
+            if moved < 1e-4:
+                break
+    return current
 
 
 def correct_sections(
@@ -482,6 +507,10 @@ def correct_sections(
     z_m = np.asarray(z_m, dtype=np.float64)
     n = len(z_m)
     init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(n, 3)
+    if params.refine:
+        for i, xy in enumerate(sections_xy):
+            if np.isfinite(init[i]).all() and init[i, 2] > 0:
+                init[i] = _refine(xy, init[i], params)
     n_pts = np.array([len(s) for s in sections_xy])
     empty = n_pts < params.min_points
     valid = ~empty & np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
@@ -496,14 +525,13 @@ def correct_sections(
         return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ())
     ref_idx = np.array(ref)
     repaired, changed = repair_reference(z_m[ref_idx], init[ref_idx], rz_cutoff=params.rz_cutoff)
-    if params.refine:
-        repaired = np.array([_refine(sections_xy[i], c, params) for i, c in zip(ref, repaired)])
     out[ref_idx] = repaired
     status[ref_idx] = np.where(changed, "corrected", "reference")
     for direction in (1, -1):
         chain = _Chain(z_m[ref_idx][::direction], repaired[::direction], params)
         j = (ref[-1] + 1) if direction == 1 else (ref[0] - 1)
-        while 0 <= j < n:
+        run = 0
+        while 0 <= j < n and run < params.max_carried:
             if not empty[j]:
                 last = chain.last
                 predicted = chain.predict(float(z_m[j]))
@@ -512,18 +540,19 @@ def correct_sections(
                 if valid[j]:
                     c = (float(init[j, 0]), float(init[j, 1]), float(init[j, 2]))
                     iou_ref[j] = _iou(last, c)
-                    if iou_ref[j] >= params.iou_threshold and _plausible(xy, c, predicted, params):
+                    iou = _iou(predicted, c) if "prediction" in params.guards else iou_ref[j]
+                    if iou >= params.iou_threshold and _plausible(xy, c, predicted, params):
                         circle = c
                         status[j] = "accepted"
                 if circle is None:
                     circle = _monte_carlo(xy, last, predicted, rngs[j], params)
                     status[j] = "corrected"
                 if circle is None:
-                    out[j] = last
+                    out[j] = predicted if "prediction" in params.guards else last
                     status[j] = "carried"
+                    run += 1
                 else:
-                    if params.refine:
-                        circle = _refine(xy, circle, params)
+                    run = 0
                     out[j] = circle
                     chain.append(float(z_m[j]), circle)
             j += direction

@@ -176,9 +176,14 @@ class PlotResult:
         }
 
 
-def tree_seed(seed: int, tree_id: int) -> np.random.SeedSequence:
-    """The random seed sequence of one tree: independent of processing order and machine."""
-    return np.random.SeedSequence([int(seed), int(tree_id)])
+def tree_seed(seed: int, tree_id: int) -> int:
+    """The seed of one tree (a 63-bit integer): independent of processing order and machine.
+
+    >>> tree_seed(0, 1) == tree_seed(0, 1) != tree_seed(0, 2)
+    True
+    """
+    state = np.random.SeedSequence([int(seed), int(tree_id)]).generate_state(1, np.uint64)
+    return int(state[0] >> np.uint64(1))
 
 
 def _check_projected(cloud: PointCloud) -> None:

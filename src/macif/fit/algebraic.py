@@ -26,6 +26,7 @@ import numpy.typing as npt
 
 from .._typing import FloatArray
 from .._validation import check_xy
+from ..errors import InvalidInputError
 from ._result import CircleFit, geometric_residuals
 
 AlgebraicVariant = Literal["kasa", "pratt", "taubin", "hyper"]
@@ -57,7 +58,9 @@ def degenerate_scatter(mxx: FloatArray, myy: FloatArray, mxy: FloatArray) -> Flo
     return (mxx * myy - mxy * mxy) <= 1e-12 * mz * mz  # type: ignore[no-any-return]
 
 
-def _newton_root(a0: FloatArray, a1: FloatArray, a2: FloatArray, a3: FloatArray, a4: float) -> FloatArray:
+def _newton_root(
+    a0: FloatArray, a1: FloatArray, a2: FloatArray, a3: FloatArray, a4: float
+) -> FloatArray:
     """Root of ``a0 + a1 e + a2 e^2 + a3 e^3 + a4 e^4`` by Newton from 0, as Chernov stops it."""
     eta = np.zeros_like(a0)
     p = a0.copy()
@@ -83,7 +86,25 @@ def algebraic_circles(
 
     Rows whose points are degenerate (collinear, coincident) give NaN.
     """
-    xm, ym, mxx, myy, mxy, mxz, myz, mzz = _central_moments(x, y)
+    return circles_from_moments(*_central_moments(x, y), variant)
+
+
+def circles_from_moments(
+    xm: FloatArray,
+    ym: FloatArray,
+    mxx: FloatArray,
+    myy: FloatArray,
+    mxy: FloatArray,
+    mxz: FloatArray,
+    myz: FloatArray,
+    mzz: FloatArray,
+    variant: AlgebraicVariant = "hyper",
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Circles from centroids ``xm, ym`` and central moments (ALGORITHMS.md 2.3), shape (k,).
+
+    The moments are means over each point set of ``u**2, v**2, u v, u z, v z, z**2`` with
+    ``u, v`` the coordinates relative to the centroid and ``z = u**2 + v**2``.
+    """
     mz = mxx + myy
     degenerate = degenerate_scatter(mxx, myy, mxy)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -140,8 +161,6 @@ def fit_circle_algebraic(xy: npt.ArrayLike, *, variant: AlgebraicVariant = "hype
     (3.0, 4.0, 0.2)
     """
     if variant not in ALGEBRAIC_VARIANTS:
-        from ..errors import InvalidInputError
-
         raise InvalidInputError(f"variant must be one of {ALGEBRAIC_VARIANTS}, got {variant!r}")
     pts = check_xy(xy)
     n = len(pts)

@@ -3,7 +3,8 @@
 For ``n_iter`` random triples of points: the exact circle through the triple, the ``h`` points
 (50 %) closest to its perimeter, a Hyper refit of those; the refit with the lowest mean squared
 residual wins. MACiF fits every section with it first (paper section 3.4). Fully vectorised over
-the iterations: one ``argpartition`` and one batched Hyper fit, no Python loop over iterations.
+the iterations: residuals from matrix products, one ``partition`` for the h-subsets, their
+moments from one mask-weighted matrix product and one batched Hyper fit.
 
 References
 ----------
@@ -25,12 +26,14 @@ from .._validation import check_choice, check_xy
 from ..errors import InvalidInputError
 from ..geometry import circumcircle
 from ._result import CircleFit
-from .algebraic import algebraic_circles
+from .algebraic import circles_from_moments
 
 METHOD = "hyper_rlts"
 
 
-def n_iterations(probability: float = 0.9999, outlier_fraction: float = 0.5, sample_size: int = 3) -> int:
+def n_iterations(
+    probability: float = 0.9999, outlier_fraction: float = 0.5, sample_size: int = 3
+) -> int:
     """Random subsets needed so one is outlier-free with ``probability`` (ALGORITHMS.md 2.2).
 
     ``ceil(log(1 - P) / log(1 - (1 - eps)**h0))``; the defaults give the paper's 69.
@@ -42,7 +45,8 @@ def n_iterations(probability: float = 0.9999, outlier_fraction: float = 0.5, sam
         raise InvalidInputError(
             "n_iterations needs 0 < probability < 1, 0 <= outlier_fraction < 1, sample_size >= 1"
         )
-    return math.ceil(math.log(1 - probability) / math.log(1 - (1 - outlier_fraction) ** sample_size))
+    p_clean = (1 - outlier_fraction) ** sample_size
+    return math.ceil(math.log(1 - probability) / math.log(1 - p_clean))
 
 
 def _draw_triples(local: FloatArray, n_iter: int, rng: np.random.Generator) -> FloatArray:
@@ -67,6 +71,57 @@ def _draw_triples(local: FloatArray, n_iter: int, rng: np.random.Generator) -> F
         n_found += len(good)
     circles = np.concatenate(found) if found else np.empty((0, 3))
     return circles[:n_iter]
+
+
+def _abs_residuals(basis: FloatArray, w: FloatArray, a: FloatArray, b: FloatArray,
+                   r: FloatArray) -> FloatArray:
+    """``| ||p_j - c_i|| - r_i |`` for k circles and n points, shape (k, n), metres.
+
+    ``basis`` is ``[x; y; 1]`` (3, n) and ``w = x**2 + y**2``: the squared distances come from one
+    matrix product, ``w - 2 a x - 2 b y + a**2 + b**2``, and the rest is done in place.
+    """
+    coef = np.column_stack([-2.0 * a, -2.0 * b, a * a + b * b])
+    d = coef @ basis
+    d += w
+    np.maximum(d, 0.0, out=d)
+    np.sqrt(d, out=d)
+    d -= r[:, None]
+    return np.abs(d, out=d)
+
+
+def _h_subsets(dist: FloatArray, h: int) -> FloatArray:
+    """0/1 weights (k, n) of the ``h`` smallest values of each row; ties go to lower indices."""
+    kth = np.partition(dist, h - 1, axis=1)[:, h - 1 : h]
+    weights = np.less_equal(dist, kth, out=np.empty_like(dist), casting="unsafe")
+    excess = np.flatnonzero(weights.sum(axis=1) > h)
+    if len(excess):
+        rows = dist[excess]
+        below = rows < kth[excess]
+        tied = rows == kth[excess]
+        n_keep = h - below.sum(axis=1, keepdims=True)
+        weights[excess] = below | (tied & (np.cumsum(tied, axis=1) <= n_keep))
+    return weights
+
+
+def _subset_moments(weights: FloatArray, features: FloatArray, h: int) -> tuple[FloatArray, ...]:
+    """Centroids and central moments of each weighted subset, from one matrix product.
+
+    ``features`` holds per point ``[w**2, w x, w y, w, x**2, x y, y**2, x, y]``; with ``g = (w, x,
+    y, 1)`` and the subset means ``G = E[g g^T]``, ``z = g . (1, -2 mx, -2 my, |m|**2)`` is linear
+    in ``g``, so every moment of :func:`~macif.fit.algebraic.circles_from_moments` is a
+    quadratic form of ``G``.
+    """
+    e_ww, e_wx, e_wy, e_w, e_xx, e_xy, e_yy, e_x, e_y = (weights @ features / h).T
+    m2 = e_x * e_x + e_y * e_y
+    # c = G (1, -2 mx, -2 my, |m|^2)
+    c0 = e_ww - 2 * e_x * e_wx - 2 * e_y * e_wy + m2 * e_w
+    c1 = e_wx - 2 * e_x * e_xx - 2 * e_y * e_xy + m2 * e_x
+    c2 = e_wy - 2 * e_x * e_xy - 2 * e_y * e_yy + m2 * e_y
+    c3 = e_w - m2
+    mxz = c1 - e_x * c3
+    myz = c2 - e_y * c3
+    mzz = c0 - 2 * e_x * c1 - 2 * e_y * c2 + m2 * c3
+    return (e_x, e_y, e_xx - e_x * e_x, e_yy - e_y * e_y, e_xy - e_x * e_y, mxz, myz, mzz)
 
 
 def fit_circle_hyper_rlts(
@@ -122,25 +177,34 @@ def fit_circle_hyper_rlts(
     if len(seeds) == 0:
         return CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
     h = max(3, math.ceil(h_frac * n))
-    d2 = (np.hypot(local[None, :, 0] - seeds[:, 0:1], local[None, :, 1] - seeds[:, 1:2]) - seeds[:, 2:3]) ** 2
-    if h < n:
-        subset = np.argpartition(d2, h - 1, axis=1)[:, :h]
-    else:
-        subset = np.broadcast_to(np.arange(n), (len(seeds), n))
-    sx = local[subset, 0]
-    sy = local[subset, 1]
-    a, b, r = algebraic_circles(sx, sy, "hyper")
-    with np.errstate(invalid="ignore"):
+    x = local[:, 0]
+    y = local[:, 1]
+    w = x * x + y * y
+    basis = np.vstack([x, y, np.ones(n)])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        weights = _h_subsets(_abs_residuals(basis, w, seeds[:, 0], seeds[:, 1], seeds[:, 2]), h)
+        features = np.column_stack([w * w, w * x, w * y, w, x * x, x * y, y * y, x, y])
+        moments = _subset_moments(weights, features, h)
+        a, b, r = circles_from_moments(*moments, "hyper")
+        # distances to the refined centres: |p - c| = residual + r
+        dist = _abs_residuals(basis, w, a, b, np.zeros_like(r))
         if mse_on == "hsubset":
-            mse = ((np.hypot(sx - a[:, None], sy - b[:, None]) - r[:, None]) ** 2).mean(axis=1)
+            # mean (d - r)^2 = E[d^2] - 2 r E[d] + r^2, with E[d^2] from the subset moments
+            mx, my, mxx, myy = moments[:4]
+            mean_d2 = mxx + myy + (mx - a) ** 2 + (my - b) ** 2
+            mean_d = np.einsum("ij,ij->i", dist, weights) / h
+            mse = np.maximum(mean_d2 - 2 * r * mean_d + r * r, 0.0)
         else:
-            all_d2 = (np.hypot(local[None, :, 0] - a[:, None], local[None, :, 1] - b[:, None]) - r[:, None]) ** 2
-            mse = np.partition(all_d2, h - 1, axis=1)[:, :h].mean(axis=1)
+            dist -= r[:, None]
+            dist *= dist
+            mse = np.partition(dist, h - 1, axis=1)[:, :h].mean(axis=1)
     ok = np.isfinite(mse) & np.isfinite(r)
     if r_max_m is not None:
         ok &= r <= r_max_m
     if not ok.any():
-        return CircleFit.failure(METHOD, n, "no refined circle was valid (degenerate or above r_max_m)")
+        return CircleFit.failure(
+            METHOD, n, "no refined circle was valid (degenerate or above r_max_m)"
+        )
     best = int(np.argmin(np.where(ok, mse, np.inf)))
     return CircleFit(
         float(a[best] + origin[0]),

@@ -399,5 +399,5 @@ def write_plot(plot: SyntheticPlot | SyntheticStem, path: str | Path) -> tuple[P
     cloud_path = Path(path)
     truth_path = cloud_path.with_name(f"{cloud_path.stem}_truth.csv")
     write_cloud(cloud, cloud_path)
-    plot.truth.to_csv(truth_path, float_format="{:.12g}")
+    plot.truth.to_csv(truth_path)
     return cloud_path, truth_path
