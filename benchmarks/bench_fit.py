@@ -1,0 +1,130 @@
+"""Circle-fit benchmark: speed on 1000-point sections and DBH accuracy on the TreeScope slices.
+
+Run ``python benchmarks/bench_fit.py`` (see benchmarks/README.md). Times are medians of many
+calls in this process; with dendromatics importable, 3DFin's LS fit is timed beside macif's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+import timeit
+from pathlib import Path
+
+import numpy as np
+
+import macif
+from macif.fit import METHODS, fit_circle
+from macif.fit.hyper_rlts import fit_circle_hyper_rlts
+from macif.fit.lsq import fit_circle_lsq
+
+TREESCOPE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "treescope"
+
+
+def sections(n_sections: int, n_points: int = 1000) -> list[np.ndarray]:
+    """Noisy 1000-point stem sections (sigma 1 cm, 20 % clutter) in a plot-local frame.
+
+    Local, not UTM, coordinates: dendromatics fits without centring, and at UTM offsets MINPACK's
+    relative tolerances stop it after 4 evaluations, millimetres from the optimum.
+    """
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(n_sections):
+        r = rng.uniform(0.1, 0.3)
+        n_clutter = n_points // 5
+        t = rng.uniform(0, 2 * np.pi, n_points - n_clutter)
+        stem = np.c_[r * np.cos(t), r * np.sin(t)] + rng.normal(0, 0.01, (len(t), 2))
+        clutter = rng.uniform(-2 * r, 2 * r, (n_clutter, 2))
+        out.append(np.r_[stem, clutter] + rng.uniform(-15, 15, 2))
+    return out
+
+
+def median_ms(func, data: list[np.ndarray], repeats: int) -> float:
+    """Median wall time of one call, milliseconds, over ``repeats`` passes over ``data``."""
+    times = []
+    for _ in range(repeats):
+        for xy in data:
+            times.append(timeit.timeit(lambda xy=xy: func(xy), number=1))
+    return 1e3 * float(np.median(times))
+
+
+def speed(repeats: int) -> None:
+    data = sections(10)
+    rows = [("macif hyper_rlts (69 it.)", median_ms(lambda xy: fit_circle_hyper_rlts(xy, rng=0),
+                                                   data, repeats)),
+            ("macif lsq", median_ms(fit_circle_lsq, data, repeats))]
+    try:
+        from dendromatics.sections import fit_circle as dendro_fit
+    except ImportError:
+        dendro = None
+        print("dendromatics not importable: run with /tmp/venv-peer/bin/python for the comparison")
+    else:
+        dendro = median_ms(lambda xy: dendro_fit(xy[:, 0], xy[:, 1]), data, repeats)
+        rows.append(("dendromatics.sections.fit_circle", dendro))
+    print(f"\nSpeed: median of {repeats} x {len(data)} calls on 1000-point sections")
+    print(f"{'fit':36s} {'median ms':>10s} {'/ macif lsq':>12s} {'/ dendromatics':>15s}")
+    lsq = rows[1][1]
+    for name, ms in rows:
+        vs_dendro = f"{ms / dendro:15.2f}" if dendro else f"{'-':>15s}"
+        print(f"{name:36s} {ms:10.3f} {ms / lsq:12.2f} {vs_dendro}")
+
+
+def treescope_sections() -> list[tuple[str, np.ndarray, float]]:
+    with open(TREESCOPE / "reference_dbh.csv", newline="") as fh:
+        rows = [row for row in csv.DictReader(fh) if not row["note"]]
+    out = []
+    for row in rows:
+        xyz = macif.read_cloud(TREESCOPE / row["file"]).xyz
+        keep = (xyz[:, 2] >= 1.265) & (xyz[:, 2] < 1.335)
+        out.append((row["tree"], xyz[keep, :2], float(row["dbh_cm"])))
+    return out
+
+
+def accuracy(n_seeds: int) -> None:
+    if not TREESCOPE.exists():
+        print(f"\n{TREESCOPE} not found: accuracy table skipped")
+        return
+    data = treescope_sections()
+    variants = [(m, {}) for m in METHODS] + [("rht", {"variant": "corrected"}),
+                                             ("lsq", {"variant": "lm"})]
+    print(f"\nTreeScope: DBH of the 7 cm section at 1.3 m on {len(data)} clean slices, seed 0 (cm)")
+    print(f"{'method':22s} {'bias':>7s} {'RMSE':>7s} {'max |e|':>8s}")
+    for method, options in variants:
+        e = np.array([200 * fit_circle(xy, method, seed=0, **options).radius_m - dbh
+                      for _, xy, dbh in data])
+        name = method + (f" ({options['variant']})" if options else "")
+        print(f"{name:22s} {e.mean():7.2f} {np.sqrt(np.mean(e**2)):7.2f} {np.abs(e).max():8.2f}")
+    for method in ("hyper_rlts", "rht"):
+        rmse = [np.sqrt(np.mean([(200 * fit_circle(xy, method, seed=s).radius_m - dbh) ** 2
+                                 for _, xy, dbh in data])) for s in range(n_seeds)]
+        print(f"{method}: RMSE over seeds 0-{n_seeds - 1}: median {np.median(rmse):.3f}, "
+              f"min {min(rmse):.2f}, max {max(rmse):.2f} cm")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=30, help="passes over the 10 sections")
+    parser.add_argument("--seeds", type=int, default=20, help="seeds for the seed spread")
+    parser.add_argument("--no-accuracy", action="store_true")
+    args = parser.parse_args(argv)
+    blas = {k: os.environ.get(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")}
+    print(f"python {sys.version.split()[0]}, numpy {np.__version__}, macif {macif.__version__}, "
+          f"{os.cpu_count()} cpus, {blas}")
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        pass
+    else:
+        for pool in threadpool_info():
+            print(f"  {pool.get('internal_api')} {pool.get('version')} "
+                  f"core={pool.get('architecture')} threads={pool.get('num_threads')}")
+    speed(args.repeats)
+    if not args.no_accuracy:
+        accuracy(args.seeds)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

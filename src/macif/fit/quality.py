@@ -1,0 +1,103 @@
+"""Quality values of a fitted section circle: 3DFin's sector occupancy and inner points, FSCT's CCI.
+
+One implementation, used by the 3DFin-style fit (:mod:`macif.fit.dendro`) and by the stem fit for
+every section of every method.
+
+References
+----------
+Laino, D., Cabo, C., Prendes, C., et al. (2024). 3DFin: a software for automated 3D forest
+inventories from terrestrial point clouds. Forestry 97(4), 479-496.
+https://doi.org/10.1093/forestry/cpae020
+Krisanski, S., Taskhiri, M. S., Gonzalez Aracil, S., Herries, D., Muneri, A., Gurung, M. B.,
+Montgomery, J., Turner, P. (2021). Forest Structural Complexity Tool: an open source, fully
+automated tool for measuring forest point clouds. Remote Sensing 13(22), 4677.
+https://doi.org/10.3390/rs13224677
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from .._typing import FloatArray
+from .._validation import check_xy
+
+#: FSCT's circumferential completeness index: 80 sectors of 4.5 degrees ...
+CCI_SECTORS = 80
+#: ... counting points with 0.8 R <= d <= 1.2 R.
+CCI_BAND = (0.8, 1.2)
+
+
+def _occupied_sectors(angle_rad: FloatArray, n_sectors: int) -> int:
+    """Number of distinct sectors of ``2 pi / n_sectors`` hit by the angles."""
+    sector = np.floor(angle_rad / (2 * np.pi / n_sectors)).astype(np.int64) % n_sectors
+    return int(np.count_nonzero(np.bincount(sector, minlength=n_sectors)))
+
+
+def section_quality(
+    xy: npt.ArrayLike,
+    x_m: float,
+    y_m: float,
+    radius_m: float,
+    *,
+    n_sectors: int = 16,
+    width_m: float = 0.02,
+    times_r: float = 0.5,
+) -> dict[str, float]:
+    """Coverage and inner-point values of the circle ``(x_m, y_m, radius_m)`` over points ``xy``.
+
+    Parameters
+    ----------
+    xy : array-like of shape (n_points, 2)
+        The section's planar points, metres.
+    x_m, y_m, radius_m : float
+        The fitted circle, metres.
+    n_sectors : int, default=16
+        Angular sectors of 3DFin's occupancy check (3DFin 0.6.0 ``number_sectors``).
+    width_m : float, default=0.02
+        Half-width of the ring ``R - w < d < R + w`` whose points occupy sectors, metres
+        (3DFin ``circle_width``).
+    times_r : float, default=0.5
+        Points with ``d < times_r * R`` count as inner points (3DFin ``diameter_proportion``).
+
+    Returns
+    -------
+    dict
+        ``sector_occupancy_pct``: percentage of the ``n_sectors`` sectors with a ring point
+        (3DFin's ``sector_perct``); ``inner_points``: number of inner points (3DFin's ``n_in``);
+        ``arc_coverage``: fraction of 80 sectors of 4.5 degrees with a point at
+        ``0.8 R <= d <= 1.2 R`` (FSCT's CCI, 0-1). All NaN when the circle is not a positive
+        finite one (a failed fit).
+
+    Notes
+    -----
+    Angles are 3DFin's ``arctan2(dx, dy)`` (x and y swapped); sector indices are taken modulo the
+    sector count, so an angle of exactly pi does not open a 17th sector.
+
+    Examples
+    --------
+    >>> t = np.linspace(0, np.pi, 90)
+    >>> q = section_quality(np.c_[0.2 * np.cos(t), 0.2 * np.sin(t)], 0.0, 0.0, 0.2)
+    >>> q["sector_occupancy_pct"], q["inner_points"], round(q["arc_coverage"], 3)
+    (56.25, 0.0, 0.512)
+    """
+    pts = check_xy(xy)
+    if not (math.isfinite(radius_m) and radius_m > 0 and math.isfinite(x_m) and math.isfinite(y_m)):
+        nan = math.nan
+        return {"sector_occupancy_pct": nan, "inner_points": nan, "arc_coverage": nan}
+    dx = pts[:, 0] - x_m
+    dy = pts[:, 1] - y_m
+    d = np.hypot(dx, dy)
+    angle = np.arctan2(dx, dy)
+    ring = (d > radius_m - width_m) & (d < radius_m + width_m)
+    band = (d >= CCI_BAND[0] * radius_m) & (d <= CCI_BAND[1] * radius_m)
+    return {
+        "sector_occupancy_pct": 100.0 * _occupied_sectors(angle[ring], n_sectors) / n_sectors,
+        "inner_points": float(np.count_nonzero(d < times_r * radius_m)),
+        "arc_coverage": _occupied_sectors(angle[band], CCI_SECTORS) / CCI_SECTORS,
+    }
+
+
+__all__ = ["CCI_BAND", "CCI_SECTORS", "section_quality"]
