@@ -106,3 +106,9 @@ def test_section_grid_centred_on_breast_height():
     counts = np.bincount(np.concatenate(g.members(zz)), minlength=len(zz))
     assert np.all(counts == 2)
     assert len(section_grid(2.0, 1.0).centers_m) == 0
+
+
+def test_section_edges_are_exact_decimal_boundaries():
+    grid = section_grid(1.3, 1.3)
+    (members,) = grid.members(np.array([1.265, 1.2649999, 1.335, 1.3349999]))
+    assert sorted(members.tolist()) == [0, 3]

@@ -51,8 +51,9 @@ class SectionGrid:
         order = np.argsort(z, kind="stable")
         zs = z[order]
         half = self.thickness_m / 2
-        lo = np.searchsorted(zs, self.centers_m - half, side="left")
-        hi = np.searchsorted(zs, self.centers_m + half, side="left")
+        # Edges rounded to 1 nm, so 1.3 - 0.035 is 1.265 and not 1.2650000000000001.
+        lo = np.searchsorted(zs, np.round(self.centers_m - half, 9), side="left")
+        hi = np.searchsorted(zs, np.round(self.centers_m + half, 9), side="left")
         return [order[a:b] for a, b in zip(lo, hi)]
 
 
