@@ -242,8 +242,11 @@ def _segment(
             raise InvalidInputError(f"{cloud.source}: no attribute named {id_field!r} for tree ids")
         ids = np.asarray(cloud.attributes[id_field]).astype(np.int64)
         logger.info("using the existing tree-id field %r", id_field)
-        stems = {int(t): np.flatnonzero(ids == t) for t in np.unique(ids) if t > 0}
-        heights = {t: float(np.max(hag[idx])) for t, idx in stems.items()}
+        stems, heights = {}, {}
+        for t in np.unique(ids[ids > 0]):
+            members = np.flatnonzero(ids == t)
+            stems[int(t)] = members[_near_stem_axis(cloud.xyz[members], hag[members], config)]
+            heights[int(t)] = float(np.max(hag[members]))
         return ids, stems, heights
     from .segmentation import detect_stems, individualize_trees
 
@@ -256,6 +259,24 @@ def _segment(
     stems = {int(a.stem_id): seg.stem_points(a.stem_id) for a in seg.stems}
     heights = {int(a.stem_id): float(h) for a, h in zip(seg.stems, seg.height_m)}
     return seg.tree_id, stems, heights
+
+
+def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.ndarray:
+    """Mask of a pre-segmented tree's points within ``stem_radius_m`` of its stem at breast height.
+
+    The stem centre is a HyperRLTS circle through the points 1.0-1.6 m above ground (within
+    1.5 m of their median); a tree without such points keeps all its points.
+    """
+    from .fit import fit_circle
+
+    band = (hag > config.breast_height_m - 0.3) & (hag < config.breast_height_m + 0.3)
+    if band.sum() < 10:
+        return np.ones(len(xyz), dtype=bool)
+    xy = xyz[band, :2]
+    near = np.hypot(*(xy - np.median(xy, axis=0)).T) < 1.5
+    fit = fit_circle(xy[near], "hyper_rlts", seed=config.seed) if near.sum() >= 10 else None
+    centre = np.array([fit.x_m, fit.y_m]) if fit else np.median(xy, axis=0)
+    return np.hypot(*(xyz[:, :2] - centre).T) <= config.stem_radius_m
 
 
 def measure_tree(
