@@ -47,11 +47,12 @@ import numpy as np
 from ._typing import FloatArray
 from ._validation import check_choice
 from .errors import InvalidInputError
-from .fit import CircleFit, fit_circle
+from .fit import CircleFit
+from .fit.algebraic import algebraic_circles
 from .fit.hyper_rlts import fit_circle_hyper_rlts
 from .fit.quality import section_quality
 from .geometry import circle_iou
-from .robust import mad, robust_z
+from .robust import robust_z
 
 logger = logging.getLogger(__name__)
 
@@ -84,8 +85,9 @@ class MacifParams:
         this arc coverage (FSCT CCI, 0-1, :func:`macif.fit.quality.section_quality`) [not in the
         paper: excludes sub-arc and branch fits from the reference group].
     ref_max_radius_spread : float, default=0.1
-        ... and a window only when ``MAD(R) / median(R)`` of its radii is at most this [not in the
-        paper: consistent radii].
+        ... and a window only when all its radii are within this fraction of their median [not
+        in the paper: consistent radii; the literal Eq. 2 even favours a window with one outlier,
+        whose large deviations from the window mean inflate the denominators].
     rz_cutoff : float, default=2.5
         Robust z-score above which ``x``, ``y`` or ``R`` of a reference circle is replaced by
         linear interpolation over height [paper 3.4; Nurunnabi et al. 2015].
@@ -138,7 +140,7 @@ class MacifParams:
         Half-width of the band of points the refinement uses, metres.
     refine_min_iou : float, default=0.6
         IoU a refinement must keep with the circle it refines.
-    refine_rounds : int, default=10
+    refine_rounds : int, default=5
         Most refinement rounds (band, refit, band again ...).
     """
 
@@ -166,7 +168,7 @@ class MacifParams:
     refine: bool = True
     refine_band_m: float = 0.02
     refine_min_iou: float = 0.6
-    refine_rounds: int = 10
+    refine_rounds: int = 5
 
     def __post_init__(self) -> None:
         check_choice(self.relmse, ("literal", "ratio"), "relmse")
@@ -234,8 +236,8 @@ class Correction:
     status : ndarray of str
         One of :data:`STATUSES` per section.
     iou_ref : ndarray
-        IoU of the section's initial circle with the reference circle it was compared with (the
-        last reference circle); NaN inside the reference group and for empty sections.
+        IoU of the section's initial circle (refined when ``refine``) with the last reference
+        circle; NaN inside the reference group, for failed and for empty sections.
     reference : tuple of int
         Indices of the reference window's sections.
     """
@@ -312,7 +314,7 @@ def reference_window(
             continue
         sel = slice(end - w + 1, end + 1)
         radii = circles[sel, 2]
-        if mad(radii) / np.median(radii) > params.ref_max_radius_spread:
+        if np.max(np.abs(radii / np.median(radii) - 1)) > params.ref_max_radius_spread:
             continue
         score = _relmse(z_m[sel], circles[sel].T, models, params)
         if best is None or score < best[0]:
@@ -444,11 +446,31 @@ def _monte_carlo(
     return None
 
 
+def _balanced(xy: FloatArray, circle: Sequence[float], resid: FloatArray, band_m: float) -> FloatArray:
+    """Points within ``band_m`` of the circle, at most the median count per 4.5-degree sector.
+
+    In each of 80 sectors the points closest to the circle are kept, so a dense branch base on one
+    side weighs no more than the bark elsewhere.
+    """
+    inside = np.flatnonzero(resid <= band_m)
+    if inside.size == 0:
+        return xy[inside]
+    angle = np.arctan2(xy[inside, 1] - circle[1], xy[inside, 0] - circle[0])
+    sector = ((angle + np.pi) / (2 * np.pi) * 80).astype(np.int64) % 80
+    counts = np.bincount(sector, minlength=80)
+    cap = max(1, int(np.median(counts[counts > 0])))
+    order = np.lexsort((resid[inside], sector))
+    sorted_sector = sector[order]
+    rank = np.arange(len(order)) - np.searchsorted(sorted_sector, sorted_sector, side="left")
+    return xy[inside[order[rank < cap]]]
+
+
 def _refine(xy: FloatArray, circle: Sequence[float], params: MacifParams) -> tuple[float, float, float]:
     """Hyper refits on the points within ``refine_band_m`` of the circle, until it settles.
 
-    Then the same with half the band, so branch points near the stem surface drop out. At most
-    ``refine_rounds`` rounds per band; a band stops when the circle moves less than 0.1 mm, when the band
+    Then the same with half the band, so branch points near the stem surface drop out. Each
+    sector of the band keeps at most the median number of points (:func:`_balanced`). At most
+    ``refine_rounds`` rounds per band; a band stops when the circle moves less than 0.5 mm, when the band
     has too few points, or when a refit is not consistent (IoU below ``refine_min_iou`` with the
     circle it refines: the band jumped to something else). Returns the last consistent circle.
     """
@@ -456,16 +478,16 @@ def _refine(xy: FloatArray, circle: Sequence[float], params: MacifParams) -> tup
     for band_m in (params.refine_band_m, params.refine_band_m / 2):
         for _ in range(params.refine_rounds):
             resid = np.abs(np.hypot(xy[:, 0] - current[0], xy[:, 1] - current[1]) - current[2])
-            band = xy[resid <= band_m]
+            band = _balanced(xy, current, resid, band_m)
             if len(band) < params.min_points:
                 break
-            f = fit_circle(band, "hyper")
-            new = (f.x_m, f.y_m, f.radius_m)
-            if not (f.success and _iou(current, new) >= params.refine_min_iou):
+            a, b, r = algebraic_circles(band[None, :, 0] - current[0], band[None, :, 1] - current[1])
+            new = (float(a[0]) + current[0], float(b[0]) + current[1], float(r[0]))
+            if not (math.isfinite(new[2]) and _iou(current, new) >= params.refine_min_iou):
                 break
             moved = max(abs(new[0] - current[0]), abs(new[1] - current[1]), abs(new[2] - current[2]))
             current = new
-            if moved < 1e-4:
+            if moved < 5e-4:
                 break
     return current
 
@@ -507,10 +529,6 @@ def correct_sections(
     z_m = np.asarray(z_m, dtype=np.float64)
     n = len(z_m)
     init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(n, 3)
-    if params.refine:
-        for i, xy in enumerate(sections_xy):
-            if np.isfinite(init[i]).all() and init[i, 2] > 0:
-                init[i] = _refine(xy, init[i], params)
     n_pts = np.array([len(s) for s in sections_xy])
     empty = n_pts < params.min_points
     valid = ~empty & np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
@@ -525,6 +543,8 @@ def correct_sections(
         return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ())
     ref_idx = np.array(ref)
     repaired, changed = repair_reference(z_m[ref_idx], init[ref_idx], rz_cutoff=params.rz_cutoff)
+    if params.refine:
+        repaired = np.array([_refine(sections_xy[i], c, params) for i, c in zip(ref, repaired)])
     out[ref_idx] = repaired
     status[ref_idx] = np.where(changed, "corrected", "reference")
     for direction in (1, -1):
@@ -539,6 +559,8 @@ def correct_sections(
                 circle: tuple[float, float, float] | None = None
                 if valid[j]:
                     c = (float(init[j, 0]), float(init[j, 1]), float(init[j, 2]))
+                    if params.refine:
+                        c = _refine(xy, c, params)
                     iou_ref[j] = _iou(last, c)
                     iou = _iou(predicted, c) if "prediction" in params.guards else iou_ref[j]
                     if iou >= params.iou_threshold and _plausible(xy, c, predicted, params):

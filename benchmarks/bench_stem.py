@@ -1,0 +1,77 @@
+"""Stem benchmark: fit_stem time on pine per method, ``macif stem pine.laz --json`` wall time,
+and the ablation of MACiF's candidate guards on stems with the paper's simulated branches.
+
+Run: ``PYTHONPATH=src python benchmarks/bench_stem.py [--stems N]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import macif
+from macif.continuity import MacifParams
+from macif.simulate import add_branches, simulate_stem
+
+PINE = Path(__file__).resolve().parents[2] / "shared" / "data" / "treels" / "pine.laz"
+
+#: Guard ablation: the paper's rule, each addition alone, and everything (the default).
+CONFIGS = {
+    "paper rule": MacifParams.paper(),
+    "+ refine": MacifParams.paper(refine=True),
+    "+ taper": MacifParams.paper(guards=("taper",)),
+    "+ coverage": MacifParams.paper(guards=("coverage",)),
+    "+ prediction": MacifParams.paper(guards=("prediction",)),
+    "guards, no refine": MacifParams(refine=False),
+    "all (default)": MacifParams(),
+}
+
+
+def bench_pine() -> None:
+    if not PINE.exists():
+        print(f"skipping pine: {PINE} not found")
+        return
+    cloud = macif.read_cloud(PINE)
+    print(f"fit_stem on pine.laz ({len(cloud)} points)")
+    for method in ("macif", "hyper_rlts", "lsq", "3dfin", "rht"):
+        t0 = time.perf_counter()
+        res = macif.fit_stem(cloud, method, seed=0)
+        print(f"  {method:10s} {time.perf_counter() - t0:6.2f} s   DBH {100 * res.dbh_m:6.2f} cm")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    cmd = [sys.executable, "-c", "from macif.cli import main; main()", "stem", str(PINE), "--json"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    print(f"  `macif stem pine.laz --json` wall time: {time.perf_counter() - t0:.2f} s (limit 5 s)")
+
+
+def bench_guards(n_stems: int) -> None:
+    print(f"mean abs DBH error (cm) over {n_stems} synthetic stems, with / without paper branches")
+    errors: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in [*CONFIGS, "hyper_rlts"]}
+    for i in range(n_stems):
+        st = simulate_stem(rng=100 + i, height_m=4.0, dbh_m=0.25 + 0.05 * (i % 4), points_per_m2=3000)
+        br = add_branches(st.xyz, rng=200 + i)
+        for name, params in CONFIGS.items():
+            errors[name][0].append(abs(macif.fit_stem(br.xyz, seed=i, params=params).dbh_m - st.dbh_m))
+            errors[name][1].append(abs(macif.fit_stem(st.xyz, seed=i, params=params).dbh_m - st.dbh_m))
+        errors["hyper_rlts"][0].append(abs(macif.fit_stem(br.xyz, "hyper_rlts", seed=i).dbh_m - st.dbh_m))
+        errors["hyper_rlts"][1].append(abs(macif.fit_stem(st.xyz, "hyper_rlts", seed=i).dbh_m - st.dbh_m))
+    for name, (branched, clean) in errors.items():
+        print(f"  {name:18s} branches {100 * np.mean(branched):8.2f}   clean {100 * np.mean(clean):6.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--stems", type=int, default=8, help="synthetic stems in the guard ablation")
+    args = parser.parse_args()
+    bench_pine()
+    bench_guards(args.stems)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,88 @@
+"""``macif stem FILE``: measure one stem (DBH, centre, lean, the stem profile)."""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import click
+
+from ._common import friendly_errors, seed_option, verbosity_options
+
+_METHOD_CHOICES = ("macif", "lsq", "rht", "3dfin", "hyper_rlts", "hyper-rlts")
+
+
+def _cm(value_m: float) -> str:
+    return f"{100 * value_m:.1f} cm" if math.isfinite(value_m) else "n/a"
+
+
+def _summary(result: object, name: str) -> str:
+    """The readable terminal summary of a StemResult."""
+    import numpy as np
+
+    res = result  # StemResult; typed loosely so this module does not import the library eagerly
+    lines = [
+        f"{name}: method {res.method}, seed {res.seed}, macif {res.version}",  # type: ignore[attr-defined]
+        f"  DBH {_cm(res.dbh_m)} ({res.dbh_status})",  # type: ignore[attr-defined]
+        f"  centre x {res.x_m:.3f} m, y {res.y_m:.3f} m",  # type: ignore[attr-defined]
+        f"  lean {res.lean_deg:.1f} deg towards {res.lean_azimuth_deg:.0f} deg"  # type: ignore[attr-defined]
+        if math.isfinite(res.lean_deg)  # type: ignore[attr-defined]
+        else "  lean n/a (stem too short to tell)",
+        f"  taper {100 * res.taper_m_per_m:.2f} cm/m, volume {res.volume_m3:.4f} m3, "  # type: ignore[attr-defined]
+        f"z {res.z_min_m:.2f}-{res.z_max_m:.2f} m",  # type: ignore[attr-defined]
+        "  sections: " + ", ".join(f"{k} {v}" for k, v in res.status_counts().items()),  # type: ignore[attr-defined]
+    ]
+    if res.message:  # type: ignore[attr-defined]
+        lines.append(f"  note: {res.message}")  # type: ignore[attr-defined]
+    sec = res.sections  # type: ignore[attr-defined]
+    z = np.asarray(sec["z_m"], dtype=float)
+    if len(z):
+        lines.append("  height_m  diameter_cm  status")
+        heights = np.arange(math.ceil(z.min()), math.floor(z.max()) + 1)
+        for h in heights if len(heights) else [res.params["breast_height_m"]]:  # type: ignore[attr-defined]
+            k = int(np.argmin(np.abs(z - h)))
+            lines.append(f"  {z[k]:8.2f}  {_cm(float(sec['diameter_m'][k])):>11}  {sec['status'][k]}")
+    return "\n".join(lines)
+
+
+@click.command(name="stem")
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--method", type=click.Choice(_METHOD_CHOICES), default="macif", show_default=True,
+              help="MACiF, or a baseline that fits every section and corrects nothing.")
+@seed_option
+@click.option("--breast-height", type=float, default=1.3, show_default=True,
+              help="Height of the DBH section, metres.")
+@click.option("--json", "as_json", is_flag=True, help="Print only the JSON result.")
+@click.option("-o", "--output", "outdir", type=click.Path(file_okay=False, path_type=Path),
+              help="Write sections.csv, stem.json and stem.png here.")
+@verbosity_options
+@friendly_errors
+def stem(file: Path, method: str, seed: int, breast_height: float, as_json: bool,
+         outdir: Path | None) -> None:
+    """Measure one stem in FILE (z = height above ground): DBH and the stem profile."""
+    from .. import fit_stem, read_cloud
+
+    cloud = read_cloud(file)
+    result = fit_stem(cloud, method, seed=seed, breast_height=breast_height)
+    payload = json.dumps(result.to_dict(), allow_nan=False)
+    if outdir is not None:
+        from .._atomic import atomic_write_text
+        from ..figures import plot_stem
+
+        # write everything beside the target first, then move into place: nothing half-written
+        outdir.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=outdir, prefix=".stem.") as tmp:
+            staged = Path(tmp)
+            result.sections.to_csv(staged / "sections.csv")
+            atomic_write_text(staged / "stem.json", payload + "\n")
+            plot_stem(cloud, result, path=staged / "stem.png")
+            for name in ("sections.csv", "stem.json", "stem.png"):
+                (staged / name).replace(outdir / name)
+    if as_json:
+        click.echo(payload)
+    else:
+        click.echo(_summary(result, file.name))
+        if outdir is not None:
+            click.echo(f"  wrote {outdir / 'sections.csv'}, {outdir / 'stem.json'}, {outdir / 'stem.png'}")

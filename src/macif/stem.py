@@ -1,0 +1,485 @@
+"""One stem: straighten it, cut it into sections, fit a circle per section, correct (MACiF).
+
+:func:`fit_stem` is the library's main entry point for a single stem. With ``method="macif"``
+every section is first fitted with HyperRLTS and then corrected by stem continuity
+(:mod:`macif.continuity`); with a baseline method (``"lsq"``, ``"rht"``, ``"3dfin"``,
+``"hyper_rlts"``) every section is fitted with that method and nothing is corrected, as the
+paper's baselines (section 3.5).
+
+References
+----------
+MACiF paper, sections 3.3-3.5 (``paper/MACiF-paper.md``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from ._typing import FloatArray
+from ._validation import check_choice, check_positive, check_xyz
+from ._version import __version__
+from .cloud import PointCloud
+from .continuity import MacifParams, correct_sections
+from .errors import InvalidInputError
+from .fit import CircleFit, canonical_method, fit_circle
+from .fit.hyper_rlts import fit_circle_hyper_rlts
+from .fit.quality import section_quality
+from .robust import robust_z
+from .sections import BREAST_HEIGHT_M, SECTION_STEP_M, SECTION_THICKNESS_M, section_grid
+from .table import Table
+
+logger = logging.getLogger(__name__)
+
+#: Methods of :func:`fit_stem`: MACiF and the paper's baselines.
+STEM_METHODS: tuple[str, ...] = ("macif", "lsq", "rht", "3dfin", "hyper_rlts")
+
+#: Axis estimation (``align="auto"``): slab thickness, metres; minimum length of valid slabs
+#: before a tilt is trusted, metres; minimum tilt that is corrected, degrees.
+AXIS_SLAB_M = 0.3
+AXIS_MIN_LENGTH_M = 1.5
+AXIS_MIN_TILT_DEG = 1.0
+
+# spawn-key streams of the per-section generators (see _section_rng)
+_STREAM_INITIAL, _STREAM_MC, _STREAM_AXIS = 0, 1, 2
+_KEY_OFFSET = 1 << 20
+_GOOD = ("reference", "accepted", "corrected", "fitted")
+
+SECTION_COLUMNS: tuple[str, ...] = (
+    "z_m", "x_m", "y_m", "radius_m", "diameter_m", "n_points", "rmse_m", "iou_ref", "status",
+    "sector_occupancy_pct", "inner_points", "arc_coverage",
+    "initial_x_m", "initial_y_m", "initial_radius_m",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class StemAxis:
+    """The straightening of a stem: heights are measured along the axis from the ground.
+
+    A point ``p`` maps to ``rotation @ (p - pivot_m) + pivot_m``; ``pivot_m`` is the axis point at
+    ground level (z = 0), so heights stay heights above ground.
+
+    Attributes
+    ----------
+    pivot_m : ndarray of shape (3,)
+        Axis point at z = 0, metres.
+    rotation : ndarray of shape (3, 3)
+        Rotation taking the axis direction to +z (identity when not aligned).
+    lean_deg : float
+        Axis angle from the vertical, degrees (NaN when the stem is too short to tell).
+    lean_azimuth_deg : float
+        Direction of the lean, degrees counted from +x towards +y (NaN when unknown).
+    aligned : bool
+        Whether the points were rotated.
+    """
+
+    pivot_m: FloatArray
+    rotation: FloatArray
+    lean_deg: float
+    lean_azimuth_deg: float
+    aligned: bool
+
+    def forward(self, xyz: FloatArray) -> FloatArray:
+        """Points into the straightened frame (a new array)."""
+        if not self.aligned:
+            return xyz.copy()
+        return (xyz - self.pivot_m) @ self.rotation.T + self.pivot_m
+
+    def backward(self, xyz: FloatArray) -> FloatArray:
+        """Points from the straightened frame back to the input frame (a new array)."""
+        if not self.aligned:
+            return xyz.copy()
+        return (xyz - self.pivot_m) @ self.rotation + self.pivot_m
+
+
+def _rotation_to_z(direction: FloatArray) -> FloatArray:
+    """Rotation matrix taking the unit vector ``direction`` (z > 0) to +z (Rodrigues)."""
+    d = direction / np.linalg.norm(direction)
+    v = np.cross(d, [0.0, 0.0, 1.0])
+    s, c = float(np.linalg.norm(v)), float(d[2])
+    if s < 1e-15:
+        return np.eye(3)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
+    return np.eye(3) + s * k + (1 - c) * (k @ k)
+
+
+def _robust_line(z: FloatArray, v: FloatArray, *, cutoff: float = 2.5, n_rounds: int = 3) -> tuple[float, float, np.ndarray]:
+    """Line ``v = c0 + c1 z`` refitted without robust-z outliers of the residuals."""
+    keep = np.ones(len(z), dtype=bool)
+    c1, c0 = np.polyfit(z, v, 1)
+    for _ in range(n_rounds):
+        new = robust_z(v - (c0 + c1 * z)) <= cutoff
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        c1, c0 = np.polyfit(z[keep], v[keep], 1)
+    return float(c0), float(c1), keep
+
+
+def _section_rng(entropy: int, stream: int, key: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET)))
+
+
+def estimate_axis(
+    xyz: FloatArray, *, entropy: int, align: Literal["auto", "none", "pca"] = "auto"
+) -> StemAxis:
+    """Robust stem axis from coarse slabs; rotate only when the stem is long enough to tell.
+
+    The points are cut into ``AXIS_SLAB_M`` (0.3 m) slabs; each slab with at least 10 points is
+    fitted with HyperRLTS (radius at most 1 m) and kept when its circle covers at least 30 % of
+    its perimeter; lines of centre x and y over height are fitted with robust-z rejection of
+    outlying slabs. The tilt is trusted when the kept slabs span at least ``AXIS_MIN_LENGTH_M``
+    (1.5 m), and corrected (``align="auto"``) when it is at least ``AXIS_MIN_TILT_DEG`` (1 deg);
+    a 0.4 m slice is never tipped over. ``align="pca"`` rotates the first principal axis of all
+    points to z, as the paper does (section 3.3); ``"none"`` never rotates.
+    """
+    nan = math.nan
+    identity = StemAxis(np.zeros(3), np.eye(3), nan, nan, False)
+    if len(xyz) < 3:
+        return identity
+    if align == "pca":
+        centred = xyz - xyz.mean(axis=0)
+        direction = np.linalg.svd(centred, full_matrices=False)[2][0]
+        direction = direction if direction[2] >= 0 else -direction
+    else:
+        z = xyz[:, 2]
+        z0 = max(float(z.min()), 0.0) if len(z) else 0.0
+        n_slabs = int(np.ceil((float(z.max()) - z0) / AXIS_SLAB_M)) if len(z) else 0
+        if n_slabs < 2:
+            return identity
+        order = np.argsort(z, kind="stable")
+        bounds = np.searchsorted(z[order], z0 + AXIS_SLAB_M * np.arange(n_slabs + 1))
+        zc, xc, yc = [], [], []
+        for i in range(n_slabs):
+            pts = xyz[order[bounds[i] : bounds[i + 1]]]
+            if len(pts) < 10:
+                continue
+            f = fit_circle_hyper_rlts(pts[:, :2], r_max_m=1.0, rng=_section_rng(entropy, _STREAM_AXIS, i))
+            if f.success and section_quality(pts[:, :2], f.x_m, f.y_m, f.radius_m)["arc_coverage"] >= 0.3:
+                zc.append(float(pts[:, 2].mean()))
+                xc.append(f.x_m)
+                yc.append(f.y_m)
+        if len(zc) < 3:
+            return identity
+        zc_a, xc_a, yc_a = np.array(zc), np.array(xc), np.array(yc)
+        x0, sx, keep_x = _robust_line(zc_a, xc_a)
+        y0, sy, keep_y = _robust_line(zc_a, yc_a)
+        kept = zc_a[keep_x & keep_y]
+        if kept.size < 3 or np.ptp(kept) < AXIS_MIN_LENGTH_M:
+            return identity
+        direction = np.array([sx, sy, 1.0])
+    direction = direction / np.linalg.norm(direction)
+    lean = math.degrees(math.acos(min(1.0, float(direction[2]))))
+    azimuth = math.degrees(math.atan2(direction[1], direction[0])) % 360.0
+    if align == "pca":
+        centroid = xyz.mean(axis=0)
+        t = -centroid[2] / direction[2]
+        pivot = centroid + t * direction
+    else:
+        pivot = np.array([x0, y0, 0.0])
+    rotate = align == "pca" or (align == "auto" and lean >= AXIS_MIN_TILT_DEG)
+    rotation = _rotation_to_z(direction) if rotate else np.eye(3)
+    return StemAxis(pivot, rotation, lean, azimuth, rotate)
+
+
+@dataclass(frozen=True)
+class StemResult:
+    """DBH, centre, lean, taper, volume and the section profile of one stem.
+
+    Attributes
+    ----------
+    dbh_m : float
+        Diameter at breast height, metres (NaN when ``dbh_status == "failed"``).
+    dbh_status : {"measured", "corrected", "interpolated", "failed"}
+        "measured": the breast-height circle is a reference, accepted or fitted circle;
+        "corrected": MACiF replaced it; "interpolated": the section was carried, empty or failed
+        and DBH comes from the neighbouring sections; "failed": nothing to measure.
+    x_m, y_m : float
+        Stem centre at breast height, metres, in the frame of the input (the file frame for a
+        :class:`~macif.cloud.PointCloud`).
+    lean_deg, lean_azimuth_deg : float
+        Stem axis angle from the vertical and its direction (from +x towards +y), degrees.
+    taper_m_per_m : float
+        Slope of the final diameter over height (usually negative), metres per metre.
+    volume_m3 : float
+        ``sum(pi r^2 * step)`` over the covered height, gaps interpolated, cubic metres.
+    z_min_m, z_max_m : float
+        Height range of the measured sections, metres.
+    method, seed, params, version, message
+        How the result was made (``params`` holds every parameter used) and why it failed.
+    sections : Table
+        One row per section (columns :data:`SECTION_COLUMNS`).
+    axis : StemAxis
+        The straightening that was applied.
+    """
+
+    dbh_m: float
+    dbh_status: str
+    x_m: float
+    y_m: float
+    lean_deg: float
+    lean_azimuth_deg: float
+    taper_m_per_m: float
+    volume_m3: float
+    z_min_m: float
+    z_max_m: float
+    method: str
+    seed: int
+    params: dict[str, Any]
+    version: str
+    message: str
+    sections: Table
+    axis: StemAxis = field(repr=False)
+
+    def status_counts(self) -> dict[str, int]:
+        """Number of sections per status."""
+        values, counts = np.unique(np.asarray(self.sections["status"], dtype=str), return_counts=True)
+        return {str(v): int(c) for v, c in zip(values, counts)}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object of DESIGN.md (NaN as None)."""
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, (float, np.floating)):
+                return float(v) if math.isfinite(v) else None
+            return v
+
+        out = {
+            "dbh_m": plain(self.dbh_m),
+            "dbh_status": self.dbh_status,
+            "x_m": plain(self.x_m),
+            "y_m": plain(self.y_m),
+            "method": self.method,
+            "seed": self.seed,
+            "version": self.version,
+            "lean_deg": plain(self.lean_deg),
+            "lean_azimuth_deg": plain(self.lean_azimuth_deg),
+            "taper_m_per_m": plain(self.taper_m_per_m),
+            "volume_m3": plain(self.volume_m3),
+            "z_min_m": plain(self.z_min_m),
+            "z_max_m": plain(self.z_max_m),
+            "message": self.message,
+            "status_counts": self.status_counts(),
+            "params": {k: plain(v) for k, v in self.params.items()},
+            "sections": self.sections.rows(),
+        }
+        return out
+
+
+def input_points(cloud_or_xyz: PointCloud | npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Points with z = height above ground (a new array) and the x/y offset of the output frame."""
+    if isinstance(cloud_or_xyz, PointCloud):
+        xyz = np.array(cloud_or_xyz.xyz, dtype=np.float64)
+        hfield = cloud_or_xyz.height_field
+        if hfield is not None:
+            xyz[:, 2] = np.asarray(cloud_or_xyz.attributes[hfield], dtype=np.float64)
+        offset = np.array([cloud_or_xyz.offset[0], cloud_or_xyz.offset[1], 0.0])
+        return xyz, offset
+    return check_xyz(cloud_or_xyz, name="stem points"), np.zeros(3)
+
+
+def _interp_good(z: FloatArray, values: FloatArray, good: np.ndarray, at: FloatArray) -> FloatArray:
+    """Linear interpolation of ``values[good]`` over height at ``at`` (NaN outside their range)."""
+    if not good.any():
+        return np.full(len(at), np.nan)
+    zg = z[good]
+    out = np.interp(at, zg, values[good])
+    return np.where((at >= zg.min()) & (at <= zg.max()), out, np.nan)
+
+
+def fit_stem(
+    cloud_or_xyz: PointCloud | npt.ArrayLike,
+    method: str = "macif",
+    *,
+    seed: int | None = 0,
+    breast_height: float = BREAST_HEIGHT_M,
+    thickness_m: float = SECTION_THICKNESS_M,
+    step_m: float = SECTION_STEP_M,
+    align: Literal["auto", "none", "pca"] = "auto",
+    params: MacifParams | dict[str, Any] | None = None,
+) -> StemResult:
+    """Measure one stem: DBH, centre, lean, taper, volume and the section profile.
+
+    Parameters
+    ----------
+    cloud_or_xyz : PointCloud or array-like of shape (n_points, 3)
+        The stem's points, metres, z = height above ground. For a PointCloud with a height
+        attribute (:attr:`~macif.cloud.PointCloud.height_field`) that attribute is z, and x/y
+        outputs are in the file frame (``+ offset``). Never modified.
+    method : {"macif", "lsq", "rht", "3dfin", "hyper_rlts"}, default="macif"
+        MACiF, or a baseline that fits every section and corrects nothing (``"hyper-rlts"`` is
+        accepted too).
+    seed : int or None, default=0
+        Seed of every random choice; each section gets its own generator derived from the seed
+        and the section's grid index, so results do not depend on processing order. None draws
+        fresh entropy (recorded in ``result.seed``).
+    breast_height : float, default=1.3
+        Height of the DBH section's centre, metres.
+    thickness_m, step_m : float, default=0.07, 0.035
+        Section thickness and spacing, metres (paper section 3.3).
+    align : {"auto", "none", "pca"}, default="auto"
+        Stem straightening (:func:`estimate_axis`).
+    params : MacifParams or dict, optional
+        MACiF parameters (a dict overrides the defaults); also the HyperRLTS options of the
+        ``hyper_rlts`` baseline are taken from it.
+
+    Returns
+    -------
+    StemResult
+        Numerical failure (no points at breast height, nothing fittable) is a result with
+        ``dbh_status="failed"`` and a message, never an exception.
+
+    Raises
+    ------
+    InvalidInputError
+        On unusable input: wrong shape, NaN, unknown method or option.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(1)
+    >>> t, z = rng.uniform(0, 2 * np.pi, 6000), rng.uniform(0.5, 2.5, 6000)
+    >>> xyz = np.c_[0.15 * np.cos(t), 0.15 * np.sin(t), z]
+    >>> res = fit_stem(xyz, seed=0)
+    >>> round(res.dbh_m, 3), res.dbh_status
+    (0.3, 'measured')
+    """
+    method = "macif" if method == "macif" else canonical_method(method)
+    check_choice(method, STEM_METHODS, "method")
+    check_choice(align, ("auto", "none", "pca"), "align")
+    breast_height = float(breast_height)
+    if not math.isfinite(breast_height):
+        raise InvalidInputError(f"breast_height must be a finite number of metres, got {breast_height!r}")
+    thickness_m = check_positive(thickness_m, "thickness_m")
+    step_m = check_positive(step_m, "step_m")
+    mparams = MacifParams.from_any(params)
+    if seed is None:
+        seed = int(np.random.SeedSequence().entropy % (1 << 63))  # type: ignore[operator]
+    elif not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InvalidInputError(f"seed must be a non-negative integer or None, got {seed!r}")
+    seed = int(seed)
+    xyz, offset = input_points(cloud_or_xyz)
+    all_params: dict[str, Any] = {
+        "breast_height_m": breast_height, "thickness_m": thickness_m, "step_m": step_m, "align": align,
+    }  # fmt: skip
+    if method in ("macif", "hyper_rlts"):
+        all_params.update(mparams.as_dict() if method == "macif" else
+                          {"n_iter": mparams.n_iter, "h_frac": mparams.h_frac})
+
+    axis = estimate_axis(xyz, entropy=seed, align=align)
+    pts = axis.forward(xyz)
+    z = pts[:, 2]
+    z_lo = max(float(z.min()), 0.0) if len(z) else 0.0
+    z_hi = float(z.max()) if len(z) else -1.0
+    grid = section_grid(z_lo, z_hi, thickness_m=thickness_m, step_m=step_m, breast_height_m=breast_height)
+    centers = grid.centers_m
+    keys = np.rint((centers - breast_height) / step_m).astype(np.int64)
+    members = grid.members(z)
+    sections_xy = [pts[m, :2] for m in members]
+    n_sec = len(centers)
+
+    initial: list[CircleFit] = []
+    for xy, key in zip(sections_xy, keys):
+        rng = _section_rng(seed, _STREAM_INITIAL, int(key))
+        if len(xy) < mparams.min_points:
+            initial.append(CircleFit.failure(method, len(xy), f"fewer than {mparams.min_points} points"))
+        elif method == "macif":
+            initial.append(fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac,
+                                                 r_max_m=mparams.r_max_m, rng=rng))
+        elif method == "hyper_rlts":
+            initial.append(fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng))
+        else:
+            initial.append(fit_circle(xy, method, seed=rng))
+    init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(n_sec, 3)
+    init_ok = np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
+    init[~init_ok] = np.nan
+    iou_ref = np.full(n_sec, np.nan)
+
+    if method == "macif":
+        coverage = np.array([
+            section_quality(xy, *c)["arc_coverage"] if ok else np.nan
+            for xy, c, ok in zip(sections_xy, init, init_ok)
+        ])  # fmt: skip
+        rngs = [_section_rng(seed, _STREAM_MC, int(k)) for k in keys]
+        corr = correct_sections(sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=mparams)
+        final = np.c_[corr.x_m, corr.y_m, corr.radius_m]
+        status = corr.status.astype(object)
+        iou_ref = corr.iou_ref
+    else:
+        final = init.copy()
+        n_pts = np.array([len(xy) for xy in sections_xy])
+        status = np.where(n_pts < mparams.min_points, "empty", np.where(init_ok, "fitted", "failed")).astype(object)
+
+    n_points = np.array([len(xy) for xy in sections_xy], dtype=np.int64)
+    quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
+               "arc_coverage": np.full(n_sec, np.nan)}  # fmt: skip
+    rmse = np.full(n_sec, np.nan)
+    for i, (xy, c) in enumerate(zip(sections_xy, final)):
+        if np.isfinite(c).all() and len(xy):
+            for k, v in section_quality(xy, *c).items():
+                quality[k][i] = v
+            resid2 = np.sort((np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - c[2]) ** 2)
+            rmse[i] = math.sqrt(resid2[: max(1, math.ceil(mparams.h_frac * len(xy)))].mean())
+
+    # back to the input frame (and the file frame for a PointCloud)
+    def to_input(xy: FloatArray) -> FloatArray:
+        return axis.backward(np.c_[xy, centers])[:, :2] + offset[:2] if n_sec else xy
+
+    fx, fy = to_input(final[:, :2]).T if n_sec else (final[:, 0], final[:, 1])
+    ix, iy = to_input(init[:, :2]).T if n_sec else (init[:, 0], init[:, 1])
+    sections = Table({
+        "z_m": centers, "x_m": fx, "y_m": fy, "radius_m": final[:, 2], "diameter_m": 2 * final[:, 2],
+        "n_points": n_points, "rmse_m": rmse, "iou_ref": iou_ref, "status": np.asarray(status, dtype=object),
+        **quality, "initial_x_m": ix, "initial_y_m": iy, "initial_radius_m": init[:, 2],
+    })  # fmt: skip
+
+    good = np.isin(status.astype(str), _GOOD) & np.isfinite(final).all(axis=1)
+    message = ""
+    bh = grid.breast_height_index
+    dbh = cx = cy = math.nan
+    if bh is None:
+        dbh_status = "failed"
+        message = (f"no points around breast height {breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
+                   if len(z) else "the stem has no points")
+    elif good[bh]:
+        dbh_status = "corrected" if status[bh] == "corrected" else "measured"
+        dbh, cx, cy = 2 * final[bh, 2], fx[bh], fy[bh]
+    else:
+        at = np.array([centers[bh]])
+        vals = [_interp_good(centers, v, good, at)[0] for v in (final[:, 2], fx, fy)]
+        if not math.isfinite(vals[0]) and status[bh] == "carried":
+            vals = [final[bh, 2], fx[bh], fy[bh]]
+        if math.isfinite(vals[0]):
+            dbh_status = "interpolated"
+            dbh, cx, cy = 2 * vals[0], vals[1], vals[2]
+        else:
+            dbh_status = "failed"
+            message = f"no usable circle at or around breast height ({status[bh]} section)"
+    if not good.any() and not message:
+        message = "no section could be fitted"
+
+    taper = volume = z_min = z_max = math.nan
+    if good.any():
+        zg = centers[good]
+        z_min, z_max = float(zg.min()), float(zg.max())
+        if good.sum() >= 2 and np.ptp(zg) > 0:
+            taper = float(np.polyfit(zg, 2 * final[good, 2], 1)[0])
+        covered = (centers >= z_min) & (centers <= z_max)
+        r = _interp_good(centers, final[:, 2], good, centers[covered])
+        volume = float(np.sum(np.pi * r**2) * step_m)
+    if message:
+        logger.info("fit_stem: %s", message)
+    return StemResult(
+        dbh_m=float(dbh), dbh_status=dbh_status, x_m=float(cx), y_m=float(cy),
+        lean_deg=axis.lean_deg, lean_azimuth_deg=axis.lean_azimuth_deg, taper_m_per_m=taper,
+        volume_m3=volume, z_min_m=z_min, z_max_m=z_max, method=method, seed=seed,
+        params=all_params, version=__version__, message=message, sections=sections, axis=axis,
+    )  # fmt: skip
+
+
+__all__ = ["SECTION_COLUMNS", "STEM_METHODS", "StemAxis", "StemResult", "estimate_axis", "fit_stem"]

@@ -1,0 +1,58 @@
+"""``macif stem`` through click's CliRunner."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from macif.cli import cli
+
+simulate = pytest.importorskip("macif.simulate")
+io = pytest.importorskip("macif.io")
+
+
+@pytest.fixture(scope="module")
+def stem_file(tmp_path_factory):
+    st = simulate.simulate_stem(rng=5, height_m=2.5, dbh_m=0.28, points_per_m2=2500)
+    path = tmp_path_factory.mktemp("data") / "stem.npy"
+    np.save(path, st.xyz)
+    return path, st
+
+
+def test_json_has_contract_keys(stem_file):
+    path, st = stem_file
+    out = CliRunner().invoke(cli, ["stem", str(path), "--json", "--seed", "1"])
+    assert out.exit_code == 0, out.output
+    data = json.loads(out.output)
+    for key in ("dbh_m", "dbh_status", "x_m", "y_m", "method", "seed", "version", "sections"):
+        assert key in data
+    assert data["seed"] == 1 and data["method"] == "macif"
+    assert abs(data["dbh_m"] - st.dbh_m) < 0.01
+    assert {"z_m", "x_m", "y_m", "radius_m", "n_points", "status"} <= set(data["sections"][0])
+
+
+def test_summary_and_outputs(stem_file, tmp_path):
+    path, _ = stem_file
+    out = CliRunner().invoke(cli, ["stem", str(path), "--method", "lsq", "-o", str(tmp_path / "o")])
+    assert out.exit_code == 0, out.output
+    assert "DBH" in out.output and "sections:" in out.output
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["sections.csv", "stem.json", "stem.png"]
+    assert json.loads((tmp_path / "o" / "stem.json").read_text())["method"] == "lsq"
+    assert (tmp_path / "o" / "sections.csv").read_text().startswith("z_m,x_m,y_m,radius_m")
+
+
+@pytest.mark.parametrize("kind", ["missing", "corrupt"])
+def test_bad_input_one_line_no_outputs(tmp_path, kind):
+    path = tmp_path / "bad.laz"
+    if kind == "corrupt":
+        path.write_bytes(b"not a laz file at all")
+    outdir = tmp_path / "out"
+    out = CliRunner().invoke(cli, ["stem", str(path), "-o", str(outdir)])
+    assert out.exit_code != 0
+    lines = [line for line in out.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("macif: error:")
+    assert "Traceback" not in out.output
+    assert not outdir.exists() or not any(outdir.iterdir())

@@ -1,0 +1,111 @@
+"""MACiF's continuity correction: reference window, Rz repair, propagation, parameters."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import circle_points
+from macif.continuity import MacifParams, correct_sections, reference_window, repair_reference
+from macif.errors import InvalidInputError
+from macif.fit import CircleFit
+
+
+def _straight(n: int) -> tuple[np.ndarray, np.ndarray]:
+    z = 1.3 + 0.035 * np.arange(n)
+    circles = np.c_[0.001 * np.arange(n), np.zeros(n), 0.15 - 0.001 * np.arange(n)]
+    return z, circles
+
+
+def test_reference_window_avoids_ineligible_sections():
+    z, circles = _straight(30)
+    circles[3, 2] = 0.3  # a sub-arc or branch fit
+    eligible = np.ones(30, dtype=bool)
+    eligible[15] = False
+    ref = reference_window(z, circles, eligible, MacifParams())
+    assert len(ref) == 10
+    assert 3 not in ref and 15 not in ref
+
+
+def test_reference_window_short_stem_uses_longest_run():
+    z, circles = _straight(7)
+    eligible = np.array([True, True, False, True, True, True, True])
+    assert reference_window(z, circles, eligible, MacifParams()) == (3, 4, 5, 6)
+    assert reference_window(z, circles, np.zeros(7, dtype=bool), MacifParams()) == ()
+
+
+@pytest.mark.parametrize("relmse", ["literal", "ratio"])
+@pytest.mark.parametrize("regression", ["global", "window"])
+def test_reference_window_options_pick_the_clean_part(relmse, regression):
+    rng = np.random.default_rng(0)
+    z, circles = _straight(40)
+    circles[:20] += rng.normal(0, 0.004, (20, 3))  # noisy lower half
+    ref = reference_window(z, circles, np.ones(40, dtype=bool),
+                           MacifParams(relmse=relmse, regression=regression))
+    assert min(ref) >= 15  # mostly the clean half
+
+
+def test_repair_reference_interpolates_outliers_only():
+    z, circles = _straight(10)
+    bad = circles.copy()
+    bad[4, 2] = 0.25
+    repaired, changed = repair_reference(z, bad, rz_cutoff=2.5)
+    np.testing.assert_allclose(repaired[4, 2], circles[4, 2], atol=1e-12)
+    assert changed.tolist() == [i == 4 for i in range(10)]
+    assert bad[4, 2] == 0.25  # input untouched
+
+
+def _sections(n, rng, spoil=()):
+    z = 1.3 + 0.035 * np.arange(n)
+    xy, fits = [], []
+    for i in range(n):
+        pts = circle_points(300, radius_m=0.15, sigma_m=0.002, rng=rng)
+        if i in spoil:  # a dense straight branch next to the stem
+            t = rng.uniform(0, 0.8, 900)
+            pts = np.vstack([pts, np.c_[0.15 + t, 0.3 * t + rng.normal(0, 0.005, 900)]])
+            fits.append(CircleFit(0.6, 0.1, 0.55, 0.001, len(pts), "hyper_rlts", quality={"mse_m2": 1e-6}))
+        else:
+            fits.append(CircleFit(0.0, 0.0, 0.15, 0.002, len(pts), "hyper_rlts", quality={"mse_m2": 4e-6}))
+        xy.append(pts)
+    return z, xy, fits
+
+
+@pytest.mark.parametrize("params", [MacifParams(), MacifParams.paper()], ids=["guarded", "paper"])
+def test_correction_repairs_spoiled_sections(params):
+    rng = np.random.default_rng(3)
+    z, xy, fits = _sections(24, rng, spoil=(2, 20, 21))
+    cov = np.where([f.radius_m > 0.3 for f in fits], 0.1, 0.9)
+    rngs = [np.random.default_rng(i) for i in range(24)]
+    corr = correct_sections(xy, z, fits, arc_coverage=cov, rngs=rngs, params=params)
+    if params.guards:
+        assert not {2, 20, 21} & set(corr.reference)
+    for i in (2, 20, 21):
+        assert corr.status[i] in ("corrected", "carried")
+        assert abs(corr.radius_m[i] - 0.15) < 0.01
+    assert set(corr.status) <= {"reference", "accepted", "corrected", "carried"}
+
+
+def test_empty_sections_and_gaps():
+    rng = np.random.default_rng(4)
+    z, xy, fits = _sections(30, rng)
+    for i in range(14, 24):  # a 0.35 m gap
+        xy[i] = np.empty((0, 2))
+        fits[i] = CircleFit.failure("hyper_rlts", 0, "no points")
+    rngs = [np.random.default_rng(i) for i in range(30)]
+    corr = correct_sections(xy, z, fits, arc_coverage=np.full(30, 0.9), rngs=rngs)
+    assert (corr.status[14:24] == "empty").all()
+    assert np.isnan(corr.radius_m[14:24]).all()
+    good = corr.status != "empty"
+    np.testing.assert_allclose(corr.radius_m[good], 0.15, atol=0.003)
+
+
+def test_params_validation_and_record():
+    with pytest.raises(InvalidInputError, match="relmse"):
+        MacifParams(relmse="bogus")
+    with pytest.raises(InvalidInputError, match="guards"):
+        MacifParams(guards=("nope",))
+    with pytest.raises(InvalidInputError, match="unknown MACiF parameter"):
+        MacifParams.from_any({"windw": 3})
+    assert MacifParams.from_any({"window": 5}).window == 5
+    assert MacifParams().as_dict()["crop_factors"] == [1.1, 1.3, 1.5]
+    assert MacifParams.paper().guards == ()
