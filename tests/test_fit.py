@@ -297,8 +297,17 @@ def test_section_quality_values():
     assert q == {"sector_occupancy_pct": 100.0, "inner_points": 7.0, "arc_coverage": 1.0}
     quarter = (t > 1e-3) & (t < np.pi / 2 - 1e-3)  # clear of the sector boundaries
     q = section_quality(ring[quarter], 0.0, 0.0, 0.2)
-    assert q["sector_occupancy_pct"] == 25.0 and q["arc_coverage"] == 20 / 80
+    # 99 band points -> 33 sectors of about 11 degrees, 9 of them touched by the quarter
+    assert q["sector_occupancy_pct"] == 25.0 and q["arc_coverage"] == 9 / 33
     assert all(math.isnan(v) for v in section_quality(ring, 0.0, 0.0, math.nan).values())
+
+
+def test_arc_coverage_adapts_to_sparse_sections():
+    t = np.linspace(0, 2 * np.pi, 15, endpoint=False) + 0.01
+    full = np.c_[0.2 * np.cos(t), 0.2 * np.sin(t)]
+    assert section_quality(full, 0.0, 0.0, 0.2)["arc_coverage"] == 1.0  # 8 sectors, all hit
+    arc = np.c_[0.2 * np.cos(t / 4), 0.2 * np.sin(t / 4)]  # the same 15 points on a quarter
+    assert section_quality(arc, 0.0, 0.0, 0.2)["arc_coverage"] == 2 / 8
 
 
 # --- real data: TreeScope trunk slices ------------------------------------------------------------

@@ -26,6 +26,9 @@ from .._validation import check_xy
 
 #: FSCT's circumferential completeness index: 80 sectors of 4.5 degrees ...
 CCI_SECTORS = 80
+#: Sparse sections use fewer, wider sectors: one per this many band points, at least 8.
+CCI_POINTS_PER_SECTOR = 3
+CCI_MIN_SECTORS = 8
 #: ... counting points with 0.8 R <= d <= 1.2 R.
 CCI_BAND = (0.8, 1.2)
 
@@ -67,9 +70,12 @@ def section_quality(
     dict
         ``sector_occupancy_pct``: percentage of the ``n_sectors`` sectors with a ring point
         (3DFin's ``sector_perct``); ``inner_points``: number of inner points (3DFin's ``n_in``);
-        ``arc_coverage``: fraction of 80 sectors of 4.5 degrees with a point at
-        ``0.8 R <= d <= 1.2 R`` (FSCT's CCI, 0-1). All NaN when the circle is not a positive
-        finite one (a failed fit).
+        ``arc_coverage``: fraction of angular sectors with a point at ``0.8 R <= d <= 1.2 R``
+        (FSCT's CCI, 0-1): 80 sectors of 4.5 degrees when the band holds at least 240 points;
+        sparser sections use one sector per 3 band points (at least 8), so a fully covered
+        circle scores about 0.95 at any density and a half circle about 0.5 (with a fixed 80
+        sectors a 15-point section could never pass 0.19). All NaN when the circle is not a
+        positive finite one (a failed fit).
 
     Notes
     -----
@@ -81,7 +87,7 @@ def section_quality(
     >>> t = np.linspace(0, np.pi, 90)
     >>> q = section_quality(np.c_[0.2 * np.cos(t), 0.2 * np.sin(t)], 0.0, 0.0, 0.2)
     >>> q["sector_occupancy_pct"], q["inner_points"], round(q["arc_coverage"], 3)
-    (56.25, 0.0, 0.512)
+    (56.25, 0.0, 0.533)
     """
     pts = check_xy(xy)
     if not (math.isfinite(radius_m) and radius_m > 0 and math.isfinite(x_m) and math.isfinite(y_m)):
@@ -93,10 +99,12 @@ def section_quality(
     angle = np.arctan2(dx, dy)
     ring = (d > radius_m - width_m) & (d < radius_m + width_m)
     band = (d >= CCI_BAND[0] * radius_m) & (d <= CCI_BAND[1] * radius_m)
+    n_band = int(np.count_nonzero(band))
+    n_cci = int(np.clip(n_band // CCI_POINTS_PER_SECTOR, CCI_MIN_SECTORS, CCI_SECTORS))
     return {
         "sector_occupancy_pct": 100.0 * _occupied_sectors(angle[ring], n_sectors) / n_sectors,
         "inner_points": float(np.count_nonzero(d < times_r * radius_m)),
-        "arc_coverage": _occupied_sectors(angle[band], CCI_SECTORS) / CCI_SECTORS,
+        "arc_coverage": _occupied_sectors(angle[band], n_cci) / n_cci,
     }
 
 
