@@ -39,3 +39,16 @@ def circle_points(
     t = rng.uniform(0, arc_rad, n) if sigma_m > 0 else np.linspace(0, arc_rad, n, endpoint=arc_rad < 2 * np.pi)
     r = radius_m + (rng.normal(0, sigma_m, n) if sigma_m > 0 else 0.0)
     return np.c_[x_m + r * np.cos(t), y_m + r * np.sin(t)]
+
+
+@pytest.fixture(scope="session")
+def small_plot(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 16 m x 8 m synthetic TLS plot (4 trees, ~130 000 points, UTM coordinates) as LAZ."""
+    from macif.simulate import simulate_plot, write_plot
+
+    plot = simulate_plot(
+        rng=3, size_m=(16.0, 8.0), n_trees=4, preset="tls", crowns=False, understory=False
+    )
+    path = tmp_path_factory.mktemp("plots") / "small.laz"
+    write_plot(plot, path)
+    return path

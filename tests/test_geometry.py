@@ -112,3 +112,14 @@ def test_section_edges_are_exact_decimal_boundaries():
     grid = section_grid(1.3, 1.3)
     (members,) = grid.members(np.array([1.265, 1.2649999, 1.335, 1.3349999]))
     assert sorted(members.tolist()) == [0, 3]
+
+
+def test_circle_iou_scalar_path_equals_vector_path():
+    rng = np.random.default_rng(7)
+    pairs = np.c_[rng.normal(0, 0.2, (200, 2)), rng.uniform(0.05, 0.4, 200),
+                  rng.normal(0, 0.2, (200, 2)), rng.uniform(0.05, 0.4, 200)]
+    vector = circle_iou(*pairs.T)
+    scalar = np.array([float(circle_iou(*row)) for row in pairs])
+    np.testing.assert_allclose(scalar, vector, rtol=1e-12, atol=1e-15)
+    assert 0 < np.count_nonzero((vector > 0) & (vector < 1))
+    assert math.isnan(float(circle_iou(0.0, 0.0, math.nan, 0.0, 0.0, 1.0)))

@@ -1,7 +1,8 @@
 """A batch of plot files: each processed and written in turn, failures contained, resumable.
 
 An input whose ``run.json`` already exists (the last file a run writes) with the same
-configuration is not redone unless ``force`` is set.
+configuration and tiling is not redone unless ``force`` is set, so a batch that was interrupted
+or had failures picks up where it stopped when run again.
 """
 
 from __future__ import annotations
@@ -56,7 +57,9 @@ class BatchOutcome:
         return "\n".join(lines)
 
 
-def _completed(outdir: Path, config: PlotConfig) -> dict[str, Any] | None:
+def _completed(
+    outdir: Path, config: PlotConfig, tiling: dict[str, float] | None
+) -> dict[str, Any] | None:
     record_path = outdir / "run.json"
     if not record_path.exists():
         return None
@@ -64,7 +67,8 @@ def _completed(outdir: Path, config: PlotConfig) -> dict[str, Any] | None:
         record = json.loads(record_path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    return record if record.get("config") == json.loads(json.dumps(config.to_dict())) else None
+    same = record.get("config") == json.loads(json.dumps(config.to_dict()))
+    return record if same and record.get("tiling") == tiling else None
 
 
 def run_batch(
@@ -76,28 +80,39 @@ def run_batch(
     scheduler: Any = None,
     figures: bool = True,
     force: bool = False,
+    tile_size_m: float | None = None,
+    buffer_m: float | None = None,
     echo: Callable[[str], None] | None = None,
     progress_factory: Callable[[str, int], Callable[[int, int], None]] | None = None,
 ) -> BatchOutcome:
     """Process and write every input; one failing input is reported and the rest complete.
 
     With one input, outputs go into ``outdir``; with several, into ``outdir/<input stem>/`` and the
-    tree tables are also merged into ``outdir/trees.csv`` (with a ``source`` column).
+    tree tables are also merged into ``outdir/trees.csv`` (with a ``source`` column). With
+    ``tile_size_m``, each input is processed in tiles (:func:`macif.tiles.process_tiled`, the
+    tiles being the parallel work units); otherwise whole, with its trees as the work units.
+    ``run.json`` records each stage's time and the peak memory.
     """
     import time
 
-    from .outputs import write_outputs
-    from .parallel import make_map
-    from .pipeline import process_plot
+    from .tiles import DEFAULT_BUFFER_M
 
     config = config or PlotConfig()
+    tiling = (
+        None
+        if tile_size_m is None
+        else {
+            "tile_size_m": float(tile_size_m),
+            "buffer_m": float(DEFAULT_BUFFER_M if buffer_m is None else buffer_m),
+        }
+    )
     out = Path(outdir)
     outcome = BatchOutcome()
     several = len(paths) > 1
     for raw in paths:
         path = Path(raw)
         target = out / path.stem if several else out
-        done = None if force else _completed(target, config)
+        done = None if force else _completed(target, config, tiling)
         if done is not None:
             outcome.inputs.append(
                 InputOutcome(
@@ -108,18 +123,14 @@ def run_batch(
                 echo(f"{path.name}: already done in {target} (use --force to redo)")
             continue
         t0 = time.perf_counter()
+        progress = progress_factory(path.name, 0) if progress_factory else None
         try:
-            tree_map = make_map(workers=workers, scheduler=scheduler)
-            result = process_plot(
-                path,
-                config=config,
-                tree_map=tree_map if (workers > 1 or scheduler) else None,
-                progress=progress_factory(path.name, 0) if progress_factory else None,
-            )
-            write_outputs(result, target, figures=figures)
-        except (MacifError, OSError, ValueError) as exc:
+            result = _run_one(path, target, config, tiling, workers, scheduler, figures, progress)
+        except Exception as exc:  # one bad input never stops a batch
             message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            logger.error("%s: %s", path, message)
+            if not isinstance(exc, MacifError | OSError | ValueError):
+                message = f"{type(exc).__name__}: {message}"
+            logger.error("%s: %s", path, message, exc_info=logger.isEnabledFor(logging.DEBUG))
             outcome.inputs.append(
                 InputOutcome(
                     path, target, "failed", seconds=time.perf_counter() - t0, error=message
@@ -143,6 +154,53 @@ def run_batch(
     if several:
         merge_tree_tables(outcome.inputs, out / "trees.csv")
     return outcome
+
+
+def _run_one(
+    path: Path,
+    target: Path,
+    config: PlotConfig,
+    tiling: dict[str, float] | None,
+    workers: int,
+    scheduler: Any,
+    figures: bool,
+    progress: Callable[[int, int], None] | None,
+) -> Any:
+    """Process one input (whole or tiled) and write its outputs; the result, for the summary."""
+    from .parallel import make_map, peak_memory_mb
+
+    if tiling is not None:
+        from .tiles import process_tiled, write_tiled_outputs
+
+        tiled = process_tiled(
+            path,
+            **tiling,
+            config=config,
+            workers=workers,
+            scheduler=scheduler,
+            outdir=target,
+            progress=progress,
+        )
+        write_tiled_outputs(tiled, target)
+        return tiled
+    from dataclasses import replace
+
+    from .outputs import write_outputs
+    from .pipeline import process_plot
+
+    parallel = workers > 1 or scheduler is not None
+    result = process_plot(
+        path,
+        config=config,
+        tree_map=make_map(workers=workers, scheduler=scheduler) if parallel else None,
+        progress=progress,
+    )
+    memory = {"main": round(peak_memory_mb(), 1)}
+    if workers > 1 and scheduler is None:
+        memory["worker_max"] = round(peak_memory_mb(children=True), 1)
+    result = replace(result, extra={**result.extra, "peak_memory_mb": memory})
+    write_outputs(result, target, figures=figures)
+    return result
 
 
 def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:

@@ -49,7 +49,7 @@ from ._validation import check_choice
 from .errors import InvalidInputError
 from .fit import CircleFit
 from .fit.algebraic import algebraic_circles
-from .fit.hyper_rlts import fit_circle_hyper_rlts
+from .fit.hyper_rlts import hyper_rlts_runs
 from .fit.quality import section_quality
 from .geometry import circle_iou
 from .robust import robust_z
@@ -430,10 +430,17 @@ def _monte_carlo(
         crop = xy[d <= k * last[2]]
         if len(crop) < params.min_points:
             continue
-        for _ in range(params.n_mc):
-            f = fit_circle_hyper_rlts(
-                crop, n_iter=params.n_iter, h_frac=params.h_frac, r_max_m=params.r_max_m, rng=rng
-            )
+        # the n_mc refits in one batch; no reweighting step: the paper ranks plain LTS winners
+        # by their MSE, and the winner is refined afterwards when ``refine`` is on
+        for f in hyper_rlts_runs(
+            crop,
+            params.n_mc,
+            n_iter=params.n_iter,
+            h_frac=params.h_frac,
+            r_max_m=params.r_max_m,
+            reweight=False,
+            rng=rng,
+        ):
             if f.success and f.radius_m > 0:
                 cands.append((f.quality["mse_m2"], f.x_m, f.y_m, f.radius_m))
     cands.sort(key=lambda c: c[0])
@@ -446,7 +453,9 @@ def _monte_carlo(
     return None
 
 
-def _balanced(xy: FloatArray, circle: Sequence[float], resid: FloatArray, band_m: float) -> FloatArray:
+def _balanced(
+    xy: FloatArray, circle: Sequence[float], resid: FloatArray, band_m: float
+) -> FloatArray:
     """Points within ``band_m`` of the circle, at most the median count per 4.5-degree sector.
 
     In each of 80 sectors the points closest to the circle are kept, so a dense branch base on one
@@ -465,7 +474,9 @@ def _balanced(xy: FloatArray, circle: Sequence[float], resid: FloatArray, band_m
     return xy[inside[order[rank < cap]]]
 
 
-def _refine(xy: FloatArray, circle: Sequence[float], params: MacifParams) -> tuple[float, float, float]:
+def _refine(
+    xy: FloatArray, circle: Sequence[float], params: MacifParams
+) -> tuple[float, float, float]:
     """Hyper refits on the points within ``refine_band_m`` of the circle, until it settles.
 
     Then the same with half the band, so branch points near the stem surface drop out. Each
@@ -481,11 +492,15 @@ def _refine(xy: FloatArray, circle: Sequence[float], params: MacifParams) -> tup
             band = _balanced(xy, current, resid, band_m)
             if len(band) < params.min_points:
                 break
-            a, b, r = algebraic_circles(band[None, :, 0] - current[0], band[None, :, 1] - current[1])
+            a, b, r = algebraic_circles(
+                band[None, :, 0] - current[0], band[None, :, 1] - current[1]
+            )
             new = (float(a[0]) + current[0], float(b[0]) + current[1], float(r[0]))
             if not (math.isfinite(new[2]) and _iou(current, new) >= params.refine_min_iou):
                 break
-            moved = max(abs(new[0] - current[0]), abs(new[1] - current[1]), abs(new[2] - current[2]))
+            moved = max(
+                abs(new[0] - current[0]), abs(new[1] - current[1]), abs(new[2] - current[2])
+            )
             current = new
             if moved < 5e-4:
                 break

@@ -318,7 +318,8 @@ class EvaluationResult:
     ----------
     stems : Table
         One row per stem and method: ``dataset, stem, method, note, dbh_ref_m, dbh_m, error_m,
-        centre_error_m`` (NaN when the true centre is unknown), ``dbh_status, message, seconds``.
+        centre_error_m`` (NaN when the true centre is unknown), ``dbh_status`` (fit_stem's, or
+        ``"error"`` when it raised: see ``message``) and ``seconds``.
     summary : Table
         One row per dataset and method: the :func:`error_table` metrics (cm, %, cm²), the median
         and mean centre error at breast height (cm), and ``seconds_per_stem``.
@@ -344,9 +345,7 @@ class EvaluationResult:
         return tuple(dict.fromkeys(self.summary["dataset"].tolist())) if len(self.summary) else ()
 
 
-def _fit_one(
-    xyz: FloatArray, method: str, seed: int, breast_height: float
-) -> dict[str, Any]:
+def _fit_one(xyz: FloatArray, method: str, seed: int, breast_height: float) -> dict[str, Any]:
     """Fit one stem with one method; a macif error becomes a failed row (logged)."""
     from .stem import fit_stem
 
@@ -384,7 +383,9 @@ def _profile_rows(
     """Reference diameters along the stem against the nearest fitted section (within tolerance)."""
     rows = []
     z_fit, d_fit = fit["z_m"], fit["diameter_m"]
-    for z_ref, d_ref in zip(np.asarray(truth["z_m"], float), np.asarray(truth["diameter_m"], float)):
+    for z_ref, d_ref in zip(
+        np.asarray(truth["z_m"], float), np.asarray(truth["diameter_m"], float)
+    ):
         d = math.nan
         if z_fit.size:
             k = int(np.argmin(np.abs(z_fit - z_ref)))
@@ -645,7 +646,9 @@ def markdown_tables(result: EvaluationResult) -> str:
                     for b in bands
                 ]
                 parts.append(
-                    f"| {dataset} | {METHOD_LABELS.get(method, method)} | " + " | ".join(cells) + " |"
+                    f"| {dataset} | {METHOD_LABELS.get(method, method)} | "
+                    + " | ".join(cells)
+                    + " |"
                 )
         parts.append("\n(in parentheses: sections compared)\n")
     return "\n".join(parts)
@@ -695,7 +698,7 @@ def plot_estimates(result: EvaluationResult, *, fig: Any = None) -> Any:
     plt = _pyplot()
     methods = result.params["methods"]
     if fig is None:
-        fig = plt.figure(figsize=(3.2 * len(methods), 3.4))
+        fig = plt.figure(figsize=(3.2 * len(methods), 3.9))
     axes = fig.subplots(1, len(methods), squeeze=False)[0]
     stems = result.stems
     ref_cm = 100 * np.asarray(stems["dbh_ref_m"], dtype=float)
@@ -708,9 +711,10 @@ def plot_estimates(result: EvaluationResult, *, fig: Any = None) -> Any:
         ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
         ax.set(xlim=(lo, hi), ylim=(lo, hi), title=METHOD_LABELS.get(method, method))
         ax.set_xlabel("reference DBH (cm)")
-    axes[0].set_ylabel("estimated DBH (cm, clipped)")
-    axes[-1].legend(fontsize=7)
-    fig.tight_layout()
+    axes[0].set_ylabel("estimated DBH (cm, clipped to the axes)")
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=min(len(names), 6), fontsize=7)
+    fig.tight_layout(rect=(0, 0.06 * math.ceil(len(names) / 6), 1, 1))
     return fig
 
 
@@ -719,9 +723,11 @@ def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
     plt = _pyplot()
     bands = result.bands
     datasets = [d for d in result.datasets if (bands["dataset"] == d).any()]
+    n_cols = min(len(datasets), 3) or 1
+    n_rows = max(math.ceil(len(datasets) / n_cols), 1)
     if fig is None:
-        fig = plt.figure(figsize=(4.5 * max(len(datasets), 1), 3.6))
-    axes = fig.subplots(1, max(len(datasets), 1), squeeze=False)[0]
+        fig = plt.figure(figsize=(4.5 * n_cols, 3.4 * n_rows))
+    axes = fig.subplots(n_rows, n_cols, squeeze=False).ravel()
     labels = [band_label(lo, hi) for lo, hi in HEIGHT_BANDS_M]
     for ax, dataset in zip(axes, datasets):
         for method in result.params["methods"]:
@@ -729,15 +735,17 @@ def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
             lookup = {r["band_m"]: r["abs_error_cm"] for r in sel.rows()}
             values = [lookup.get(b) for b in labels]
             ax.plot(
-                labels,
+                np.arange(len(labels)),
                 [np.nan if v is None else v for v in values],
                 marker="o",
                 label=METHOD_LABELS.get(method, method),
             )
+        ax.set_xticks(np.arange(len(labels)), labels)
         ax.set_yscale("log")
-        ax.set(title=dataset, xlabel="height band (m)")
-    axes[0].set_ylabel("mean abs. diameter error (cm)")
-    axes[-1].legend(fontsize=7)
+        ax.set(title=dataset, xlabel="height band (m)", ylabel="mean abs. diameter error (cm)")
+    for ax in axes[len(datasets) :]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7)
     fig.tight_layout()
     return fig
 

@@ -5,6 +5,8 @@ All functions are vectorised over leading array dimensions; lengths are metres.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -66,6 +68,9 @@ def circle_iou(
     >>> round(float(circle_iou(0, 0, 1, 0, 0, 0.5)), 6)
     0.25
     """
+    if all(np.ndim(v) == 0 for v in (x1, y1, r1, x2, y2, r2)):
+        # one pair (the MACiF propagation loop): the same formula with plain floats, ~50x faster
+        return np.float64(_disc_iou(*(float(v) for v in (x1, y1, r1, x2, y2, r2))))
     x1, y1, r1, x2, y2, r2 = np.broadcast_arrays(
         *(np.asarray(v, dtype=np.float64) for v in (x1, y1, r1, x2, y2, r2))
     )
@@ -90,3 +95,22 @@ def circle_iou(
     inter = np.where(contained, np.pi * np.minimum(r1s, r2s) ** 2, np.where(disjoint, 0.0, lens))
     union = np.pi * r1s**2 + np.pi * r2s**2 - inter
     return np.where(ok, inter / union, np.nan)
+
+
+def _disc_iou(x1: float, y1: float, r1: float, x2: float, y2: float, r2: float) -> float:
+    """:func:`circle_iou` of one pair of discs, in plain floats."""
+    d = math.hypot(x1 - x2, y1 - y2)
+    if not (r1 > 0 and r2 > 0 and math.isfinite(r1) and math.isfinite(r2) and math.isfinite(d)):
+        return math.nan
+    if d <= abs(r1 - r2):
+        inter = math.pi * min(r1, r2) ** 2
+    elif d >= r1 + r2:
+        inter = 0.0
+    else:
+        cos1 = min(1.0, max(-1.0, (d * d + r1 * r1 - r2 * r2) / (2 * d * r1)))
+        cos2 = min(1.0, max(-1.0, (d * d + r2 * r2 - r1 * r1) / (2 * d * r2)))
+        kite = (-d + r1 + r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2)
+        inter = (
+            r1 * r1 * math.acos(cos1) + r2 * r2 * math.acos(cos2) - 0.5 * math.sqrt(max(kite, 0.0))
+        )
+    return inter / (math.pi * r1 * r1 + math.pi * r2 * r2 - inter)

@@ -7,6 +7,7 @@ results are identical, seed for seed, whichever way the map runs.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -47,7 +48,10 @@ class ProcessMap:
             return out
         chunksize = max(1, len(tasks) // (self.workers * 8))
         results = []
-        with ProcessPoolExecutor(max_workers=self.workers) as pool:
+        # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
+        # whose locks a forked child would inherit held, and deadlock on
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=self.workers, mp_context=context) as pool:
             for i, res in enumerate(
                 pool.map(_star, [(function, t) for t in tasks], chunksize=chunksize), 1
             ):
@@ -86,6 +90,19 @@ class DaskMap:
         finally:
             if client is not self.address:
                 client.close()
+
+
+def peak_memory_mb(*, children: bool = False) -> float:
+    """Peak resident memory of this process so far, MiB (``getrusage().ru_maxrss``).
+
+    With ``children``, the largest peak of its finished child processes (pool workers) instead.
+    """
+    import resource
+    import sys
+
+    who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
+    rss = resource.getrusage(who).ru_maxrss
+    return rss / (1024 * 1024) if sys.platform == "darwin" else rss / 1024
 
 
 def make_map(

@@ -89,6 +89,10 @@ class Table(Mapping[str, np.ndarray]):
         names = tables[0].columns
         return cls({n: np.concatenate([t[n] for t in tables]) for n in names})
 
+    def __reduce__(self) -> tuple[type[Table], tuple[dict[str, np.ndarray]]]:
+        # pickling (process pools, Dask): the read-only mapping proxy itself cannot be pickled
+        return (Table, (dict(self._columns),))
+
     def __getitem__(self, name: str) -> np.ndarray:
         return self._columns[name]
 

@@ -61,6 +61,18 @@ def load_config(path: str | None) -> dict[str, Any]:
 @click.option("--workers", type=int, default=1, show_default=True, help="Local worker processes.")
 @click.option("--scheduler", default=None, help="Address of a Dask distributed scheduler.")
 @click.option(
+    "--tile-size",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Process in square tiles of this side (m), for plots larger than memory.",
+)
+@click.option(
+    "--buffer",
+    type=click.FloatRange(min=0),
+    default=None,
+    help="Margin read around each tile (m), default 10; at least the largest crown radius + 1.",
+)
+@click.option(
     "--config",
     "config_file",
     default=None,
@@ -81,6 +93,8 @@ def run(
     tree_id_field: str | None,
     workers: int,
     scheduler: str | None,
+    tile_size: float | None,
+    buffer: float | None,
     config_file: str | None,
     no_figures: bool,
     force: bool,
@@ -88,7 +102,9 @@ def run(
     """Process plot clouds INPUTS (files or folders) into OUTDIR.
 
     With one input the outputs go straight into OUTDIR; with several, into OUTDIR/<input name>/
-    plus merged OUTDIR/trees.csv. The exit code is 0 only if every input succeeded.
+    plus merged OUTDIR/trees.csv. With --tile-size, each input is cut into buffered tiles that
+    the workers process in turn (memory follows the tile, not the file); per-tile tables go to
+    OUTDIR/tiles/. The exit code is 0 only if every input succeeded.
     """
     from ..batch import run_batch
     from ..pipeline import PlotConfig
@@ -106,6 +122,8 @@ def run(
     paths = expand_inputs(inputs)
     if not paths:
         raise click.UsageError("no point-cloud files found in the inputs given")
+    if buffer is not None and tile_size is None:
+        raise click.BadParameter("--buffer needs --tile-size", param_hint="--buffer")
     outcome = run_batch(
         paths,
         outdir,
@@ -114,6 +132,8 @@ def run(
         scheduler=scheduler,
         figures=not no_figures,
         force=force,
+        tile_size_m=tile_size,
+        buffer_m=buffer,
         echo=click.echo,
     )
     click.echo(outcome.summary_text())

@@ -113,7 +113,11 @@ def algebraic_circles(
 
     Rows whose points are degenerate (collinear, coincident) give NaN.
     """
-    return circles_from_moments(*_central_moments(x, y), variant)
+    moments = _central_moments(x, y)
+    if len(x) == 1:  # numpy scalars are several times faster than 1-element arrays
+        a, b, r = circles_from_moments(*(np.float64(m[0]) for m in moments), variant)
+        return np.reshape(a, 1), np.reshape(b, 1), np.reshape(r, 1)
+    return circles_from_moments(*moments, variant)
 
 
 def circles_from_moments(

@@ -168,13 +168,44 @@ def fit_circle_hyper_rlts(
     CircleFit
         ``quality["mse_m2"]`` is the winning objective; ``rmse_m`` its square root.
     """
+    return hyper_rlts_runs(
+        xy,
+        1,
+        n_iter=n_iter,
+        h_frac=h_frac,
+        mse_on=mse_on,
+        r_max_m=r_max_m,
+        reweight=reweight,
+        reweight_cutoff=reweight_cutoff,
+        rng=rng,
+    )[0]
+
+
+def hyper_rlts_runs(
+    xy: npt.ArrayLike,
+    n_runs: int,
+    *,
+    n_iter: int | None = None,
+    h_frac: float = 0.5,
+    mse_on: Literal["hsubset", "trimmed"] = "hsubset",
+    r_max_m: float | None = None,
+    reweight: bool = True,
+    reweight_cutoff: float = 2.5,
+    rng: RNGLike = None,
+) -> list[CircleFit]:
+    """``n_runs`` independent HyperRLTS fits of the same points, computed in one batch.
+
+    The triples of all runs are drawn at once (run ``i`` gets the ``i``-th block of ``n_iter``),
+    so this is one vectorised pass instead of ``n_runs`` calls; ``n_runs=1`` is exactly
+    :func:`fit_circle_hyper_rlts` (same options). MACiF's Monte Carlo refits use it.
+    """
     check_choice(mse_on, ("hsubset", "trimmed"), "mse_on")
     if not 0 < h_frac <= 1:
         raise InvalidInputError(f"h_frac must be in (0, 1], got {h_frac!r}")
     pts = check_xy(xy)
     n = len(pts)
     if n < 3:
-        return CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")
+        return [CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")] * n_runs
     rng = np.random.default_rng(rng)
     n_iter = n_iterations() if n_iter is None else int(n_iter)
     origin = pts.mean(axis=0)
@@ -182,8 +213,8 @@ def fit_circle_hyper_rlts(
     if n == 3:
         cx, cy, r, valid = circumcircle(local[0], local[1], local[2])
         if not valid:
-            return CircleFit.failure(METHOD, n, "the 3 points are collinear")
-        return CircleFit(
+            return [CircleFit.failure(METHOD, n, "the 3 points are collinear")] * n_runs
+        fit = CircleFit(
             float(cx + origin[0]),
             float(cy + origin[1]),
             float(r),
@@ -192,9 +223,12 @@ def fit_circle_hyper_rlts(
             METHOD,
             quality={"mse_m2": 0.0},
         )
-    seeds = _draw_triples(local, n_iter, rng)
+        return [fit] * n_runs
+    seeds = _draw_triples(local, n_iter * n_runs, rng)
     if len(seeds) == 0:
-        return CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
+        return [
+            CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
+        ] * n_runs
     h = max(3, math.ceil(h_frac * n))
     x = local[:, 0]
     y = local[:, 1]
@@ -220,21 +254,31 @@ def fit_circle_hyper_rlts(
     ok = np.isfinite(mse) & np.isfinite(r)
     if r_max_m is not None:
         ok &= r <= r_max_m
-    if not ok.any():
-        return CircleFit.failure(
-            METHOD, n, "no refined circle was valid (degenerate or above r_max_m)"
+    score = np.where(ok, mse, np.inf)
+    fits = []
+    for block in np.array_split(np.arange(len(seeds)), n_runs):
+        if block.size == 0 or not np.isfinite(score[block]).any():
+            fits.append(
+                CircleFit.failure(
+                    METHOD, n, "no refined circle was valid (degenerate or above r_max_m)"
+                )
+            )
+            continue
+        best = int(block[np.argmin(score[block])])
+        quality = {"mse_m2": float(mse[best]), "n_iter": float(block.size), "h": float(h)}
+        ca, cb, cr = float(a[best]), float(b[best]), float(r[best])
+        rmse = float(np.sqrt(mse[best]))
+        if reweight:
+            refit = _reweighted(local, ca, cb, cr, reweight_cutoff)
+            if refit is not None:
+                ca, cb, cr, rmse, n_inliers = refit
+                quality["n_inliers"] = float(n_inliers)
+        fits.append(
+            CircleFit(
+                ca + float(origin[0]), cb + float(origin[1]), cr, rmse, n, METHOD, quality=quality
+            )
         )
-    best = int(np.argmin(np.where(ok, mse, np.inf)))
-    quality = {"mse_m2": float(mse[best]), "n_iter": float(len(seeds)), "h": float(h)}
-    ca, cb, cr, rmse = float(a[best]), float(b[best]), float(r[best]), float(np.sqrt(mse[best]))
-    if reweight:
-        refit = _reweighted(local, ca, cb, cr, reweight_cutoff)
-        if refit is not None:
-            ca, cb, cr, rmse, n_inliers = refit
-            quality["n_inliers"] = float(n_inliers)
-    return CircleFit(
-        ca + float(origin[0]), cb + float(origin[1]), cr, rmse, n, METHOD, quality=quality
-    )
+    return fits
 
 
 def _reweighted(
@@ -263,4 +307,4 @@ def _reweighted(
     )
 
 
-__all__ = ["fit_circle_hyper_rlts", "n_iterations"]
+__all__ = ["fit_circle_hyper_rlts", "hyper_rlts_runs", "n_iterations"]
