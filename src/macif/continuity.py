@@ -254,8 +254,10 @@ def _line(z: FloatArray, v: FloatArray) -> tuple[float, float]:
     """Least-squares line ``v = c0 + c1 z`` (c1 = 0 with fewer than 2 distinct heights)."""
     if len(z) < 2 or np.ptp(z) == 0:
         return float(np.mean(v)) if len(v) else math.nan, 0.0
-    c1, c0 = np.polyfit(z, v, 1)
-    return float(c0), float(c1)
+    z_mean, v_mean = float(np.mean(z)), float(np.mean(v))
+    dz = z - z_mean
+    c1 = float(np.dot(dz, v - v_mean) / np.dot(dz, dz))  # closed-form least squares
+    return v_mean - c1 * z_mean, c1
 
 
 def _relmse(
