@@ -361,3 +361,19 @@ def test_treescope_dbh_rmse_hyper_rlts_paper_faithful(treescope):
     rmse = _hyper_rlts_rmse(treescope, range(10), reweight=False)
     assert np.median(rmse) <= 1.7
     assert rmse.max() <= 3.0
+
+
+def test_3dfin_clustering_of_dense_sections_is_bounded_and_keeps_the_stem():
+    from macif.fit.dendro import EXACT_CLUSTER_LIMIT, largest_cluster
+
+    rng = np.random.default_rng(3)
+    t = rng.uniform(0, 2 * np.pi, 3000)
+    stem = np.c_[0.15 * np.cos(t), 0.15 * np.sin(t)]
+    # a dense branch 30 cm away: 40,000 points in a 1 m x 1 cm strip (exact pairs: ~10^8)
+    branch = np.c_[rng.uniform(0.45, 1.45, 40000), rng.uniform(-0.005, 0.005, 40000)]
+    pts = np.r_[stem, branch]
+    assert len(pts) > EXACT_CLUSTER_LIMIT
+    biggest = largest_cluster(pts, 0.02)
+    assert len(biggest) == len(branch)  # the branch is one cluster, apart from the stem ring
+    ring = largest_cluster(stem, 0.02)  # exact path
+    assert len(ring) == len(stem)

@@ -19,8 +19,7 @@ Where the paper leaves a choice, :class:`MacifParams` names it, with ALGORITHMS.
 default and its source. Three guards that the paper does not have are on by default (``guards``):
 the literal "lowest MSE, then highest IoU" rule picks small circles fitted to the dense base of a
 branch inside the crop and shrinks the stem section by section, and HyperRLTS alone can lock onto
-a sub-arc with a tiny MSE on a clean stem. ``MacifParams(guards=(), refine=False,
-ref_min_arc_coverage=0.0, ref_max_radius_spread=math.inf)`` is the paper's rule.
+a sub-arc with a tiny MSE on a clean stem. :meth:`MacifParams.paper` is the paper's rule.
 
 References
 ----------
@@ -88,6 +87,13 @@ class MacifParams:
         ... and a window only when all its radii are within this fraction of their median [not
         in the paper: consistent radii; the literal Eq. 2 even favours a window with one outlier,
         whose large deviations from the window mean inflate the denominators].
+    ref_max_height_m : float or None, default=4.0
+        The reference window is searched among the sections below this height first, metres;
+        only when no full window of eligible sections lies there is the whole stem searched
+        (None: always the whole stem, as in the paper). The lower stem is the best-seen part
+        (the paper notes errors grow higher up, with occlusion and sparsity), and the literal
+        Eq. 2 scores every clean window alike, so without this a window in a pre-segmented
+        tree's crown can win and the propagation never reaches breast height [not in the paper].
     rz_cutoff : float, default=2.5
         Robust z-score above which ``x``, ``y`` or ``R`` of a reference circle is replaced by
         linear interpolation over height [paper 3.4; Nurunnabi et al. 2015].
@@ -150,6 +156,7 @@ class MacifParams:
     regression: Literal["global", "window"] = "global"
     ref_min_arc_coverage: float = 0.3
     ref_max_radius_spread: float = 0.1
+    ref_max_height_m: float | None = 4.0
     rz_cutoff: float = 2.5
     iou_threshold: float = 0.75
     crop_factors: tuple[float, ...] = (1.1, 1.3, 1.5)
@@ -197,6 +204,7 @@ class MacifParams:
             "refine": False,
             "ref_min_arc_coverage": 0.0,
             "ref_max_radius_spread": math.inf,
+            "ref_max_height_m": None,
         }
         base.update(overrides)
         return cls(**base)
@@ -554,7 +562,11 @@ def correct_sections(
     status = np.array(["failed"] * n, dtype=object)
     status[empty] = "empty"
     iou_ref = np.full(n, np.nan)
-    ref = reference_window(z_m, init, eligible, params)
+    ref: tuple[int, ...] = ()
+    if params.ref_max_height_m is not None:
+        ref = reference_window(z_m, init, eligible & (z_m <= params.ref_max_height_m), params)
+    if len(ref) < params.window:  # no full window low on the stem: search the whole stem
+        ref = reference_window(z_m, init, eligible, params) or ref
     if not ref:
         logger.info("no section is eligible for a reference group: nothing to correct from")
         return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ())

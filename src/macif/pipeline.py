@@ -262,7 +262,8 @@ def _segment(
 
 
 def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.ndarray:
-    """Mask of a pre-segmented tree's points within ``stem_radius_m`` of its stem at breast height.
+    """Mask of a pre-segmented tree's points within ``stem_radius_m`` of its stem at breast height,
+    above the ground (``class_threshold_m``).
 
     The stem centre is a HyperRLTS circle through the points 1.0-1.6 m above ground (within
     1.5 m of their median); a tree without such points keeps all its points.
@@ -276,7 +277,8 @@ def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.
     near = np.hypot(*(xy - np.median(xy, axis=0)).T) < 1.5
     fit = fit_circle(xy[near], "hyper_rlts", seed=config.seed) if near.sum() >= 10 else None
     centre = np.array([fit.x_m, fit.y_m]) if fit else np.median(xy, axis=0)
-    return np.hypot(*(xyz[:, :2] - centre).T) <= config.stem_radius_m
+    near = np.hypot(*(xyz[:, :2] - centre).T) <= config.stem_radius_m
+    return near & (hag >= config.class_threshold_m)  # ground points under the tree are not stem
 
 
 def measure_tree(
@@ -418,11 +420,11 @@ def process_plot(
             failures.append(TreeFailure(t, "stem_fitting", f"{type(outcome).__name__}: {outcome}"))
             continue
         stem = outcome
-        z_ground = (
-            float(ground_at(np.array([[stem.x_m, stem.y_m]]))[0])
-            if ground_at and np.isfinite(stem.x_m)
-            else float("nan")
-        )
+        if ground_at is not None and np.isfinite(stem.x_m):
+            z_ground = float(ground_at(np.array([[stem.x_m, stem.y_m]]))[0])
+        else:  # heights came from a field: the ground is where z - height is
+            idx = stems[t]
+            z_ground = float(np.median(cloud.xyz[idx, 2] - hag[idx])) if len(idx) else float("nan")
         rows.append(
             _tree_row(
                 t, stem, cloud.offset, heights.get(t, float("nan")), len(stems[t]), z_ground, cfg

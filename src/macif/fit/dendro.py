@@ -43,16 +43,36 @@ from .quality import section_quality
 METHOD = "3dfin"
 
 
+#: Above this many points the clustering links grid-cell representatives, not points.
+EXACT_CLUSTER_LIMIT = 5000
+
+
 def largest_cluster(xy: FloatArray, max_dist_m: float) -> FloatArray:
     """Points of the largest single-linkage cluster cut at ``max_dist_m`` (metres).
 
-    Ties go to the cluster holding the lowest point index.
+    Ties go to the cluster holding the lowest point index. Up to :data:`EXACT_CLUSTER_LIMIT`
+    points the linkage is exact. Denser sections (a simulated branch puts tens of thousands of
+    points within 2 cm of each other, and the exact pair list then needs gigabytes) link one
+    representative per ``max_dist_m / 2`` grid cell instead: memory stays linear in the points,
+    and a point joins its cell's cluster, so the cut is exact to within ``0.71 max_dist_m``.
     """
+    n = len(xy)
+    if n > EXACT_CLUSTER_LIMIT:
+        cell = np.floor((xy - xy.min(axis=0)) / (max_dist_m / 2)).astype(np.int64)
+        _, first, point_cell = np.unique(cell, axis=0, return_index=True, return_inverse=True)
+        rep_labels = _components(xy[first], max_dist_m)
+        labels = rep_labels[point_cell.ravel()]
+    else:
+        labels = _components(xy, max_dist_m)
+    return xy[labels == np.argmax(np.bincount(labels))]
+
+
+def _components(xy: FloatArray, max_dist_m: float) -> np.ndarray:
+    """Connected-component label of each point of the graph linking points within the distance."""
     pairs = cKDTree(xy).query_pairs(max_dist_m, output_type="ndarray")
     n = len(xy)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    return xy[labels == np.argmax(np.bincount(labels))]
+    return connected_components(graph, directed=False)[1]
 
 
 def fit_circle_3dfin(
@@ -110,8 +130,13 @@ def fit_circle_3dfin(
     >>> round(fit.radius_m, 6), fit.quality["review"], fit.quality["sector_occupancy_pct"]
     (0.2, 0.0, 100.0)
     """
-    for name, value in (("times_r", times_r), ("max_dist_m", max_dist_m), ("width_m", width_m),
-                        ("r_min_m", r_min_m), ("r_max_m", r_max_m)):
+    for name, value in (
+        ("times_r", times_r),
+        ("max_dist_m", max_dist_m),
+        ("width_m", width_m),
+        ("r_min_m", r_min_m),
+        ("r_max_m", r_max_m),
+    ):
         check_positive(value, name)
     if r_min_m > r_max_m:
         raise InvalidInputError(f"r_min_m must not exceed r_max_m, got {r_min_m} > {r_max_m}")
@@ -119,8 +144,12 @@ def fit_circle_3dfin(
     n = len(pts)
     if n <= n_points_section:
         return CircleFit.failure(
-            METHOD, n, f"needs more than {n_points_section} points, got {n}",
-            review=2.0, second_pass=0.0, quality_ok=0.0,
+            METHOD,
+            n,
+            f"needs more than {n_points_section} points, got {n}",
+            review=2.0,
+            second_pass=0.0,
+            quality_ok=0.0,
         )
     origin = pts.mean(axis=0)
     local = pts - origin
@@ -129,8 +158,15 @@ def fit_circle_3dfin(
         fit = fit_circle_lsq(points)
         if not fit:
             return fit, {}, False
-        q = section_quality(points, fit.x_m, fit.y_m, fit.radius_m,
-                            n_sectors=n_sectors, width_m=width_m, times_r=times_r)
+        q = section_quality(
+            points,
+            fit.x_m,
+            fit.y_m,
+            fit.radius_m,
+            n_sectors=n_sectors,
+            width_m=width_m,
+            times_r=times_r,
+        )
         ok = (
             q["inner_points"] <= threshold
             and r_min_m <= fit.radius_m <= r_max_m
@@ -148,13 +184,18 @@ def fit_circle_3dfin(
             if retry[0] or not fit:
                 (fit, q, ok), second_pass = retry, 1.0
         else:
-            message = (f"failed the quality checks; largest cluster has {len(cluster)} points, "
-                       f"too few for a retry")
+            message = (
+                f"failed the quality checks; largest cluster has {len(cluster)} points, "
+                f"too few for a retry"
+            )
     if not fit:
-        return CircleFit.failure(METHOD, n, fit.message, review=1.0, second_pass=second_pass,
-                                 quality_ok=0.0)
+        return CircleFit.failure(
+            METHOD, n, fit.message, review=1.0, second_pass=second_pass, quality_ok=0.0
+        )
     if not ok and not message:
-        message = "failed the quality checks" + (" after the clustering retry" if second_pass else "")
+        message = "failed the quality checks" + (
+            " after the clustering retry" if second_pass else ""
+        )
     return CircleFit(
         fit.x_m + float(origin[0]),
         fit.y_m + float(origin[1]),
@@ -163,8 +204,12 @@ def fit_circle_3dfin(
         n,
         METHOD,
         message=message,
-        quality={**q, "quality_ok": float(ok), "review": 0.0 if ok else 1.0,
-                 "second_pass": second_pass},
+        quality={
+            **q,
+            "quality_ok": float(ok),
+            "review": 0.0 if ok else 1.0,
+            "second_pass": second_pass,
+        },
     )
 
 

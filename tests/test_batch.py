@@ -1,0 +1,93 @@
+"""Resumable batches: finished inputs are skipped, a failing input is reported, the rest runs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+import macif.pipeline
+from macif.batch import run_batch
+from macif.pipeline import PlotConfig
+
+CONFIG = PlotConfig(method="lsq")
+
+
+@pytest.fixture
+def two_plots(small_plot, tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    paths = [folder / "a.laz", folder / "b.laz"]
+    for p in paths:
+        shutil.copy(small_plot, p)
+    return paths
+
+
+def test_interrupted_batch_resumes(two_plots, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    real = macif.pipeline.process_plot
+
+    def second_crashes(path, **kwargs):
+        if str(path).endswith("b.laz"):
+            raise RuntimeError("killed")
+        return real(path, **kwargs)
+
+    monkeypatch.setattr(macif.pipeline, "process_plot", second_crashes)
+    first = run_batch(two_plots, out, config=CONFIG, figures=False)
+    assert [i.status for i in first.inputs] == ["done", "failed"]
+    assert "RuntimeError: killed" in first.inputs[1].error
+    assert not (out / "b" / "run.json").exists()
+    record = json.loads((out / "a" / "run.json").read_text())
+    assert record["peak_memory_mb"]["main"] > 0 and record["timings_s"]["total"] > 0
+
+    monkeypatch.setattr(macif.pipeline, "process_plot", real)
+    again = run_batch(two_plots, out, config=CONFIG, figures=False)
+    assert [i.status for i in again.inputs] == ["skipped", "done"]
+    assert again.inputs[0].n_trees == first.inputs[0].n_trees == 4
+    merged = (out / "trees.csv").read_text().splitlines()
+    assert len(merged) == 1 + 8 and merged[0].startswith("source,tree_id")
+
+    forced = run_batch(two_plots[:1], out / "a", config=CONFIG, figures=False, force=True)
+    assert forced.inputs[0].status == "done"
+
+
+def test_changed_settings_redo_the_input(two_plots, tmp_path):
+    out = tmp_path / "out"
+    run_batch(two_plots[:1], out, config=CONFIG, figures=False)
+    again = run_batch(two_plots[:1], out, config=CONFIG, figures=False, tile_size_m=8.0)
+    assert again.inputs[0].status == "done"
+    record = json.loads((out / "run.json").read_text())
+    assert record["tiling"] == {"tile_size_m": 8.0, "buffer_m": 10.0}
+    assert record["n_trees"] == 4 and (out / "tiles").is_dir()
+    assert run_batch(two_plots[:1], out, config=CONFIG, tile_size_m=8.0).inputs[0].status == (
+        "skipped"
+    )
+
+
+def test_cli_tiled_run(two_plots, tmp_path):
+    from click.testing import CliRunner
+
+    from macif.cli import cli
+
+    out = tmp_path / "cli"
+    args = [
+        "run",
+        str(two_plots[0]),
+        "-o",
+        str(out),
+        "--method",
+        "lsq",
+        "--no-figures",
+        "--tile-size",
+        "8",
+        "--buffer",
+        "4",
+        "--workers",
+        "2",
+    ]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "run.json").read_text())["tiling"]["buffer_m"] == 4.0
+    bad = CliRunner().invoke(cli, ["run", str(two_plots[0]), "-o", str(out), "--buffer", "4"])
+    assert bad.exit_code != 0 and "--tile-size" in bad.output

@@ -1,0 +1,98 @@
+"""The one map over work units: serial, local processes and a real Dask cluster agree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from macif.errors import InvalidInputError
+from macif.parallel import DaskMap, ProcessMap, make_map, peak_memory_mb, serial_map
+from macif.pipeline import PlotConfig, process_plot
+from macif.tiles import process_tiled
+
+
+def _draw(seed: int, n: int) -> float:
+    return float(np.random.default_rng(seed).normal(size=n).sum())
+
+
+TASKS = [(seed, 1000) for seed in range(7)]
+
+
+def test_process_map_keeps_task_order_and_matches_serial():
+    calls = []
+    mapper = ProcessMap(2, progress=lambda done, total: calls.append((done, total)))
+    assert mapper(_draw, TASKS) == serial_map(_draw, TASKS)
+    assert calls[-1] == (7, 7)
+
+
+def test_make_map_rejects_zero_workers():
+    with pytest.raises(InvalidInputError):
+        make_map(workers=0)
+
+
+def test_peak_memory_is_positive():
+    assert peak_memory_mb() > 10
+
+
+def _same(a, b):
+    assert a.columns == b.columns
+    for name in a.columns:
+        x, y = np.asarray(a[name]), np.asarray(b[name])
+        if x.dtype.kind == "f":
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        else:
+            assert x.tolist() == y.tolist(), name
+
+
+@pytest.fixture(scope="module")
+def serial_result(small_plot):
+    return process_plot(small_plot, config=PlotConfig(method="macif", seed=7))
+
+
+def test_two_workers_give_the_same_table_as_one(small_plot, serial_result):
+    two = process_plot(
+        small_plot, config=PlotConfig(method="macif", seed=7), tree_map=ProcessMap(2)
+    )
+    assert len(two.trees) == 4
+    _same(serial_result.trees, two.trees)
+    _same(serial_result.sections, two.sections)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=":0",
+        memory_limit="2GiB",
+        silence_logs=40,
+    ) as cl:
+        yield cl
+
+
+def test_dask_cluster_gives_the_same_trees_as_local(small_plot, serial_result, cluster):
+    dask_run = process_plot(
+        small_plot,
+        config=PlotConfig(method="macif", seed=7),
+        tree_map=DaskMap(cluster.scheduler_address),
+    )
+    _same(serial_result.trees, dask_run.trees)
+    _same(serial_result.sections, dask_run.sections)
+
+
+def test_tiles_on_dask_match_local_tiles(small_plot, cluster):
+    config = PlotConfig(method="lsq")
+    local = process_tiled(small_plot, tile_size_m=8.0, buffer_m=4.0, config=config, workers=2)
+    dask_run = process_tiled(
+        small_plot,
+        tile_size_m=8.0,
+        buffer_m=4.0,
+        config=config,
+        scheduler=cluster.scheduler_address,
+    )
+    assert len(local.tiles) == 2 and len(local.trees) == 4
+    _same(local.trees, dask_run.trees)
+    _same(local.sections, dask_run.sections)

@@ -1,0 +1,79 @@
+"""Tiles: the plan, core ownership, and a tree straddling two tiles measured once, as untiled."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from macif.errors import InvalidInputError
+from macif.io import read_bounds
+from macif.pipeline import PlotConfig, process_plot
+from macif.tiles import TILE_ID_STRIDE, match_trees, plan_tiles, process_tiled
+
+
+def test_plan_covers_bounds_with_disjoint_cores():
+    tiles = plan_tiles((10.0, 20.0, 110.0, 95.0), tile_size_m=30.0, buffer_m=5.0)
+    assert len(tiles) == 4 * 3
+    assert [t.index for t in tiles] == list(range(12))
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(10, 110, 5000), rng.uniform(20, 95, 5000)
+    x[:4], y[:4] = [10.0, 110.0, 40.0, 110.0], [20.0, 95.0, 50.0, 20.0]  # corners and an edge
+    owners = np.sum([t.in_core(x, y) for t in tiles], axis=0)
+    assert np.all(owners == 1)
+    t = tiles[5]
+    assert t.buffered == (t.core[0] - 5, t.core[1] - 5, t.core[2] + 5, t.core[3] + 5)
+
+
+def test_core_edge_is_half_open():
+    a, b = plan_tiles((0.0, 0.0, 20.0, 10.0), tile_size_m=10.0, buffer_m=0.0)
+    assert not a.in_core(10.0, 5.0) and b.in_core(10.0, 5.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"tile_size_m": 0.0, "buffer_m": 1.0}, {"tile_size_m": 10.0, "buffer_m": -1.0}]
+)
+def test_plan_rejects_bad_sizes(kwargs):
+    with pytest.raises(InvalidInputError):
+        plan_tiles((0, 0, 10, 10), **kwargs)
+
+
+def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path):
+    config = PlotConfig(method="lsq")
+    whole = process_plot(small_plot, config=config)
+    xmin = read_bounds(small_plot)[0]
+    # cut the plot through the stem of a tree (not its centre): it straddles two tiles
+    k = int(np.argmax(np.asarray(whole.trees["dbh_m"])))
+    x_tree = float(whole.trees["x_m"][k])
+    cut = x_tree + 0.25 * float(whole.trees["dbh_m"][k])
+    tiled = process_tiled(
+        small_plot, tile_size_m=cut - xmin, buffer_m=6.0, config=config, outdir=tmp_path
+    )
+    assert len(tiled.tiles) >= 2 and not any(t.error for t in tiled.tiles)
+    assert len(tiled.trees) == len(whole.trees)
+    ia, ib, dist = match_trees(whole.trees, tiled.trees)
+    assert len(ia) == len(whole.trees)
+    assert dist.max() < 0.01
+    np.testing.assert_allclose(
+        np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], atol=1e-3
+    )
+    # the straddling tree belongs to the tile left of the cut (its centre is there), once
+    near = np.abs(np.asarray(tiled.trees["x_m"]) - x_tree) < 0.05
+    assert near.sum() == 1
+    owner = tiled.tiles[int(tiled.trees["tree_id"][near][0]) // TILE_ID_STRIDE].tile
+    assert owner.core[2] == pytest.approx(cut)
+    ids = np.asarray(tiled.trees["tree_id"])
+    assert len(np.unique(ids)) == len(ids)
+    assert set(np.asarray(tiled.sections["tree_id"]).tolist()) <= set(ids.tolist())
+    per_tile = sorted((tmp_path / "tiles").glob("*/trees.csv"))
+    assert len(per_tile) == len(tiled.tiles)
+    record = tiled.run_record()
+    assert record["peak_memory_mb"]["worker_max"] > 0
+    assert record["tiling"] == {"tile_size_m": cut - xmin, "buffer_m": 6.0}
+
+
+def test_tile_without_trees_is_empty_not_failed(small_plot):
+    tiled = process_tiled(
+        small_plot, tile_size_m=4.0, buffer_m=0.5, config=PlotConfig(method="lsq")
+    )
+    assert not any(t.error for t in tiled.tiles)
+    assert any(len(t.trees) == 0 for t in tiled.tiles)
