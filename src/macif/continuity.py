@@ -116,6 +116,11 @@ class MacifParams:
     r_max_m : float, default=1.0
         HyperRLTS rejects refits with a larger radius (a straight branch fits a huge circle)
         [ALGORITHMS 2.1, optional guard].
+    max_fit_points : int or None, default=1000
+        HyperRLTS searches on at most this many points of a section or crop (a seeded random
+        sample; its reweighting step and the refinement use every point). Bounds the cost of the
+        paper's dense simulated branches (tens of thousands of points per section) [not in the
+        paper; None: all points].
     guards : tuple of str, default=("taper", "coverage", "prediction")
         Guards of acceptance and of the candidate choice, not in the paper; ``()`` is the paper's
         rule. ``"taper"``: a circle's radius must lie within the radius tolerance of the taper
@@ -166,6 +171,7 @@ class MacifParams:
     n_iter: int | None = None
     h_frac: float = 0.5
     r_max_m: float = 1.0
+    max_fit_points: int | None = 1000
     guards: tuple[str, ...] = GUARDS
     radius_tolerance: float = 0.1
     radius_tolerance_m: float = 0.005
@@ -448,6 +454,7 @@ def _monte_carlo(
             n_iter=params.n_iter,
             h_frac=params.h_frac,
             r_max_m=params.r_max_m,
+            max_points=params.max_fit_points,
             reweight=False,
             rng=rng,
         ):

@@ -42,6 +42,8 @@ STEM_METHODS: tuple[str, ...] = ("macif", "lsq", "rht", "3dfin", "hyper_rlts")
 #: Axis estimation (``align="auto"``): slab thickness, metres; minimum length of valid slabs
 #: before a tilt is trusted, metres; minimum tilt that is corrected, degrees.
 AXIS_SLAB_M = 0.3
+#: Points of a slab the axis's HyperRLTS search sees at most (a seeded sample).
+AXIS_MAX_FIT_POINTS = 2000
 AXIS_MIN_LENGTH_M = 1.5
 AXIS_MIN_TILT_DEG = 1.0
 
@@ -159,7 +161,8 @@ def estimate_axis(
             pts = xyz[order[bounds[i] : bounds[i + 1]]]
             if len(pts) < 10:
                 continue
-            f = fit_circle_hyper_rlts(pts[:, :2], r_max_m=1.0, rng=_section_rng(entropy, _STREAM_AXIS, i))
+            f = fit_circle_hyper_rlts(pts[:, :2], r_max_m=1.0, max_points=AXIS_MAX_FIT_POINTS,
+                                      rng=_section_rng(entropy, _STREAM_AXIS, i))
             if f.success and section_quality(pts[:, :2], f.x_m, f.y_m, f.radius_m)["arc_coverage"] >= 0.3:
                 zc.append(float(pts[:, 2].mean()))
                 xc.append(f.x_m)
@@ -390,7 +393,8 @@ def fit_stem(
             initial.append(CircleFit.failure(method, len(xy), f"fewer than {mparams.min_points} points"))
         elif method == "macif":
             initial.append(fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac,
-                                                 r_max_m=mparams.r_max_m, rng=rng))
+                                                 r_max_m=mparams.r_max_m,
+                                                 max_points=mparams.max_fit_points, rng=rng))
         elif method == "hyper_rlts":
             initial.append(fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng))
         else:

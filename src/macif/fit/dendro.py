@@ -43,25 +43,28 @@ from .quality import section_quality
 METHOD = "3dfin"
 
 
-#: Above this many points the clustering links grid-cell representatives, not points.
+#: Above this many points, or this many in one ``max_dist / 2`` cell, the clustering links
+#: grid-cell representatives instead of points (the pair list would grow quadratically).
 EXACT_CLUSTER_LIMIT = 5000
+MAX_POINTS_PER_CELL = 4
 
 
 def largest_cluster(xy: FloatArray, max_dist_m: float) -> FloatArray:
     """Points of the largest single-linkage cluster cut at ``max_dist_m`` (metres).
 
     Ties go to the cluster holding the lowest point index. Up to :data:`EXACT_CLUSTER_LIMIT`
-    points the linkage is exact. Denser sections (a simulated branch puts tens of thousands of
+    points with at most :data:`MAX_POINTS_PER_CELL` per cell the linkage is exact. Denser
+    sections (a simulated branch puts tens of thousands of
     points within 2 cm of each other, and the exact pair list then needs gigabytes) link one
     representative per ``max_dist_m / 2`` grid cell instead: memory stays linear in the points,
     and a point joins its cell's cluster, so the cut is exact to within ``0.71 max_dist_m``.
     """
-    n = len(xy)
-    if n > EXACT_CLUSTER_LIMIT:
-        cell = np.floor((xy - xy.min(axis=0)) / (max_dist_m / 2)).astype(np.int64)
-        _, first, point_cell = np.unique(cell, axis=0, return_index=True, return_inverse=True)
-        rep_labels = _components(xy[first], max_dist_m)
-        labels = rep_labels[point_cell.ravel()]
+    cell = np.floor((xy - xy.min(axis=0)) / (max_dist_m / 2)).astype(np.int64)
+    _, first, point_cell, per_cell = np.unique(
+        cell, axis=0, return_index=True, return_inverse=True, return_counts=True
+    )
+    if len(xy) > EXACT_CLUSTER_LIMIT or per_cell.max() > MAX_POINTS_PER_CELL:
+        labels = _components(xy[first], max_dist_m)[point_cell.ravel()]
     else:
         labels = _components(xy, max_dist_m)
     return xy[labels == np.argmax(np.bincount(labels))]

@@ -135,6 +135,7 @@ def fit_circle_hyper_rlts(
     r_max_m: float | None = None,
     reweight: bool = True,
     reweight_cutoff: float = 2.5,
+    max_points: int | None = None,
     rng: RNGLike = None,
 ) -> CircleFit:
     """HyperRLTS circle fit of planar points.
@@ -160,6 +161,9 @@ def fit_circle_hyper_rlts(
         DBH RMSE over seeds 0-9: median 1.53 cm without, 1.09 cm with).
     reweight_cutoff : float, default=2.5
         Robust z-score cutoff of the reweighting step (MACiF's Rz cutoff).
+    max_points : int, optional
+        Cap on the points the LTS search sees (a seeded random sample; see
+        :func:`hyper_rlts_runs`); default: all.
     rng : {numpy.random.Generator, int, None}, default=None
         Random source; an int is a seed.
 
@@ -191,6 +195,7 @@ def hyper_rlts_runs(
     r_max_m: float | None = None,
     reweight: bool = True,
     reweight_cutoff: float = 2.5,
+    max_points: int | None = None,
     rng: RNGLike = None,
 ) -> list[CircleFit]:
     """``n_runs`` independent HyperRLTS fits of the same points, computed in one batch.
@@ -198,6 +203,10 @@ def hyper_rlts_runs(
     The triples of all runs are drawn at once (run ``i`` gets the ``i``-th block of ``n_iter``),
     so this is one vectorised pass instead of ``n_runs`` calls; ``n_runs=1`` is exactly
     :func:`fit_circle_hyper_rlts` (same options). MACiF's Monte Carlo refits use it.
+
+    ``max_points`` (default None: all) caps the points the LTS search sees with a seeded random
+    sample; the reweighting step still refits from every point. It bounds the cost on the very
+    dense sections of simulated branches (tens of thousands of points).
     """
     check_choice(mse_on, ("hsubset", "trimmed"), "mse_on")
     if not 0 < h_frac <= 1:
@@ -224,16 +233,21 @@ def hyper_rlts_runs(
             quality={"mse_m2": 0.0},
         )
         return [fit] * n_runs
-    seeds = _draw_triples(local, n_iter * n_runs, rng)
+    # the LTS search runs on at most max_points of the points; the reweighting step uses all
+    sample = local
+    if max_points is not None and n > max_points:
+        sample = local[np.sort(rng.choice(n, int(max_points), replace=False))]
+    m = len(sample)
+    seeds = _draw_triples(sample, n_iter * n_runs, rng)
     if len(seeds) == 0:
         return [
             CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
         ] * n_runs
-    h = max(3, math.ceil(h_frac * n))
-    x = local[:, 0]
-    y = local[:, 1]
+    h = max(3, math.ceil(h_frac * m))
+    x = sample[:, 0]
+    y = sample[:, 1]
     w = x * x + y * y
-    basis = np.vstack([x, y, np.ones(n)])
+    basis = np.vstack([x, y, np.ones(m)])
     with np.errstate(invalid="ignore", divide="ignore"):
         weights = _h_subsets(_abs_residuals(basis, w, seeds[:, 0], seeds[:, 1], seeds[:, 2]), h)
         features = np.column_stack([w * w, w * x, w * y, w, x * x, x * y, y * y, x, y])
