@@ -38,18 +38,14 @@ _NEWTON_MAX_ITER = 99
 
 
 def _central_moments(x: FloatArray, y: FloatArray) -> tuple[FloatArray, ...]:
-    """Moments of points centred per row: arrays of shape (k, n) -> 6 arrays of shape (k,)."""
+    """Moments of points centred per row: arrays of shape (k, n) -> 8 arrays of shape (k,)."""
     xm = x.mean(axis=-1, keepdims=True)
     ym = y.mean(axis=-1, keepdims=True)
     u = x - xm
     v = y - ym
     z = u * u + v * v
-    mxx = (u * u).mean(axis=-1)
-    myy = (v * v).mean(axis=-1)
-    mxy = (u * v).mean(axis=-1)
-    mxz = (u * z).mean(axis=-1)
-    myz = (v * z).mean(axis=-1)
-    mzz = (z * z).mean(axis=-1)
+    # one reduction over the six products instead of six (small sections are overhead-bound)
+    mxx, myy, mxy, mxz, myz, mzz = np.stack([u * u, v * v, u * v, u * z, v * z, z * z]).mean(axis=-1)
     return xm[..., 0], ym[..., 0], mxx, myy, mxy, mxz, myz, mzz
 
 
