@@ -1,0 +1,448 @@
+"""Plots larger than memory: square tiles with a buffer, merged without losing or doubling trees.
+
+The semantics are lidR's LAScatalog: the area is cut into square *cores* of ``tile_size_m``;
+each tile is read with ``buffer_m`` of extra points on every side (streamed, so a worker holds one
+buffered tile, never the file), processed as a plot, and keeps only the trees whose base — the
+stem centre at breast height — lies in its core. Cores are half-open boxes
+``[xmin, xmax) x [ymin, ymax)`` that tile the plane, so every tree belongs to exactly one tile.
+
+Tree ids of a tiled run are ``tile.index * TILE_ID_STRIDE + local id`` (the local id is the one
+the plot pipeline gave the tree inside its buffered tile, and seeds its random choices): unique,
+deterministic for a given tiling, and known to the worker without any coordination, so per-tile
+outputs are final as soon as the tile is done. A tiled and an untiled run of one plot number
+their trees differently; match them by position (:func:`match_trees`).
+
+Tiles, not trees, are the unit of parallel work: ground filtering and stem detection take most
+of a plot's time and run inside one tile, so only a map over tiles keeps every core busy, and
+the memory of a worker is that of one buffered tile whatever the input's size. Trees inside a
+tile are fitted serially (nesting a second pool would only oversubscribe the cores).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._typing import FloatArray
+from ._version import __version__
+from .errors import InvalidInputError, NoTreesFoundError
+from .parallel import peak_memory_mb
+from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure
+from .table import Table
+
+logger = logging.getLogger(__name__)
+
+Bounds = tuple[float, float, float, float]
+
+#: Default core side of a tile, metres: a 70 m buffered tile of a dense TLS plot (~5 million
+#: points) stays near 2 GiB in one worker.
+DEFAULT_TILE_SIZE_M = 50.0
+#: Default buffer, metres: at least the largest crown radius plus the stem search radius (1 m),
+#: and wide enough that the ground filter's edge effects stay out of the core.
+DEFAULT_BUFFER_M = 10.0
+#: Tree ids of tile ``i`` are ``i * TILE_ID_STRIDE + local id``.
+TILE_ID_STRIDE = 100_000
+#: Half-height of the band around breast height whose points place a tree with no fitted centre.
+_BASE_BAND_M = 0.25
+
+
+@dataclass(frozen=True)
+class Tile:
+    """One tile of a plan: its half-open core and its buffered read window, file frame, metres.
+
+    Attributes
+    ----------
+    index : int
+        Position in the plan (row-major from the south-west corner).
+    row, col : int
+        Grid position (row along y, col along x).
+    core : (xmin, ymin, xmax, ymax)
+        Trees whose base lies in ``[xmin, xmax) x [ymin, ymax)`` belong to this tile.
+    buffered : (xmin, ymin, xmax, ymax)
+        The core grown by the buffer on every side: the points the tile is processed with.
+    """
+
+    index: int
+    row: int
+    col: int
+    core: Bounds
+    buffered: Bounds
+
+    @property
+    def name(self) -> str:
+        """``tile_<row>_<col>``, used for per-tile output folders."""
+        return f"tile_{self.row:03d}_{self.col:03d}"
+
+    def in_core(self, x_m: Any, y_m: Any) -> np.ndarray:
+        """Boolean mask of the file-frame positions inside the half-open core."""
+        x, y = np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float)
+        xmin, ymin, xmax, ymax = self.core
+        return (x >= xmin) & (x < xmax) & (y >= ymin) & (y < ymax)
+
+
+def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) -> list[Tile]:
+    """Square tiles covering ``bounds``, cores half-open, each with its buffered window.
+
+    Parameters
+    ----------
+    bounds : (xmin, ymin, xmax, ymax)
+        Extent to cover, file coordinates, metres (e.g. the first four values of
+        :func:`macif.io.read_bounds`).
+    tile_size_m : float
+        Core side, metres.
+    buffer_m : float
+        Margin read around every core, metres.
+
+    Returns
+    -------
+    list of Tile
+        Row-major from ``(xmin, ymin)``; the cores of the last row and column end just past
+        ``ymax`` / ``xmax``, so points on the far edges are covered too.
+
+    Examples
+    --------
+    >>> tiles = plan_tiles((0.0, 0.0, 100.0, 60.0), tile_size_m=50.0, buffer_m=10.0)
+    >>> len(tiles), tiles[1].core[:2], tiles[1].buffered[:2]
+    (4, (50.0, 0.0), (40.0, -10.0))
+    >>> bool(tiles[3].in_core(100.0, 60.0)), bool(tiles[0].in_core(50.0, 10.0))
+    (True, False)
+    """
+    try:
+        xmin, ymin, xmax, ymax = (float(v) for v in bounds[:4])
+    except (TypeError, ValueError):
+        raise InvalidInputError(
+            f"bounds must be (xmin, ymin, xmax, ymax) in metres, got {bounds!r}"
+        ) from None
+    if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmin <= xmax and ymin <= ymax):
+        raise InvalidInputError(f"bounds must be finite with min <= max, got {bounds!r}")
+    tile_size_m, buffer_m = float(tile_size_m), float(buffer_m)
+    if not (np.isfinite(tile_size_m) and tile_size_m > 0):
+        raise InvalidInputError(f"tile_size_m must be a positive number, got {tile_size_m!r}")
+    if not (np.isfinite(buffer_m) and buffer_m >= 0):
+        raise InvalidInputError(f"buffer_m must be a number >= 0, got {buffer_m!r}")
+    n_cols = max(1, int(np.ceil((xmax - xmin) / tile_size_m)))
+    n_rows = max(1, int(np.ceil((ymax - ymin) / tile_size_m)))
+    tiles = []
+    for row in range(n_rows):
+        y0 = ymin + row * tile_size_m
+        y1 = np.nextafter(ymax, np.inf) if row == n_rows - 1 else y0 + tile_size_m
+        for col in range(n_cols):
+            x0 = xmin + col * tile_size_m
+            x1 = np.nextafter(xmax, np.inf) if col == n_cols - 1 else x0 + tile_size_m
+            core = (x0, y0, float(x1), float(y1))
+            buffered = (x0 - buffer_m, y0 - buffer_m, float(x1) + buffer_m, float(y1) + buffer_m)
+            tiles.append(Tile(len(tiles), row, col, core, buffered))
+    return tiles
+
+
+@dataclass(frozen=True)
+class TileOutcome:
+    """What one tile produced: its core trees and sections (global ids), or why it failed."""
+
+    tile: Tile
+    trees: Table
+    sections: Table
+    failures: tuple[TreeFailure, ...]
+    n_points: int
+    timings_s: dict[str, float]
+    peak_memory_mb: float
+    crs_wkt: str | None = None
+    error: str = ""
+
+
+def _base_xy(result: PlotResult) -> dict[int, tuple[float, float]]:
+    """File-frame base of every tree: its fitted centre, else its points around breast height."""
+    trees = result.trees
+    base = {
+        int(t): (float(x), float(y))
+        for t, x, y in zip(trees["tree_id"], trees["x_m"], trees["y_m"])
+        if np.isfinite(x) and np.isfinite(y)
+    }
+    missing = {f.tree_id for f in result.failures} | {
+        int(t) for t in trees["tree_id"] if int(t) not in base
+    }
+    if missing:
+        bh = result.config.breast_height_m
+        near = np.abs(result.height_above_ground_m - bh) <= _BASE_BAND_M
+        for t in sorted(missing - set(base)):
+            sel = near & (result.tree_id == t)
+            if not sel.any():
+                sel = result.tree_id == t
+            xy = np.median(result.cloud.xyz[sel, :2], axis=0) + result.cloud.offset[:2]
+            base[t] = (float(xy[0]), float(xy[1]))
+    return base
+
+
+def _core_only(result: PlotResult, tile: Tile) -> tuple[Table, Table, tuple[TreeFailure, ...]]:
+    """The trees, sections and failures of ``result`` whose base is in the core, ids made global."""
+    base = _base_xy(result)
+    keep = {t for t, (x, y) in base.items() if tile.in_core(x, y)}
+    shift = tile.index * TILE_ID_STRIDE
+
+    def relabel(table: Table) -> Table:
+        if not len(table):
+            return table
+        ids = np.asarray(table["tree_id"], dtype=np.int64)
+        sel = np.isin(ids, list(keep))
+        return table.select(sel).with_columns(tree_id=ids[sel] + shift)
+
+    failures = tuple(
+        replace(f, tree_id=f.tree_id + shift) for f in result.failures if f.tree_id in keep
+    )
+    return relabel(result.trees), relabel(result.sections), failures
+
+
+def process_tile(
+    path: str | Path, tile: Tile, config: PlotConfig, outdir: str | Path | None = None
+) -> TileOutcome:
+    """Read one buffered tile, process it as a plot and keep its core trees.
+
+    The unit of work of :func:`process_tiled`; it depends only on its arguments. A tile without
+    trees gives empty tables; any other failure is returned in ``error``, never raised. With
+    ``outdir``, the tile's ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
+    """
+    from .io import read_cloud
+    from .pipeline import process_plot
+
+    timings: dict[str, float] = {}
+    empty = Table.from_rows([], columns=TREE_COLUMNS)
+    n_points, crs_wkt = 0, None
+    try:
+        t0 = time.perf_counter()
+        cloud = read_cloud(path, bounds=tile.buffered)
+        timings["read"] = time.perf_counter() - t0
+        n_points, crs_wkt = len(cloud), cloud.crs_wkt
+        try:
+            result = process_plot(cloud, config=config)
+        except (NoTreesFoundError, InvalidInputError) as exc:
+            if n_points >= 100 and not isinstance(exc, NoTreesFoundError):
+                raise
+            logger.info("%s: no trees (%s)", tile.name, exc)
+            trees, sections, failures = empty, Table(), ()
+        else:
+            timings.update(result.timings_s)
+            trees, sections, failures = _core_only(result, tile)
+            del result
+        del cloud
+        if outdir is not None:
+            folder = Path(outdir) / "tiles" / tile.name
+            folder.mkdir(parents=True, exist_ok=True)
+            trees.to_csv(folder / "trees.csv")
+            sections.to_csv(folder / "sections.csv")
+    except Exception as exc:  # one bad tile never stops a run
+        logger.warning("%s failed: %s", tile.name, exc)
+        return TileOutcome(
+            tile, empty, Table(), (), n_points, timings, peak_memory_mb(), crs_wkt,
+            f"{type(exc).__name__}: {exc}",
+        )  # fmt: skip
+    logger.info("%s: %d points, %d core trees", tile.name, n_points, len(trees))
+    return TileOutcome(
+        tile, trees, sections, failures, n_points, timings, peak_memory_mb(), crs_wkt
+    )
+
+
+@dataclass(frozen=True)
+class TiledResult:
+    """The merged result of a tiled run.
+
+    Attributes
+    ----------
+    trees, sections : Table
+        Every tile's core trees and their sections, ids ``tile * TILE_ID_STRIDE + local id``.
+    tiles : tuple of TileOutcome
+        Per-tile tables, point counts, timings and peak memory.
+    failures : tuple of TreeFailure
+        Failed trees (global ids) and failed tiles (``stage="tile"``, ``tree_id = -tile index-1``).
+    timings_s : mapping of stage name to seconds
+        Stage times summed over tiles, plus ``total`` (wall clock).
+    config : PlotConfig
+    source : str
+    tile_size_m, buffer_m : float
+    """
+
+    trees: Table
+    sections: Table
+    tiles: tuple[TileOutcome, ...]
+    failures: tuple[TreeFailure, ...]
+    timings_s: dict[str, float]
+    config: PlotConfig
+    source: str
+    tile_size_m: float
+    buffer_m: float
+    crs_wkt: str | None = None
+    version: str = __version__
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_trees(self) -> int:
+        """Number of trees in the merged table."""
+        return len(self.trees)
+
+    def run_record(self) -> dict[str, Any]:
+        """The run record (``run.json``): config, tiling, per-stage time, peak memory, failures."""
+        dbh = np.asarray(self.trees["dbh_m"], dtype=float) if self.n_trees else np.zeros(0)
+        return {
+            "macif_version": self.version,
+            "input": self.source,
+            "n_points": int(sum(t.n_points for t in self.tiles)),
+            "crs_wkt": self.crs_wkt,
+            "config": self.config.to_dict(),
+            "seed": self.config.seed,
+            "tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m},
+            "n_trees": self.n_trees,
+            "n_dbh_measured": int(np.isfinite(dbh).sum()),
+            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+            "peak_memory_mb": {
+                "main": round(peak_memory_mb(), 1),
+                "worker_max": round(max((t.peak_memory_mb for t in self.tiles), default=0.0), 1),
+            },
+            "tiles": [
+                {
+                    "name": t.tile.name,
+                    "core": list(t.tile.core),
+                    "n_points": t.n_points,
+                    "n_trees": len(t.trees),
+                    "peak_memory_mb": round(t.peak_memory_mb, 1),
+                    "seconds": round(sum(v for k, v in t.timings_s.items() if k != "total"), 3),
+                    "error": t.error,
+                }
+                for t in self.tiles
+            ],
+            "failures": [asdict(f) for f in self.failures],
+            **self.extra,
+        }
+
+
+def process_tiled(
+    path: str | Path,
+    *,
+    tile_size_m: float = DEFAULT_TILE_SIZE_M,
+    buffer_m: float = DEFAULT_BUFFER_M,
+    config: PlotConfig | None = None,
+    workers: int = 1,
+    scheduler: Any = None,
+    tile_map: Callable[..., list[Any]] | None = None,
+    outdir: str | Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> TiledResult:
+    """Measure every tree of a large plot file tile by tile, in bounded memory.
+
+    Parameters
+    ----------
+    path : str or Path
+        A point-cloud file; LAS/LAZ are streamed so each tile reads only its window.
+    tile_size_m : float, default=50.0
+        Core side of a tile, metres (:data:`DEFAULT_TILE_SIZE_M`).
+    buffer_m : float, default=10.0
+        Margin read around each core, metres; at least the largest crown radius plus 1 m
+        (:data:`DEFAULT_BUFFER_M`), so a tree near a core edge is measured as in the whole plot.
+    config : PlotConfig, optional
+        Plot settings, the same for every tile.
+    workers : int, default=1
+        Local processes working on tiles at once (peak memory about ``workers`` tiles).
+    scheduler : str or dask.distributed.Client, optional
+        Run the tiles on this Dask cluster instead (its workers must see ``path`` and ``outdir``).
+    tile_map : callable, optional
+        ``tile_map(function, tasks) -> list`` overriding ``workers`` and ``scheduler``.
+    outdir : str or Path, optional
+        Write each tile's ``trees.csv`` and ``sections.csv`` to ``outdir/tiles/<name>/``.
+    progress : callable ``(done, total)``, optional
+        Called as tiles finish.
+
+    Returns
+    -------
+    TiledResult
+    """
+    from .io import read_bounds
+    from .parallel import make_map
+
+    config = config or PlotConfig()
+    t_start = time.perf_counter()
+    tiles = plan_tiles(read_bounds(path), tile_size_m=tile_size_m, buffer_m=buffer_m)
+    logger.info("%s: %d tiles of %g m, buffer %g m", path, len(tiles), tile_size_m, buffer_m)
+    mapper = tile_map or make_map(workers=workers, scheduler=scheduler, progress=progress)
+    outcomes: list[TileOutcome] = mapper(
+        process_tile, [(str(path), tile, config, outdir) for tile in tiles]
+    )
+    failures: list[TreeFailure] = []
+    timings: dict[str, float] = {}
+    for o in outcomes:
+        failures.extend(o.failures)
+        if o.error:
+            failures.append(TreeFailure(-o.tile.index - 1, "tile", f"{o.tile.name}: {o.error}"))
+        for k, v in o.timings_s.items():
+            if k != "total":
+                timings[k] = timings.get(k, 0.0) + v
+    timings["total"] = time.perf_counter() - t_start
+    trees = Table.concat([o.trees for o in outcomes if len(o.trees)])
+    return TiledResult(
+        trees=trees if len(trees) else Table.from_rows([], columns=TREE_COLUMNS),
+        sections=Table.concat([o.sections for o in outcomes if len(o.sections)]),
+        tiles=tuple(outcomes),
+        failures=tuple(failures),
+        timings_s=timings,
+        config=config,
+        source=str(path),
+        tile_size_m=float(tile_size_m),
+        buffer_m=float(buffer_m),
+        crs_wkt=next((o.crs_wkt for o in outcomes if o.crs_wkt), None),
+    )
+
+
+def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:
+    """Merged ``trees.csv``, ``sections.csv``, ``trees.geojson`` (+ ``.gpkg``) and ``run.json``.
+
+    Per-tile tables are written by the workers (``outdir`` of :func:`process_tiled`);
+    ``run.json`` is written last, so its presence means the run is complete.
+    """
+    from ._atomic import atomic_write_text
+    from .outputs import dumps_json, write_geojson, write_geopackage
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = {"trees_csv": out / "trees.csv", "sections_csv": out / "sections.csv"}
+    result.trees.to_csv(written["trees_csv"])
+    result.sections.to_csv(written["sections_csv"])
+    written["geojson"] = out / "trees.geojson"
+    write_geojson(result.trees, written["geojson"], crs_wkt=result.crs_wkt)
+    if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.crs_wkt):
+        written["gpkg"] = out / "trees.gpkg"
+    written["run_json"] = out / "run.json"
+    record = result.run_record()
+    record["outputs"] = {k: str(v.relative_to(out)) for k, v in written.items()}
+    atomic_write_text(written["run_json"], dumps_json(record))
+    return written
+
+
+def match_trees(
+    a: Table, b: Table, *, max_distance_m: float = 0.5
+) -> tuple[np.ndarray, np.ndarray, FloatArray]:
+    """Pair the trees of two tables by nearest position (file frame), one to one.
+
+    Returns
+    -------
+    (index_a, index_b, distance_m)
+        Row indices of matched pairs and their horizontal distances, metres; a tree with no
+        partner within ``max_distance_m`` is left out.
+    """
+    from scipy.spatial import cKDTree
+
+    xy_a = np.c_[np.asarray(a["x_m"], dtype=float), np.asarray(a["y_m"], dtype=float)]
+    xy_b = np.c_[np.asarray(b["x_m"], dtype=float), np.asarray(b["y_m"], dtype=float)]
+    ok_a, ok_b = np.isfinite(xy_a).all(axis=1), np.isfinite(xy_b).all(axis=1)
+    if not ok_a.any() or not ok_b.any():
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    idx_b = np.flatnonzero(ok_b)
+    dist, j = cKDTree(xy_b[ok_b]).query(xy_a[ok_a], distance_upper_bound=max_distance_m)
+    ia = np.flatnonzero(ok_a)[np.isfinite(dist)]
+    jb = idx_b[j[np.isfinite(dist)]]
+    dist = dist[np.isfinite(dist)]
+    order = np.argsort(dist, kind="stable")  # a partner claimed twice goes to the nearest
+    keep = np.sort(order[np.unique(jb[order], return_index=True)[1]])
+    return ia[keep], jb[keep], dist[keep]
