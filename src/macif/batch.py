@@ -192,7 +192,9 @@ def _run_one(
     result = process_plot(
         path,
         config=config,
-        tree_map=make_map(workers=workers, scheduler=scheduler) if parallel else None,
+        tree_map=make_map(workers=workers, scheduler=scheduler, progress=progress)
+        if parallel
+        else None,
         progress=progress,
     )
     memory = {"main": round(peak_memory_mb(), 1)}

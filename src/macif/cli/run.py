@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +26,21 @@ def expand_inputs(inputs: tuple[str, ...]) -> list[Path]:
         else:
             paths.append(p)
     return paths
+
+
+def _progress_bar(name: str, _total: int) -> Callable[[int, int], None]:
+    """A tqdm bar on stderr for one input's trees (silent when stderr is not a terminal)."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc=name, unit="tree", file=sys.stderr, leave=False, disable=None)
+
+    def update(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    return update
 
 
 def load_config(path: str | None) -> dict[str, Any]:
@@ -58,7 +75,12 @@ def load_config(path: str | None) -> dict[str, Any]:
 @click.option("--breast-height", type=float, default=None, help="Breast height (m), default 1.3.")
 @click.option("--z0-field", default=None, help="Use this attribute as height above ground.")
 @click.option("--tree-id-field", default=None, help="Use this attribute as tree ids.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Local worker processes.")
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Local worker processes (default: one per CPU core).",
+)
 @click.option("--scheduler", default=None, help="Address of a Dask distributed scheduler.")
 @click.option(
     "--tile-size",
@@ -91,7 +113,7 @@ def run(
     breast_height: float | None,
     z0_field: str | None,
     tree_id_field: str | None,
-    workers: int,
+    workers: int | None,
     scheduler: str | None,
     tile_size: float | None,
     buffer: float | None,
@@ -128,13 +150,14 @@ def run(
         paths,
         outdir,
         config=config,
-        workers=workers,
+        workers=workers or os.cpu_count() or 1,
         scheduler=scheduler,
         figures=not no_figures,
         force=force,
         tile_size_m=tile_size,
         buffer_m=buffer,
         echo=click.echo,
+        progress_factory=_progress_bar,
     )
     click.echo(outcome.summary_text())
     if not outcome.all_ok:

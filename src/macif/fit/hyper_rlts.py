@@ -3,8 +3,10 @@
 For ``n_iter`` random triples of points: the exact circle through the triple, the ``h`` points
 (50 %) closest to its perimeter, a Hyper refit of those; the refit with the lowest mean squared
 residual wins. MACiF fits every section with it first (paper section 3.4). Fully vectorised over
-the iterations: residuals from matrix products, one ``partition`` for the h-subsets, their
-moments from one mask-weighted matrix product and one batched Hyper fit.
+the iterations: the triples are drawn here with the numpy Generator, and the per-candidate work
+(residuals, the h-th smallest by selection, the h-subset moments, the Hyper refit and its
+objective) and the reweighting step run in compiled numba loops
+(:mod:`macif.fit._hyper_rlts_kernel`), ~4x faster than the former vectorised numpy code.
 
 References
 ----------
@@ -25,9 +27,7 @@ from .._typing import FloatArray, RNGLike
 from .._validation import check_choice, check_xy
 from ..errors import InvalidInputError
 from ..geometry import circumcircle
-from ..robust import robust_z
 from ._result import CircleFit
-from .algebraic import algebraic_circles, circles_from_moments
 
 METHOD = "hyper_rlts"
 
@@ -72,58 +72,6 @@ def _draw_triples(local: FloatArray, n_iter: int, rng: np.random.Generator) -> F
         n_found += len(good)
     circles = np.concatenate(found) if found else np.empty((0, 3))
     return circles[:n_iter]
-
-
-def _abs_residuals(
-    basis: FloatArray, w: FloatArray, a: FloatArray, b: FloatArray, r: FloatArray
-) -> FloatArray:
-    """``| ||p_j - c_i|| - r_i |`` for k circles and n points, shape (k, n), metres.
-
-    ``basis`` is ``[x; y; 1]`` (3, n) and ``w = x**2 + y**2``: the squared distances come from one
-    matrix product, ``w - 2 a x - 2 b y + a**2 + b**2``, and the rest is done in place.
-    """
-    coef = np.column_stack([-2.0 * a, -2.0 * b, a * a + b * b])
-    d = coef @ basis
-    d += w
-    np.maximum(d, 0.0, out=d)
-    np.sqrt(d, out=d)
-    d -= r[:, None]
-    return np.abs(d, out=d)
-
-
-def _h_subsets(dist: FloatArray, h: int) -> FloatArray:
-    """0/1 weights (k, n) of the ``h`` smallest values of each row; ties go to lower indices."""
-    kth = np.partition(dist, h - 1, axis=1)[:, h - 1 : h]
-    weights = np.less_equal(dist, kth, out=np.empty_like(dist), casting="unsafe")
-    excess = np.flatnonzero(weights.sum(axis=1) > h)
-    if len(excess):
-        rows = dist[excess]
-        below = rows < kth[excess]
-        tied = rows == kth[excess]
-        n_keep = h - below.sum(axis=1, keepdims=True)
-        weights[excess] = below | (tied & (np.cumsum(tied, axis=1) <= n_keep))
-    return weights
-
-
-def _subset_moments(weights: FloatArray, features: FloatArray, h: int) -> tuple[FloatArray, ...]:
-    """Centroids and central moments of each weighted subset, from one matrix product.
-
-    ``features`` holds per point ``[w**2, w x, w y, w, x**2, x y, y**2, x, y]``; with ``g = (w, x,
-    y, 1)`` and the subset means ``G = E[g g^T]``, ``z = g . (1, -2 mx, -2 my, |m|**2)`` is linear
-    in ``g``, so every moment of :func:`~macif.fit.algebraic.circles_from_moments` is a
-    quadratic form of ``G``.
-    """
-    e_ww, e_wx, e_wy, e_w, e_xx, e_xy, e_yy, e_x, e_y = (weights @ features / h).T
-    m2 = e_x * e_x + e_y * e_y
-    # c = G (1, -2 mx, -2 my, |m|^2)
-    c0 = e_ww - 2 * e_x * e_wx - 2 * e_y * e_wy + m2 * e_w
-    c1 = e_wx - 2 * e_x * e_xx - 2 * e_y * e_xy + m2 * e_x
-    c2 = e_wy - 2 * e_x * e_xy - 2 * e_y * e_yy + m2 * e_y
-    c3 = e_w - m2
-    mxz = c1 - e_x * c3
-    myz = c2 - e_y * c3
-    mzz = c0 - 2 * e_x * c1 - 2 * e_y * c2 + m2 * c3
-    return (e_x, e_y, e_xx - e_x * e_x, e_yy - e_y * e_y, e_xy - e_x * e_y, mxz, myz, mzz)
 
 
 def fit_circle_hyper_rlts(
@@ -181,6 +129,7 @@ def fit_circle_hyper_rlts(
         r_max_m=r_max_m,
         reweight=reweight,
         reweight_cutoff=reweight_cutoff,
+        max_points=max_points,
         rng=rng,
     )[0]
 
@@ -211,6 +160,8 @@ def hyper_rlts_runs(
     check_choice(mse_on, ("hsubset", "trimmed"), "mse_on")
     if not 0 < h_frac <= 1:
         raise InvalidInputError(f"h_frac must be in (0, 1], got {h_frac!r}")
+    if max_points is not None and max_points < 3:
+        raise InvalidInputError(f"max_points must be at least 3, got {max_points!r}")
     pts = check_xy(xy)
     n = len(pts)
     if n < 3:
@@ -244,32 +195,16 @@ def hyper_rlts_runs(
             CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
         ] * n_runs
     h = max(3, math.ceil(h_frac * m))
-    x = sample[:, 0]
-    y = sample[:, 1]
-    w = x * x + y * y
-    basis = np.vstack([x, y, np.ones(m)])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        weights = _h_subsets(_abs_residuals(basis, w, seeds[:, 0], seeds[:, 1], seeds[:, 2]), h)
-        features = np.column_stack([w * w, w * x, w * y, w, x * x, x * y, y * y, x, y])
-        moments = _subset_moments(weights, features, h)
-        a, b, r = circles_from_moments(*moments, "hyper")
-        # distances to the refined centres: |p - c| = residual + r
-        dist = _abs_residuals(basis, w, a, b, np.zeros_like(r))
-        if mse_on == "hsubset":
-            # mean (d - r)^2 = E[d^2] - 2 r E[d] + r^2, with E[d^2] from the subset moments
-            mx, my, mxx, myy = moments[:4]
-            mean_d2 = mxx + myy + (mx - a) ** 2 + (my - b) ** 2
-            mean_d = np.einsum("ij,ij->i", dist, weights) / h
-            mse = np.maximum(mean_d2 - 2 * r * mean_d + r * r, 0.0)
-        else:
-            dist -= r[:, None]
-            dist *= dist
-            mse = np.partition(dist, h - 1, axis=1)[:, :h].mean(axis=1)
+    kernel = _kernel()
+    x = np.ascontiguousarray(sample[:, 0])
+    y = np.ascontiguousarray(sample[:, 1])
+    a, b, r, mse = kernel.lts_search(x, y, seeds, h, mse_on == "trimmed").T
     ok = np.isfinite(mse) & np.isfinite(r)
     if r_max_m is not None:
         ok &= r <= r_max_m
     score = np.where(ok, mse, np.inf)
     fits = []
+    x_all = y_all = None
     for block in np.array_split(np.arange(len(seeds)), n_runs):
         if block.size == 0 or not np.isfinite(score[block]).any():
             fits.append(
@@ -283,9 +218,14 @@ def hyper_rlts_runs(
         ca, cb, cr = float(a[best]), float(b[best]), float(r[best])
         rmse = float(np.sqrt(mse[best]))
         if reweight:
-            refit = _reweighted(local, ca, cb, cr, reweight_cutoff)
-            if refit is not None:
-                ca, cb, cr, rmse, n_inliers = refit
+            if x_all is None:
+                x_all = np.ascontiguousarray(local[:, 0])
+                y_all = np.ascontiguousarray(local[:, 1])
+            ra, rb, rr, rrmse, n_inliers = kernel.reweight(
+                x_all, y_all, ca, cb, cr, float(reweight_cutoff)
+            )
+            if n_inliers >= 3 and math.isfinite(rr):  # else keep the LTS circle
+                ca, cb, cr, rmse = ra, rb, rr, rrmse
                 quality["n_inliers"] = float(n_inliers)
         fits.append(
             CircleFit(
@@ -295,30 +235,11 @@ def hyper_rlts_runs(
     return fits
 
 
-def _reweighted(
-    local: FloatArray, a: float, b: float, r: float, cutoff: float
-) -> tuple[float, float, float, float, int] | None:
-    """The reweighting step of reweighted LTS (ALGORITHMS.md 2.6): Hyper refit of the inliers.
+def _kernel():  # type: ignore[no-untyped-def]
+    """The numba kernels, imported on first use so ``import macif`` does not load numba."""
+    from . import _hyper_rlts_kernel
 
-    Inliers are the points whose geometric residual to the LTS circle has a robust z-score
-    (median, MAD x 1.4826) of at most ``cutoff``. Returns None (keep the LTS circle) when fewer
-    than 3 inliers remain or the refit is degenerate.
-    """
-    residual = np.hypot(local[:, 0] - a, local[:, 1] - b) - r
-    inliers = robust_z(residual) <= cutoff
-    if inliers.sum() < 3:
-        return None
-    ra, rb, rr = algebraic_circles(local[inliers, 0][None, :], local[inliers, 1][None, :], "hyper")
-    if not np.isfinite(rr[0]):
-        return None
-    d = np.hypot(local[inliers, 0] - ra[0], local[inliers, 1] - rb[0]) - rr[0]
-    return (
-        float(ra[0]),
-        float(rb[0]),
-        float(rr[0]),
-        float(np.sqrt(np.mean(d * d))),
-        int(inliers.sum()),
-    )
+    return _hyper_rlts_kernel
 
 
 __all__ = ["fit_circle_hyper_rlts", "hyper_rlts_runs", "n_iterations"]
