@@ -49,7 +49,7 @@ def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0
     ax.set_aspect("equal")
     ax.autoscale_view()
     if np.isfinite(x).any():
-        pad = 1.0
+        pad = 0.5 + 5 * float(np.nanmax(dbh)) if np.isfinite(dbh).any() else 1.0
         ax.set_xlim(np.nanmin(x) - pad, np.nanmax(x) + pad)
         ax.set_ylim(np.nanmin(y) - pad, np.nanmax(y) + pad)
     ax.set_xlabel(f"x - {offset_m[0]:.0f} (m)")
@@ -78,6 +78,8 @@ def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
         d0 = 2 * np.asarray(sections["initial_radius_m"], dtype=float)[m]
         ax.plot(100 * np.clip(d0, 0, 2), z, ".", ms=1.5, color="0.7", label="initial")
         ax.plot(100 * d, z, "-", lw=1.0, color="tab:blue", label="final")
+        if np.isfinite(d).any():  # initial fits far off (branches) would squash the profile
+            ax.set_xlim(0, 150 * np.nanmax(d))
         ax.set_title(f"tree {int(t)}", fontsize=7)
         ax.tick_params(labelsize=6)
         if k % cols == 0:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import sys
+
 import click
 import numpy as np
 
@@ -33,10 +36,9 @@ def demo(outdir: str | None, seed: int) -> None:
         f"with {DEMO_PLOT['n_trees']} trees (seed {seed}) ..."
     )
     plot = simulate_plot(rng=seed, **DEMO_PLOT)
+    cloud = dataclasses.replace(plot.cloud, source="demo_plot.laz")  # names the output files
     click.echo(f"{len(plot.cloud):,} points; measuring ...")
-    with click.progressbar(
-        length=DEMO_PLOT["n_trees"], label="trees", file=click.get_text_stream("stderr")
-    ) as bar:
+    with click.progressbar(length=DEMO_PLOT["n_trees"], label="trees", file=sys.stderr) as bar:
         last = [0]
 
         def progress(done: int, total: int) -> None:
@@ -44,7 +46,7 @@ def demo(outdir: str | None, seed: int) -> None:
             bar.update(done - last[0])
             last[0] = done
 
-        result = process_plot(plot.cloud, seed=seed, progress=progress)
+        result = process_plot(cloud, seed=seed, progress=progress)
     trees, truth = result.trees, plot.truth
     det_xy = (
         np.c_[np.asarray(trees["x_m"], float), np.asarray(trees["y_m"], float)]
