@@ -121,5 +121,5 @@ def test_circle_iou_scalar_path_equals_vector_path():
     vector = circle_iou(*pairs.T)
     scalar = np.array([float(circle_iou(*row)) for row in pairs])
     np.testing.assert_allclose(scalar, vector, rtol=1e-12, atol=1e-15)
-    assert 0 < np.count_nonzero((vector > 0) & (vector < 1))
+    assert np.count_nonzero((vector > 0) & (vector < 1)) > 0
     assert math.isnan(float(circle_iou(0.0, 0.0, math.nan, 0.0, 0.0, 1.0)))

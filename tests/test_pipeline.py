@@ -11,14 +11,13 @@ import pytest
 from click.testing import CliRunner
 
 import macif
+from conftest import shared_data
 from macif.cli import cli
 from macif.errors import InvalidInputError
 from macif.evaluate import match_trees
 from macif.outputs import write_outputs
 from macif.pipeline import PlotConfig, process_plot
 from macif.simulate import simulate_plot
-
-from conftest import shared_data
 
 
 @pytest.fixture(scope="module")
