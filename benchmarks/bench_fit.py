@@ -1,7 +1,9 @@
 """Circle-fit benchmark: speed on 1000-point sections and DBH accuracy on the TreeScope slices.
 
 Run ``python benchmarks/bench_fit.py`` (see benchmarks/README.md). Times are medians of many
-calls in this process; with dendromatics importable, 3DFin's LS fit is timed beside macif's.
+calls in this process; with dendromatics importable (here, or in ``--peer PYTHON``), 3DFin's LS
+fit is timed beside macif's. It prints the HyperRLTS median with and without the reweighting step
+and which implementation ran it.
 """
 
 from __future__ import annotations
@@ -9,7 +11,9 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import subprocess
 import sys
+import tempfile
 import timeit
 from pathlib import Path
 
@@ -50,25 +54,72 @@ def median_ms(func, data: list[np.ndarray], repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
-def speed(repeats: int) -> None:
-    data = sections(10)
-    rows = [("macif hyper_rlts (69 it.)", median_ms(lambda xy: fit_circle_hyper_rlts(xy, rng=0),
-                                                   data, repeats)),
-            ("macif lsq", median_ms(fit_circle_lsq, data, repeats))]
+def hyper_rlts_path() -> str:
+    """Which implementation runs the HyperRLTS search: the numba kernel (compiled or cached)."""
+    try:
+        import numba
+    except ImportError:
+        return "numpy (numba not importable)"
+    return f"numba {numba.__version__} (macif.fit._hyper_rlts_kernel)"
+
+
+_PEER_TIMER = """
+import sys, timeit
+import numpy as np
+from dendromatics.sections import fit_circle
+data, repeats = np.load(sys.argv[1]), int(sys.argv[2])
+times = [timeit.timeit(lambda xy=xy: fit_circle(xy[:, 0], xy[:, 1]), number=1)
+         for _ in range(repeats) for xy in data]
+print(1e3 * float(np.median(times)))
+"""
+
+
+def dendromatics_ms(data: list[np.ndarray], repeats: int, peer: str | None) -> float | None:
+    """Median ms of dendromatics' LS fit: in this process if importable, else in ``peer``.
+
+    dendromatics pins older scipy/laspy, so it usually lives in its own environment; there it is
+    timed in a subprocess on the same sections (saved to a temporary .npy file).
+    """
     try:
         from dendromatics.sections import fit_circle as dendro_fit
     except ImportError:
-        dendro = None
-        print("dendromatics not importable: run with /tmp/venv-peer/bin/python for the comparison")
+        if peer is None:
+            return None
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "sections.npy"
+            np.save(path, np.stack(data))
+            done = subprocess.run([peer, "-c", _PEER_TIMER, str(path), str(repeats)],
+                                  capture_output=True, text=True, check=False)
+        if done.returncode:
+            print(f"dendromatics in {peer} failed: {done.stderr.strip().splitlines()[-1:]}")
+            return None
+        return float(done.stdout.strip())
+    return median_ms(lambda xy: dendro_fit(xy[:, 0], xy[:, 1]), data, repeats)
+
+
+def speed(repeats: int, peer: str | None = None) -> None:
+    data = sections(10)
+    fit_circle_hyper_rlts(data[0], rng=0)  # first call: load (or compile) the numba kernel
+    rows = [("macif hyper_rlts (69 it.)", median_ms(lambda xy: fit_circle_hyper_rlts(xy, rng=0),
+                                                   data, repeats)),
+            ("macif hyper_rlts reweight=False", median_ms(
+                lambda xy: fit_circle_hyper_rlts(xy, rng=0, reweight=False), data, repeats)),
+            ("macif lsq", median_ms(fit_circle_lsq, data, repeats))]
+    dendro = dendromatics_ms(data, repeats, peer)
+    if dendro is None:
+        print("dendromatics not importable: pass --peer /tmp/venv-peer/bin/python (an env with "
+              "dendromatics) for the comparison")
     else:
-        dendro = median_ms(lambda xy: dendro_fit(xy[:, 0], xy[:, 1]), data, repeats)
         rows.append(("dendromatics.sections.fit_circle", dendro))
     print(f"\nSpeed: median of {repeats} x {len(data)} calls on 1000-point sections")
+    print(f"HyperRLTS path: {hyper_rlts_path()}")
     print(f"{'fit':36s} {'median ms':>10s} {'/ macif lsq':>12s} {'/ dendromatics':>15s}")
-    lsq = rows[1][1]
+    lsq = rows[2][1]
     for name, ms in rows:
         vs_dendro = f"{ms / dendro:15.2f}" if dendro else f"{'-':>15s}"
         print(f"{name:36s} {ms:10.3f} {ms / lsq:12.2f} {vs_dendro}")
+    print(f"HyperRLTS 1000 points, 69 it.: reweight on {rows[0][1]:.3f} ms, "
+          f"off {rows[1][1]:.3f} ms (target <= 1 ms)")
 
 
 def treescope_sections() -> list[tuple[str, np.ndarray, float]]:
@@ -108,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=30, help="passes over the 10 sections")
     parser.add_argument("--seeds", type=int, default=20, help="seeds for the seed spread")
     parser.add_argument("--no-accuracy", action="store_true")
+    parser.add_argument("--peer", default=None,
+                        help="python of an env with dendromatics (e.g. /tmp/venv-peer/bin/python)")
     args = parser.parse_args(argv)
     blas = {k: os.environ.get(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")}
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}, macif {macif.__version__}, "
@@ -120,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         for pool in threadpool_info():
             print(f"  {pool.get('internal_api')} {pool.get('version')} "
                   f"core={pool.get('architecture')} threads={pool.get('num_threads')}")
-    speed(args.repeats)
+    speed(args.repeats, args.peer)
     if not args.no_accuracy:
         accuracy(args.seeds)
     return 0

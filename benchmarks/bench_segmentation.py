@@ -9,12 +9,12 @@ on the same plot and reports its wall time and number of trees.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from _peers import run_3dfin
 
 from macif.segmentation import (
     detect_stems,
@@ -68,17 +68,13 @@ def bench_3dfin(plot, executable: str) -> None:
         params.write_text("[basic]\nis_normalized = False\n")
         out = Path(tmp) / "out"
         out.mkdir()
-        t0 = time.perf_counter()
-        run = subprocess.run(
-            [executable, "cli", str(las), str(out), str(params), "--normalize", "--export_txt"],
-            capture_output=True, text=True, check=False,
-        )
-        elapsed = time.perf_counter() - t0
+        run = run_3dfin(las, out, executable=executable, params=params)
+        elapsed = run["seconds"]
         located = list(out.glob("*tree_locator*"))
         txt = list(out.glob("*dbh_and_heights*.txt"))
         n_trees = len(txt[0].read_text().splitlines()) if txt else -1
         print(
-            f"3DFin: exit {run.returncode}, {elapsed:.2f} s, trees {n_trees} "
+            f"3DFin: exit {run['returncode']}, {elapsed:.2f} s, trees {n_trees} "
             f"({len(located)} locator file(s))"
         )
 

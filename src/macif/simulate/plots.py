@@ -51,14 +51,20 @@ class _Preset:
     crown_points: int
     crown_branch_points_per_m: float
     two_view_fraction: float
+    #: Occluded stems: a hidden sector of this many degrees (multi-scan TLS: the shadow of a
+    #: neighbour), or None: seen from one side only (UAV photogrammetry along a flight line).
+    occluded_sector_deg: tuple[float, float] | None
 
 
 #: ``tls``: terrestrial laser scanning; ``uav``: under-canopy UAV photogrammetry (the paper's data).
 PRESETS: dict[str, _Preset] = {
     "tls": _Preset(
-        (3000.0, 6000.0), (0.002, 0.003), 0.1, 170.0, 0.01, 0.02, 2500, 9000, 400.0, 0.0
+        (3000.0, 6000.0), (0.002, 0.003), 0.1, 170.0, 0.01, 0.02, 2500, 9000, 400.0, 0.0,
+        (90.0, 180.0),
     ),
-    "uav": _Preset((1300.0, 1700.0), (0.013, 0.017), 0.25, 20.0, 0.03, 0.01, 600, 500, 40.0, 0.7),
+    "uav": _Preset(
+        (1300.0, 1700.0), (0.013, 0.017), 0.25, 20.0, 0.03, 0.01, 600, 500, 40.0, 0.7, None
+    ),
 }
 
 
@@ -120,7 +126,8 @@ class SyntheticPlot:
     truth : Table
         One row per tree: ``tree_id``, ``x_m, y_m`` (file frame, stem centre 1.3 m above the
         ground), ``dbh_m``, ``height_m``, ``crown_base_m``, ``lean_deg``, ``has_branches``,
-        ``occluded`` (stem seen from one or two sides only).
+        ``occluded`` (TLS: a 90-180 degree sector hidden, as behind a neighbour in a multi-scan;
+        UAV: seen from one or two sides only).
     params : dict
         The arguments the plot was made with.
     """
@@ -297,6 +304,9 @@ def simulate_plot(
         lean, lean_az = rng.uniform(0, MAX_LEAN_DEG), rng.uniform(0, 360)
         occluded = rng.uniform() < occluded_fraction
         n_views = 1 if occluded else (2 if rng.uniform() < setting.two_view_fraction else None)
+        hidden_deg = 0.0
+        if occluded and setting.occluded_sector_deg is not None:
+            n_views, hidden_deg = None, rng.uniform(*setting.occluded_sector_deg)
         stem = simulate_stem(
             rng=rng,
             dbh_m=dbh,
@@ -312,6 +322,7 @@ def simulate_plot(
             sweep_m=rng.uniform(0, 0.02),
             ellipticity=rng.uniform(0, 0.08),
             n_views=n_views,
+            occluded_sector_deg=hidden_deg,
         )
         z_base = float(ground(bx, by))
         has_branches = rng.uniform() < branch_fraction
@@ -356,7 +367,7 @@ def simulate_plot(
                 "crown_base_m": crown_base,
                 "lean_deg": lean,
                 "has_branches": has_branches,
-                "occluded": n_views is not None,
+                "occluded": occluded or n_views is not None,
             }
         )
 
