@@ -212,6 +212,100 @@ def test_hyper_rlts_ignores_45_percent_clutter():
 # --- method-specific behaviour ----------------------------------------------------------------------
 
 
+def _hyper_rlts_reference(xy, seed, *, n_iter=69, n_runs=1, reweight=True, mse_on="hsubset",
+                          max_points=None):
+    """HyperRLTS written out plainly: the same draws, argsort h-subsets, the algebraic Hyper fit."""
+    from macif.fit.algebraic import algebraic_circles
+    from macif.fit.hyper_rlts import _draw_triples
+    from macif.robust import robust_z
+
+    local = xy - xy.mean(axis=0)
+    rng = np.random.default_rng(seed)
+    sample = local
+    if max_points is not None and len(local) > max_points:
+        sample = local[np.sort(rng.choice(len(local), max_points, replace=False))]
+    seeds = _draw_triples(sample, n_iter * n_runs, rng)
+    h = max(3, math.ceil(0.5 * len(sample)))
+    out = []
+    for block in np.array_split(np.arange(len(seeds)), n_runs):
+        best = (np.inf, None)
+        for a0, b0, r0 in seeds[block]:
+            res = np.abs(np.hypot(sample[:, 0] - a0, sample[:, 1] - b0) - r0)
+            sub = sample[np.sort(np.argsort(res, kind="stable")[:h])]  # ties: lower index
+            a, b, r = (v[0] for v in algebraic_circles(sub[None, :, 0], sub[None, :, 1]))
+            e2 = (np.hypot(sample[:, 0] - a, sample[:, 1] - b) - r) ** 2
+            if mse_on == "hsubset":
+                mse = np.mean((np.hypot(sub[:, 0] - a, sub[:, 1] - b) - r) ** 2)
+            else:
+                mse = np.sort(e2)[:h].mean()
+            if np.isfinite(r) and mse < best[0]:
+                best = (mse, (a, b, r))
+        a, b, r = best[1]
+        if reweight:
+            inl = local[robust_z(np.hypot(local[:, 0] - a, local[:, 1] - b) - r) <= 2.5]
+            a, b, r = (v[0] for v in algebraic_circles(inl[None, :, 0], inl[None, :, 1]))
+        out.append(np.array([a, b, r]) + [*xy.mean(axis=0), 0])
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 7])
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"reweight": False}, {"mse_on": "trimmed"}, {"n_runs": 3}, {"max_points": 400}],
+)
+def test_hyper_rlts_matches_a_plain_reference(seed, options):
+    """The compiled LTS search equals the plain computation to rounding (1e-9 m)."""
+    from macif.fit.hyper_rlts import hyper_rlts_runs
+
+    rng = np.random.default_rng(100 + seed)
+    n_stem, n_clutter = 800, 200
+    stem = circle_points(n_stem, x_m=0.3, y_m=-0.2, radius_m=0.17, sigma_m=SIGMA, rng=rng)
+    clutter = rng.uniform(-0.4, 0.4, size=(n_clutter, 2))
+    xy = rng.permutation(np.r_[stem, clutter]) + np.array([12.0, -7.0])
+    n_runs = options.pop("n_runs", 1)
+    fits = hyper_rlts_runs(xy, n_runs, rng=seed, **options)
+    for f, ref in zip(fits, _hyper_rlts_reference(xy, seed, n_runs=n_runs, **options),
+                      strict=True):
+        np.testing.assert_allclose([f.x_m, f.y_m, f.radius_m], ref, rtol=0, atol=1e-9)
+    if n_runs == 1:
+        single = fit_circle_hyper_rlts(xy, rng=seed, **options)
+        assert (single.x_m, single.radius_m) == (fits[0].x_m, fits[0].radius_m)
+
+
+def test_hyper_rlts_h_subset_ties_go_to_lower_indices():
+    """Many points at the same residual: the h-subset takes the lowest indices among them."""
+    from macif.fit import _hyper_rlts_kernel as kernel
+
+    axes = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    # residuals to the unit circle: exactly 0 (40 points), then exactly 0.5 (80 points, tied)
+    tied = np.r_[np.tile(axes * 1.5, (5, 1)), np.tile(axes * 0.5, (15, 1))]
+    xy = np.r_[np.tile(axes, (10, 1)), tied]
+    h = 60  # the 40 exact points, then the first 20 tied ones in index order
+    out = kernel.lts_search(xy[:, 0].copy(), xy[:, 1].copy(), np.array([[0.0, 0.0, 1.0]]), h,
+                            False)
+    from macif.fit.algebraic import algebraic_circles
+
+    sub = np.r_[xy[:40], xy[40:60]]
+    a, b, r = (v[0] for v in algebraic_circles(sub[None, :, 0], sub[None, :, 1]))
+    np.testing.assert_allclose(out[0, :3], [a, b, r], rtol=0, atol=1e-12)
+
+
+def test_hyper_rlts_selection_is_exact_on_awkward_values():
+    """The k-th smallest by the compiled selection equals np.sort on ties, spikes and tiny sets."""
+    from macif.fit import _hyper_rlts_kernel as kernel
+
+    rng = np.random.default_rng(0)
+    cases = [rng.random(1000), np.repeat(rng.random(7), 150), np.r_[rng.random(999), 1e300],
+             np.zeros(50), rng.random(5), np.exp(rng.normal(0, 20, 1000)), np.arange(1000.0)[::-1]]
+    for values in cases:
+        buf = np.empty(len(values) + 1)
+        for k in {0, len(values) // 2, len(values) - 1, (len(values) - 1) // 3}:
+            assert kernel._kth(values, buf, k) == np.sort(values)[k]
+        assert kernel._median(values, buf) == np.median(values)
+
+
+
+
 def test_randomised_methods_are_reproducible():
     xy = circle_points(300, radius_m=0.2, sigma_m=0.01)
     for method in ("hyper_rlts", "rht"):

@@ -252,7 +252,7 @@ def simulate_plot(
     branch_fraction : float, default=0.3
         Share of stems given branches (the paper's rule, at random heights below the crown).
     occluded_fraction : float, default=0.2
-        Share of stems seen from one side only.
+        Share of occluded stems (TLS: a hidden sector; UAV: one side seen, see the presets).
     min_spacing_m : float, default=2.5
         Least distance between stems, metres.
     dbh_range_m : (float, float), default=(0.15, 0.55)
