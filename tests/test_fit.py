@@ -244,7 +244,8 @@ def _hyper_rlts_reference(xy, seed, *, n_iter=69, n_runs=1, reweight=True, mse_o
         if reweight:
             inl = local[robust_z(np.hypot(local[:, 0] - a, local[:, 1] - b) - r) <= 2.5]
             a, b, r = (v[0] for v in algebraic_circles(inl[None, :, 0], inl[None, :, 1]))
-        out.append(np.array([a, b, r]) + [*xy.mean(axis=0), 0])
+        x0, y0 = xy.mean(axis=0)
+        out.append([a + x0, b + y0, r])
     return out
 
 

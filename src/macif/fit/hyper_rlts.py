@@ -18,6 +18,7 @@ https://doi.org/10.1016/j.patcog.2018.04.010
 from __future__ import annotations
 
 import math
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
@@ -235,7 +236,7 @@ def hyper_rlts_runs(
     return fits
 
 
-def _kernel():  # type: ignore[no-untyped-def]
+def _kernel() -> ModuleType:
     """The numba kernels, imported on first use so ``import macif`` does not load numba."""
     from . import _hyper_rlts_kernel
 

@@ -1,0 +1,343 @@
+"""Compiled (numba) inner loops of HyperRLTS: the LTS search over candidates and the reweighting.
+
+The random triples are drawn by the numpy Generator in :mod:`macif.fit.hyper_rlts`; this module
+does the per-candidate work: residuals to the triple's circle, the h-th smallest by selection, the
+h-subset (ties to the lower point index), its centred moments, the Hyper fit with the Newton
+stopping rules of :func:`macif.fit.algebraic._newton_root_scalar`, and the objective. It mirrors
+:func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) and :func:`macif.robust.robust_z`
+to rounding: sums are sequential here, pairwise in numpy (differences ~1e-16 relative).
+
+``cache=True`` keeps the machine code in ``__pycache__`` (or numba's user cache directory), so
+only the first call on a machine compiles; ``error_model="numpy"`` gives IEEE results (inf, NaN)
+instead of ``ZeroDivisionError``, as the numpy code does.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: Same cap as :data:`macif.fit.algebraic._NEWTON_MAX_ITER` (Chernov's reference code).
+_NEWTON_MAX_ITER = 99
+
+_JIT = {"cache": True, "error_model": "numpy", "nogil": True}
+
+
+@njit(**_JIT)
+def _newton_root(a0, a1, a2, a3, a4):  # pragma: no cover - compiled
+    eta = 0.0
+    p = a0
+    for _ in range(_NEWTON_MAX_ITER):
+        dp = a1 + eta * (2 * a2 + eta * (3 * a3 + 4 * a4 * eta))
+        if dp == 0.0:
+            break
+        eta_new = eta - p / dp
+        if not math.isfinite(eta_new) or eta_new == eta:
+            break
+        p_new = a0 + eta_new * (a1 + eta_new * (a2 + eta_new * (a3 + a4 * eta_new)))
+        if not abs(p_new) < abs(p):
+            break
+        eta = eta_new
+        p = p_new
+    return eta
+
+
+#: Reassociated (vectorised) sums for the 0/1-weighted moments: rounding ~1e-16 relative,
+#: which may depend on the CPU's vector width.
+_SUMS = {"fastmath": {"reassoc", "nsz"}}
+
+
+@njit(**_JIT, **_SUMS)
+def _hyper_weighted(x, y, wgt, n_w):  # pragma: no cover - compiled
+    """Hyper circle (a, b, r) of the points with ``wgt == 1`` (``n_w`` of them); NaN if degenerate.
+
+    Mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) on the moments about
+    the subset's centroid.
+    """
+    m = len(x)
+    sx = 0.0
+    sy = 0.0
+    for j in range(m):
+        sx += wgt[j] * x[j]
+        sy += wgt[j] * y[j]
+    xm = sx / n_w
+    ym = sy / n_w
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    sxz = 0.0
+    syz = 0.0
+    szz = 0.0
+    for j in range(m):
+        u = x[j] - xm
+        v = y[j] - ym
+        z = u * u + v * v
+        wu = wgt[j] * u
+        wv = wgt[j] * v
+        sxx += wu * u
+        syy += wv * v
+        sxy += wu * v
+        sxz += wu * z
+        syz += wv * z
+        szz += wgt[j] * z * z
+    mxx = sxx / n_w
+    myy = syy / n_w
+    mxy = sxy / n_w
+    mxz = sxz / n_w
+    myz = syz / n_w
+    mzz = szz / n_w
+    mz = mxx + myy
+    cov_xy = mxx * myy - mxy * mxy
+    if cov_xy <= 1e-12 * mz * mz:  # degenerate_scatter
+        return np.nan, np.nan, np.nan
+    var_z = mzz - mz * mz
+    a0 = mxz * (mxz * myy - myz * mxy) + myz * (myz * mxx - mxz * mxy) - var_z * cov_xy
+    a1 = var_z * mz + 4 * cov_xy * mz - mxz * mxz - myz * myz
+    a2 = 4 * cov_xy - 3 * mz * mz - mzz
+    eta = _newton_root(a0, a1, a2, 0.0, 4.0)
+    det = eta * eta - eta * mz + cov_xy
+    a = (mxz * (myy - eta) - myz * mxy) / (2 * det)
+    b = (myz * (mxx - eta) - mxz * mxy) / (2 * det)
+    r2 = a * a + b * b + mz - 2.0 * eta
+    if not r2 > 0:
+        return np.nan, np.nan, np.nan
+    r = math.sqrt(r2)
+    if not (math.isfinite(r) and math.isfinite(a) and math.isfinite(b)):
+        return np.nan, np.nan, np.nan
+    return a + xm, b + ym, r
+
+
+@njit(**_JIT)
+def _select(work, k):  # pragma: no cover - compiled
+    """The k-th smallest (0-based) of ``work`` (reordered in place): quickselect, median of 3.
+
+    Falls back to sorting the remaining range if the partitioning stops shrinking it fast.
+    """
+    lo = 0
+    hi = len(work) - 1
+    budget = 64
+    while hi > lo:
+        budget -= 1
+        if budget == 0:
+            work[lo : hi + 1] = np.sort(work[lo : hi + 1])
+            return work[k]
+        mid = (lo + hi) >> 1
+        a = work[lo]
+        b = work[mid]
+        c = work[hi]
+        pivot = (b if b < c else max(a, c)) if a < b else (a if a < c else max(b, c))
+        i = lo
+        j = hi
+        while i <= j:
+            while work[i] < pivot:
+                i += 1
+            while work[j] > pivot:
+                j -= 1
+            if i <= j:
+                tmp = work[i]
+                work[i] = work[j]
+                work[j] = tmp
+                i += 1
+                j -= 1
+        # now work[lo..j] <= pivot, work[i..hi] >= pivot, work[j+1..i-1] == pivot
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return work[k]
+    return work[k]
+
+
+@njit(**_JIT)
+def _count_below(values, t):  # pragma: no cover - compiled
+    c = 0
+    for j in range(len(values)):  # indexed, not ``for v in values``: this one vectorises
+        c += values[j] < t
+    return c
+
+
+@njit(**_JIT)
+def _kth(values, buf, k):  # pragma: no cover - compiled
+    """The k-th smallest (0-based) of ``values`` (left unchanged; ``buf``: scratch, n + 1).
+
+    Narrows a value window ``[lo, hi)`` known to hold it with branch-free counting passes
+    (alternately interpolating and bisecting), then selects within the few values left in it
+    (:func:`_select`). Exact: the window only decides which values the final selection sees.
+    """
+    n = len(values)
+    lo = np.inf
+    top = -np.inf
+    for j in range(n):
+        lo = min(lo, values[j])
+        top = max(top, values[j])
+    hi = np.inf  # window lo <= v < hi
+    n_lo = 0  # values < lo
+    n_hi = n  # values < hi
+    for it in range(64):
+        n_in = n_hi - n_lo
+        if n_in <= 24:
+            break
+        upper = top if hi == np.inf else hi
+        frac = (k - n_lo + 0.5) / n_in if it % 2 == 0 else 0.5  # interpolate, bisect
+        t = lo + (upper - lo) * frac
+        if not (lo < t < upper):
+            break
+        c = _count_below(values, t)
+        if c <= k:
+            lo = t
+            n_lo = c
+        else:
+            hi = t
+            n_hi = c
+    m = 0
+    for j in range(n):
+        v = values[j]
+        buf[m] = v
+        m += (v >= lo) & (v < hi)
+    return _select(buf[:m], k - n_lo)
+
+
+@njit(**_JIT, **_SUMS)
+def _weighted_mse(x, y, wgt, a, b, r):  # pragma: no cover - compiled
+    """Sum of ``wgt * (|p - c| - r)**2``."""
+    s = 0.0
+    for j in range(len(x)):
+        dx = x[j] - a
+        dy = y[j] - b
+        e = math.sqrt(dx * dx + dy * dy) - r
+        s += wgt[j] * (e * e)
+    return s
+
+
+@njit(**_JIT)
+def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
+    """Hyper refits of the h-subsets of every candidate circle and their objectives.
+
+    Parameters
+    ----------
+    x, y : float64 arrays (m,)
+        Points (centred), metres.
+    seeds : float64 array (k, 3)
+        Candidate circles x, y, r.
+    h : int
+        Subset size, ``3 <= h <= m``.
+    trimmed : bool
+        Objective: mean of the h smallest squared residuals over all points (True) or the mean
+        squared residual over the h-subset (False).
+
+    Returns
+    -------
+    out : float64 array (k, 4)
+        Refit a, b, r and objective; NaN where the refit is degenerate.
+    """
+    m = len(x)
+    k = seeds.shape[0]
+    out = np.empty((k, 4))
+    dist = np.empty(m)
+    work = np.empty(m + 1)  # +1: branch-free gathers write one past the end
+    wgt = np.empty(m)
+    for i in range(k):
+        ca = seeds[i, 0]
+        cb = seeds[i, 1]
+        cr = seeds[i, 2]
+        if not (math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cr)):
+            out[i, :] = np.nan
+            continue
+        for j in range(m):
+            dx = x[j] - ca
+            dy = y[j] - cb
+            d = abs(math.sqrt(dx * dx + dy * dy) - cr)
+            dist[j] = d
+        kth = _kth(dist, work, h - 1)
+        n_below = 0
+        n_le = 0
+        for j in range(m):
+            n_below += dist[j] < kth
+            n_le += dist[j] <= kth
+        if n_le == h:  # no surplus ties: branch-free weights of d <= kth
+            for j in range(m):
+                wgt[j] = dist[j] <= kth
+        else:  # ties at kth taken in index order
+            n_tied = h - n_below
+            for j in range(m):
+                d = dist[j]
+                take = d < kth or (d == kth and n_tied > 0)
+                n_tied -= d == kth and take
+                wgt[j] = take
+        a, b, r = _hyper_weighted(x, y, wgt, h)
+        out[i, 0] = a
+        out[i, 1] = b
+        out[i, 2] = r
+        if not math.isfinite(r):
+            out[i, 3] = np.nan
+            continue
+        if trimmed:
+            for j in range(m):
+                dx = x[j] - a
+                dy = y[j] - b
+                e = math.sqrt(dx * dx + dy * dy) - r
+                dist[j] = e * e
+            kth = _kth(dist, work, h - 1)
+            s = 0.0
+            n_below = 0
+            for j in range(m):
+                e2 = dist[j]
+                below = e2 < kth
+                s += e2 if below else 0.0
+                n_below += below
+            out[i, 3] = (s + (h - n_below) * kth) / h
+        else:
+            out[i, 3] = _weighted_mse(x, y, wgt, a, b, r) / h
+    return out
+
+
+@njit(**_JIT)
+def _median(values, buf):  # pragma: no cover - compiled
+    """Median of ``values``, the mean of the two middle values for even n (as ``np.median``)."""
+    n = len(values)
+    upper = _kth(values, buf, n // 2)
+    if n % 2:
+        return upper
+    lower = -np.inf
+    for j in range(n):  # the largest value below the upper middle one, or a tie of it
+        v = values[j]
+        lower = max(lower, v) if v < upper else lower
+    n_below = 0
+    for j in range(n):
+        n_below += values[j] < upper
+    if n_below < n // 2:  # the lower middle value ties the upper one
+        lower = upper
+    return (lower + upper) / 2
+
+
+@njit(**_JIT)
+def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
+    """Hyper refit of the points with robust z-score ``<= cutoff`` to the circle (a, b, r).
+
+    Returns ``(a, b, r, rmse, n_inliers)``; ``n_inliers < 3`` or a NaN radius means "keep the
+    LTS circle".
+    """
+    n = len(x)
+    res = np.empty(n)
+    buf = np.empty(n + 1)
+    for j in range(n):
+        res[j] = math.hypot(x[j] - a, y[j] - b) - r
+    med = _median(res, buf)
+    for j in range(n):
+        res[j] = abs(res[j] - med)
+    spread = 1.4826 * _median(res, buf)
+    wgt = np.empty(n)
+    n_in = 0
+    for j in range(n):
+        z = res[j] / spread if spread > 0 else (np.inf if res[j] > 0 else 0.0)
+        wgt[j] = z <= cutoff
+        n_in += z <= cutoff
+    if n_in < 3:
+        return np.nan, np.nan, np.nan, np.nan, n_in
+    ra, rb, rr = _hyper_weighted(x, y, wgt, n_in)
+    if not math.isfinite(rr):
+        return np.nan, np.nan, np.nan, np.nan, n_in
+    return ra, rb, rr, math.sqrt(_weighted_mse(x, y, wgt, ra, rb, rr) / n_in), n_in
