@@ -44,9 +44,10 @@ def _newton_root(a0, a1, a2, a3, a4):  # pragma: no cover - compiled
     return eta
 
 
-#: Reassociated (vectorised) sums for the 0/1-weighted moments: rounding ~1e-16 relative,
-#: which may depend on the CPU's vector width.
-_SUMS = {"fastmath": {"reassoc", "nsz"}}
+#: Sums keep their written order (no fastmath reassociation): reassociated SIMD sums depend on
+#: the arrays' memory alignment, so two processes could differ in the last bit, and results
+#: must be identical whichever worker or machine computes them.
+_SUMS: dict[str, object] = {}
 
 
 @njit(**_JIT, **_SUMS)
