@@ -87,10 +87,10 @@ def test_one_failing_tree_is_reported_and_the_plot_goes_on(sim_plot, monkeypatch
 
     real = pipeline.measure_tree
 
-    def flaky(xyz, hag, tree_id, config):
+    def flaky(xyz, hag, tree_id, config, seed_key):
         if tree_id == 2:
             raise RuntimeError("simulated failure")
-        return real(xyz, hag, tree_id, config)
+        return real(xyz, hag, tree_id, config, seed_key)
 
     monkeypatch.setattr(pipeline, "measure_tree", flaky)
     result = process_plot(sim_plot.cloud, seed=0)

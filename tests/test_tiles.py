@@ -37,8 +37,10 @@ def test_plan_rejects_bad_sizes(kwargs):
         plan_tiles((0, 0, 10, 10), **kwargs)
 
 
-def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path):
-    config = PlotConfig(method="lsq")
+@pytest.mark.parametrize("method", ["lsq", "macif"])
+def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, method):
+    # trees are seeded by position, so MACiF's random refits agree tiled and untiled too
+    config = PlotConfig(method=method)
     whole = process_plot(small_plot, config=config)
     xmin = read_bounds(small_plot)[0]
     # cut the plot through the stem of a tree (not its centre): it straddles two tiles

@@ -47,6 +47,9 @@ TREE_COLUMNS: tuple[str, ...] = (
 
 ProgressCallback = Callable[[int, int], None]
 
+#: Cell size of the position grid that seeds detected trees (:func:`position_key`), metres.
+POSITION_CELL_M = 0.5
+
 
 @dataclass(frozen=True)
 class PlotConfig:
@@ -232,10 +235,20 @@ def _heights(
     return hag, dtm
 
 
+def position_key(x_m: float, y_m: float) -> int:
+    """A tree's seed key from where it stands (file-frame metres, 0.5 m cells).
+
+    Detected trees are seeded by position, not by their id, so a tree gets the same random
+    numbers whether the whole plot or one tile of it is processed (ids differ between the two).
+    """
+    ix, iy = (int(np.floor(v / POSITION_CELL_M)) % 2**31 for v in (x_m, y_m))
+    return ix * 2**31 + iy
+
+
 def _segment(
     cloud: PointCloud, hag: FloatArray, config: PlotConfig, timings: dict[str, float]
-) -> tuple[np.ndarray, dict[int, np.ndarray], dict[int, float]]:
-    """Tree id per point, stem point indices per tree, height per tree."""
+) -> tuple[np.ndarray, dict[int, np.ndarray], dict[int, float], dict[int, int]]:
+    """Tree id per point, stem point indices, height and random-seed key per tree."""
     id_field = config.tree_id_field or cloud.tree_id_field
     if id_field is not None:
         if id_field not in cloud.attributes:
@@ -247,7 +260,7 @@ def _segment(
             members = np.flatnonzero(ids == t)
             stems[int(t)] = members[_near_stem_axis(cloud.xyz[members], hag[members], config)]
             heights[int(t)] = float(np.max(hag[members]))
-        return ids, stems, heights
+        return ids, stems, heights, {t: t for t in stems}
     from .segmentation import detect_stems, individualize_trees
 
     t0 = time.perf_counter()
@@ -258,7 +271,11 @@ def _segment(
     timings["individualisation"] = time.perf_counter() - t0
     stems = {int(a.stem_id): seg.stem_points(a.stem_id) for a in seg.stems}
     heights = {int(a.stem_id): float(h) for a, h in zip(seg.stems, seg.height_m)}
-    return seg.tree_id, stems, heights
+    keys = {
+        int(a.stem_id): position_key(a.x_m + cloud.offset[0], a.y_m + cloud.offset[1])
+        for a in seg.stems
+    }
+    return seg.tree_id, stems, heights, keys
 
 
 def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.ndarray:
@@ -286,11 +303,13 @@ def measure_tree(
     hag: FloatArray,
     tree_id: int,
     config: PlotConfig,
+    seed_key: int | None = None,
 ) -> Any:
     """Fit one tree's stem: its points in the local frame with z replaced by height above ground.
 
     Returns the :class:`macif.stem.StemResult`. This is the unit of work the parallel map ships
-    to workers; it depends only on its arguments.
+    to workers; it depends only on its arguments. The tree's seed comes from ``config.seed`` and
+    ``seed_key`` (default: the tree id).
     """
     from .stem import fit_stem
 
@@ -298,7 +317,7 @@ def measure_tree(
     return fit_stem(
         pts,
         method=config.method,
-        seed=tree_seed(config.seed, tree_id),
+        seed=tree_seed(config.seed, tree_id if seed_key is None else seed_key),
         breast_height=config.breast_height_m,
     )
 
@@ -401,12 +420,12 @@ def process_plot(
         )
     _check_projected(cloud)
     hag, dtm = _heights(cloud, cfg, timings)
-    ids, stems, heights = _segment(cloud, hag, cfg, timings)
+    ids, stems, heights, seed_keys = _segment(cloud, hag, cfg, timings)
     if not stems:
         raise NoTreesFoundError(f"{cloud.source or 'cloud'}: no trees in the tree-id field")
 
     tree_ids = sorted(stems)
-    tasks = [(cloud.xyz[stems[t]], hag[stems[t]], t, cfg) for t in tree_ids]
+    tasks = [(cloud.xyz[stems[t]], hag[stems[t]], t, cfg, seed_keys[t]) for t in tree_ids]
     t0 = time.perf_counter()
     results = _run_trees(tasks, tree_map, progress)
     timings["stem_fitting"] = time.perf_counter() - t0

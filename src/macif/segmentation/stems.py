@@ -64,6 +64,8 @@ MAX_RELATIVE_RMSE = 0.35
 MAX_PIECE_TILT_DEG = 60.0
 #: Points given to the circle fit of one stem, at most (random subsample beyond).
 MAX_FIT_POINTS = 3000
+#: Cell of the position grid that seeds each candidate's circle fit, metres.
+POSITION_SEED_CELL_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -132,7 +134,9 @@ def _check_hag(hag: npt.ArrayLike, n_points: int) -> FloatArray:
 def _check_stripe(stripe_m: tuple[float, float]) -> tuple[float, float]:
     low, high = (float(v) for v in stripe_m)
     if not (np.isfinite(low) and np.isfinite(high) and 0 <= low < high):
-        raise InvalidInputError(f"stripe_m must be (low, high) with 0 <= low < high, got {stripe_m}")
+        raise InvalidInputError(
+            f"stripe_m must be (low, high) with 0 <= low < high, got {stripe_m}"
+        )
     if not low <= AXIS_HEIGHT_M <= high:
         raise InvalidInputError(
             f"stripe_m must contain the axis height {AXIS_HEIGHT_M} m, got {stripe_m}"
@@ -153,7 +157,9 @@ def _median_spacing(points: FloatArray) -> float:
     """Median distance from (up to ``N_SPACING_SAMPLE``) points to their nearest neighbour, m."""
     if len(points) < 2:
         return float("nan")
-    sample = np.unique(np.linspace(0, len(points) - 1, min(len(points), N_SPACING_SAMPLE)).astype(int))
+    sample = np.unique(
+        np.linspace(0, len(points) - 1, min(len(points), N_SPACING_SAMPLE)).astype(int)
+    )
     distance, _ = cKDTree(points).query(points[sample], k=2)
     nearest = distance[:, 1]
     positive = nearest[nearest > 0]
@@ -203,7 +209,10 @@ def estimate_density(
 def _voxelise(points: FloatArray, voxel_m: float) -> tuple[FloatArray, np.ndarray, np.ndarray]:
     """Voxel centroids (of all columns; voxels from the first three), the voxel of every point
     and the point count of every voxel."""
-    ijk = np.floor((points[:, :3] - points[:, :3].min(axis=0)) / voxel_m).astype(np.int64)
+    # a lattice anchored at the frame's origin, not at the data's minimum, so a tile (window)
+    # of a cloud voxelises its points exactly as the whole cloud does
+    ijk = np.floor(points[:, :3] / voxel_m).astype(np.int64)
+    ijk -= ijk.min(axis=0)
     size = ijk.max(axis=0) + 1
     key = (ijk[:, 0] * size[1] + ijk[:, 1]) * size[2] + ijk[:, 2]
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
@@ -310,14 +319,14 @@ class _StripeStems:
         vox: FloatArray,
         vox_hag: FloatArray,
         vox_counts: np.ndarray,
-        rng: np.random.Generator,
+        entropy: int,
     ) -> None:
         self.points, self.hag = points, hag
         self.vox, self.vox_hag, self.vox_counts = vox, vox_hag, vox_counts
         order = np.argsort(voxel_of_point, kind="stable")
         self.point_order = order
         self.point_start = np.r_[0, np.cumsum(vox_counts)]
-        self.rng = rng
+        self.entropy = entropy
 
     def points_of(self, voxels: np.ndarray) -> np.ndarray:
         """Indices of the stripe points that fall in ``voxels``."""
@@ -361,11 +370,15 @@ class _StripeStems:
         near = np.abs(along) <= SLAB_HALF_M
         if near.sum() >= 20:
             pts = pts[near]
+        # the candidate's own generator, seeded by where it is: the same stem gets the same
+        # circle whatever else the cloud (or a tile of it) holds
+        cell = np.floor(candidate.centre[:2] / POSITION_SEED_CELL_M).astype(np.int64)
+        rng = np.random.default_rng([self.entropy, *(int(c) + 2**40 for c in cell)])
         if len(pts) > MAX_FIT_POINTS:
-            pts = pts[self.rng.choice(len(pts), MAX_FIT_POINTS, replace=False)]
+            pts = pts[rng.choice(len(pts), MAX_FIT_POINTS, replace=False)]
         u, v = _plane_basis(d)
         offsets = pts - candidate.centre
-        fit = fit_circle(np.c_[offsets @ u, offsets @ v], "hyper_rlts", seed=self.rng)
+        fit = fit_circle(np.c_[offsets @ u, offsets @ v], "hyper_rlts", seed=rng)
         if not fit.success or not fit.radius_m < MAX_RADIUS_M:
             return
         centre = candidate.centre + fit.x_m * u + fit.y_m * v
@@ -456,7 +469,9 @@ def detect_stems(
         )
     spacing = _median_spacing(points)
     if voxel_m is None:
-        voxel_m = float(np.clip(VOXEL_PER_SPACING * spacing, *VOXEL_RANGE_M))
+        # rounded to 5 mm so windows of one cloud (tiles) with slightly different measured
+        # spacings still get the same voxels
+        voxel_m = float(np.clip(round(VOXEL_PER_SPACING * spacing / 0.005) * 0.005, *VOXEL_RANGE_M))
     voxel_m = check_positive(voxel_m, "voxel_m")
     min_height_m = min_height_fraction * (high - low)
     if min_points is None:
@@ -471,11 +486,15 @@ def detect_stems(
     vertical = np.flatnonzero(
         _verticality(vox, max(PCA_RADIUS_MIN_M, 3 * voxel_m)) >= verticality_min
     )
-    stripe = _StripeStems(points, points_hag, voxel_of_point, vox, vox_hag, counts, rng)
+    entropy = int(rng.integers(2**62))
+    stripe = _StripeStems(points, points_hag, voxel_of_point, vox, vox_hag, counts, entropy)
     pieces = _pieces(vox[vertical], 2 * voxel_m, max(5, min_points // 10))
     logger.info(
         "stems: %s; %d voxels, %d vertical, %d pieces",
-        facts, len(vox), len(vertical), len(pieces),
+        facts,
+        len(vox),
+        len(vertical),
+        len(pieces),
     )
 
     described = [stripe.describe(vertical[p], with_circle=False) for p in pieces]
@@ -566,4 +585,3 @@ def _rejection(c: _Candidate, min_height_m: float, min_points: int, max_tilt_deg
     if not np.isfinite(c.radius_m) or c.rmse_m > MAX_RELATIVE_RMSE * c.radius_m:
         return "not round at 1.3 m"
     return ""
-
