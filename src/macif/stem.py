@@ -38,6 +38,8 @@ logger = logging.getLogger(__name__)
 
 #: Methods of :func:`fit_stem`: MACiF and the paper's baselines.
 STEM_METHODS: tuple[str, ...] = ("macif", "lsq", "rht", "3dfin", "hyper_rlts")
+#: An interpolated DBH uses good sections at most this far from breast height, metres.
+DBH_INTERP_MAX_M = 0.5
 
 #: Axis estimation (``align="auto"``): slab thickness, metres; minimum length of valid slabs
 #: before a tilt is trusted, metres; minimum tilt that is corrected, degrees.
@@ -110,7 +112,9 @@ def _rotation_to_z(direction: FloatArray) -> FloatArray:
     return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
-def _robust_line(z: FloatArray, v: FloatArray, *, cutoff: float = 2.5, n_rounds: int = 3) -> tuple[float, float, np.ndarray]:
+def _robust_line(
+    z: FloatArray, v: FloatArray, *, cutoff: float = 2.5, n_rounds: int = 3
+) -> tuple[float, float, np.ndarray]:
     """Line ``v = c0 + c1 z`` refitted without robust-z outliers of the residuals."""
     keep = np.ones(len(z), dtype=bool)
     c1, c0 = np.polyfit(z, v, 1)
@@ -124,7 +128,9 @@ def _robust_line(z: FloatArray, v: FloatArray, *, cutoff: float = 2.5, n_rounds:
 
 
 def _section_rng(entropy: int, stream: int, key: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET)))
+    return np.random.default_rng(
+        np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET))
+    )
 
 
 def estimate_axis(
@@ -161,9 +167,16 @@ def estimate_axis(
             pts = xyz[order[bounds[i] : bounds[i + 1]]]
             if len(pts) < 10:
                 continue
-            f = fit_circle_hyper_rlts(pts[:, :2], r_max_m=1.0, max_points=AXIS_MAX_FIT_POINTS,
-                                      rng=_section_rng(entropy, _STREAM_AXIS, i))
-            if f.success and section_quality(pts[:, :2], f.x_m, f.y_m, f.radius_m)["arc_coverage"] >= 0.3:
+            f = fit_circle_hyper_rlts(
+                pts[:, :2],
+                r_max_m=1.0,
+                max_points=AXIS_MAX_FIT_POINTS,
+                rng=_section_rng(entropy, _STREAM_AXIS, i),
+            )
+            if (
+                f.success
+                and section_quality(pts[:, :2], f.x_m, f.y_m, f.radius_m)["arc_coverage"] >= 0.3
+            ):
                 zc.append(float(pts[:, 2].mean()))
                 xc.append(f.x_m)
                 yc.append(f.y_m)
@@ -201,7 +214,8 @@ class StemResult:
     dbh_status : {"measured", "corrected", "interpolated", "failed"}
         "measured": the breast-height circle is a reference, accepted or fitted circle;
         "corrected": MACiF replaced it; "interpolated": the section was carried, empty or failed
-        and DBH comes from the neighbouring sections; "failed": nothing to measure.
+        and DBH comes from good sections within 0.5 m (``DBH_INTERP_MAX_M``); "failed": nothing
+        to measure.
     x_m, y_m : float
         Stem centre at breast height, metres, in the frame of the input (the file frame for a
         :class:`~macif.cloud.PointCloud`).
@@ -241,7 +255,9 @@ class StemResult:
 
     def status_counts(self) -> dict[str, int]:
         """Number of sections per status."""
-        values, counts = np.unique(np.asarray(self.sections["status"], dtype=str), return_counts=True)
+        values, counts = np.unique(
+            np.asarray(self.sections["status"], dtype=str), return_counts=True
+        )
         return {str(v): int(c) for v, c in zip(values, counts)}
 
     def to_dict(self) -> dict[str, Any]:
@@ -357,7 +373,9 @@ def fit_stem(
     check_choice(align, ("auto", "none", "pca"), "align")
     breast_height = float(breast_height)
     if not math.isfinite(breast_height):
-        raise InvalidInputError(f"breast_height must be a finite number of metres, got {breast_height!r}")
+        raise InvalidInputError(
+            f"breast_height must be a finite number of metres, got {breast_height!r}"
+        )
     thickness_m = check_positive(thickness_m, "thickness_m")
     step_m = check_positive(step_m, "step_m")
     mparams = MacifParams.from_any(params)
@@ -371,15 +389,20 @@ def fit_stem(
         "breast_height_m": breast_height, "thickness_m": thickness_m, "step_m": step_m, "align": align,
     }  # fmt: skip
     if method in ("macif", "hyper_rlts"):
-        all_params.update(mparams.as_dict() if method == "macif" else
-                          {"n_iter": mparams.n_iter, "h_frac": mparams.h_frac})
+        all_params.update(
+            mparams.as_dict()
+            if method == "macif"
+            else {"n_iter": mparams.n_iter, "h_frac": mparams.h_frac}
+        )
 
     axis = estimate_axis(xyz, entropy=seed, align=align)
     pts = axis.forward(xyz)
     z = pts[:, 2]
     z_lo = max(float(z.min()), 0.0) if len(z) else 0.0
     z_hi = float(z.max()) if len(z) else -1.0
-    grid = section_grid(z_lo, z_hi, thickness_m=thickness_m, step_m=step_m, breast_height_m=breast_height)
+    grid = section_grid(
+        z_lo, z_hi, thickness_m=thickness_m, step_m=step_m, breast_height_m=breast_height
+    )
     centers = grid.centers_m
     keys = np.rint((centers - breast_height) / step_m).astype(np.int64)
     members = grid.members(z)
@@ -390,16 +413,29 @@ def fit_stem(
     for xy, key in zip(sections_xy, keys):
         rng = _section_rng(seed, _STREAM_INITIAL, int(key))
         if len(xy) < mparams.min_points:
-            initial.append(CircleFit.failure(method, len(xy), f"fewer than {mparams.min_points} points"))
+            initial.append(
+                CircleFit.failure(method, len(xy), f"fewer than {mparams.min_points} points")
+            )
         elif method == "macif":
-            initial.append(fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac,
-                                                 r_max_m=mparams.r_max_m,
-                                                 max_points=mparams.max_fit_points, rng=rng))
+            initial.append(
+                fit_circle_hyper_rlts(
+                    xy,
+                    n_iter=mparams.n_iter,
+                    h_frac=mparams.h_frac,
+                    r_max_m=mparams.r_max_m,
+                    max_points=mparams.max_fit_points,
+                    rng=rng,
+                )
+            )
         elif method == "hyper_rlts":
-            initial.append(fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng))
+            initial.append(
+                fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng)
+            )
         else:
             initial.append(fit_circle(xy, method, seed=rng))
-    init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(n_sec, 3)
+    init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(
+        n_sec, 3
+    )
     init_ok = np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
     init[~init_ok] = np.nan
     iou_ref = np.full(n_sec, np.nan)
@@ -410,14 +446,18 @@ def fit_stem(
             for xy, c, ok in zip(sections_xy, init, init_ok)
         ])  # fmt: skip
         rngs = [_section_rng(seed, _STREAM_MC, int(k)) for k in keys]
-        corr = correct_sections(sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=mparams)
+        corr = correct_sections(
+            sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=mparams
+        )
         final = np.c_[corr.x_m, corr.y_m, corr.radius_m]
         status = corr.status.astype(object)
         iou_ref = corr.iou_ref
     else:
         final = init.copy()
         n_pts = np.array([len(xy) for xy in sections_xy])
-        status = np.where(n_pts < mparams.min_points, "empty", np.where(init_ok, "fitted", "failed")).astype(object)
+        status = np.where(
+            n_pts < mparams.min_points, "empty", np.where(init_ok, "fitted", "failed")
+        ).astype(object)
 
     n_points = np.array([len(xy) for xy in sections_xy], dtype=np.int64)
     quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
@@ -448,22 +488,30 @@ def fit_stem(
     dbh = cx = cy = math.nan
     if bh is None:
         dbh_status = "failed"
-        message = (f"no points around breast height {breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
-                   if len(z) else "the stem has no points")
+        message = (
+            f"no points around breast height {breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
+            if len(z)
+            else "the stem has no points"
+        )
     elif good[bh]:
         dbh_status = "corrected" if status[bh] == "corrected" else "measured"
         dbh, cx, cy = 2 * final[bh, 2], fx[bh], fy[bh]
     else:
         at = np.array([centers[bh]])
-        vals = [_interp_good(centers, v, good, at)[0] for v in (final[:, 2], fx, fy)]
-        if not math.isfinite(vals[0]) and status[bh] == "carried":
-            vals = [final[bh, 2], fx[bh], fy[bh]]
+        # only from good sections close to breast height: np.interp would otherwise carry a
+        # circle from metres away (or an extrapolated "carried" one) into the DBH
+        near = good & (np.abs(centers - centers[bh]) <= DBH_INTERP_MAX_M)
+        vals = [_interp_good(centers, v, near, at)[0] if near.any() else math.nan
+                for v in (final[:, 2], fx, fy)]  # fmt: skip
         if math.isfinite(vals[0]):
             dbh_status = "interpolated"
             dbh, cx, cy = 2 * vals[0], vals[1], vals[2]
         else:
             dbh_status = "failed"
-            message = f"no usable circle at or around breast height ({status[bh]} section)"
+            message = (
+                f"no usable circle within {DBH_INTERP_MAX_M:g} m of breast height "
+                f"({status[bh]} section)"
+            )
     if not good.any() and not message:
         message = "no section could be fitted"
 
