@@ -48,7 +48,13 @@ def build_plot(preset: str, seed: int, cache: Path) -> tuple[Path, Path, int]:
     import laspy
 
     cache.mkdir(parents=True, exist_ok=True)
-    laz = cache / f"plot_{preset}_seed{seed}.laz"
+    import hashlib
+
+    from macif.simulate import plots as simulator
+
+    # the cache is keyed on the simulator's source, so a changed simulator is never served stale
+    tag = hashlib.sha1(Path(simulator.__file__).read_bytes()).hexdigest()[:8]
+    laz = cache / f"plot_{preset}_seed{seed}_{tag}.laz"
     truth = laz.with_name(f"{laz.stem}_truth.csv")
     if not (laz.exists() and truth.exists()):
         plot = simulate_plot(rng=seed, size_m=(30.0, 30.0), n_trees=25, preset=preset)

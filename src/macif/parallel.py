@@ -6,10 +6,12 @@ results are identical, seed for seed, whichever way the map runs.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
 from .errors import InvalidInputError, MissingDependencyError
@@ -46,19 +48,53 @@ class ProcessMap:
                 if self.progress:
                     self.progress(i, len(tasks))
             return out
-        chunksize = max(1, len(tasks) // (self.workers * 8))
-        results = []
+        results: list[Any] = [None] * len(tasks)
+        # largest tasks first (by the size of their first array: a tree's points), so the
+        # last worker does not start a big tree when the others are done
+        order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
         # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
         # whose locks a forked child would inherit held, and deadlock on
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=self.workers, mp_context=context) as pool:
-            for i, res in enumerate(
-                pool.map(_star, [(function, t) for t in tasks], chunksize=chunksize), 1
-            ):
-                results.append(res)
+        with (
+            _single_threaded_children(),
+            ProcessPoolExecutor(max_workers=self.workers, mp_context=context) as pool,
+        ):
+            futures = {pool.submit(function, *tasks[i]): i for i in order}
+            for done, future in enumerate(as_completed(futures), 1):
+                results[futures[future]] = future.result()
                 if self.progress:
-                    self.progress(i, len(tasks))
+                    self.progress(done, len(tasks))
         return results
+
+
+def _task_size(task: tuple[Any, ...]) -> int:
+    first = task[0] if task else None
+    return int(getattr(first, "size", 0))
+
+
+#: Thread-count variables of the numeric libraries, set to 1 in worker processes: the pool
+#: already uses every core, and nested BLAS/OpenMP threads would oversubscribe them.
+_THREAD_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+)
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Spawned workers inherit one thread per numeric library (the parent is left as it was)."""
+    saved = {k: os.environ.get(k) for k in _THREAD_VARIABLES}
+    os.environ.update({k: "1" for k in _THREAD_VARIABLES})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 class DaskMap:

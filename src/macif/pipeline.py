@@ -406,6 +406,26 @@ def process_plot(
     cfg = replace(config or PlotConfig(), **overrides)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    start = getattr(tree_map, "start", None)
+    if start is not None:  # workers start up while this process filters the ground
+        start()
+    try:
+        return _process(path_or_cloud, cfg, timings, t_start, tree_map, progress)
+    finally:
+        close = getattr(tree_map, "close", None)
+        if close is not None:
+            close()
+
+
+def _process(
+    path_or_cloud: str | Path | PointCloud,
+    cfg: PlotConfig,
+    timings: dict[str, float],
+    t_start: float,
+    tree_map: Callable[..., list[Any]] | None,
+    progress: ProgressCallback | None,
+) -> PlotResult:
+    """The stages of :func:`process_plot` after the settings are resolved."""
     if isinstance(path_or_cloud, PointCloud):
         cloud = path_or_cloud
     else:

@@ -15,13 +15,11 @@ from ._atomic import atomic_path, atomic_write_text
 PROFILES_PER_SHEET = 30
 
 
-def _pyplot() -> Any:
-    import matplotlib
+def _figure(width_in: float, height_in: float) -> Any:
+    """A matplotlib Figure drawn with Agg, without pyplot (no GUI backend, ~1 s less import)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(figsize=(width_in, height_in))
 
 
 def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
@@ -29,9 +27,10 @@ def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0
 
     Returns the matplotlib Axes.
     """
-    plt = _pyplot()
+    from matplotlib.patches import Circle
+
     if ax is None:
-        _, ax = plt.subplots(figsize=(7, 7))
+        ax = _figure(7, 7).add_subplot()
     x = np.asarray(trees["x_m"], dtype=float) - offset_m[0]
     y = np.asarray(trees["y_m"], dtype=float) - offset_m[1]
     dbh = np.asarray(trees["dbh_m"], dtype=float)
@@ -42,7 +41,7 @@ def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0
             continue
         radius = 5 * d if np.isfinite(d) else 0.1
         ax.add_patch(
-            plt.Circle((xi, yi), radius, fill=False, lw=1.5, color=colours.get(s, "tab:red"))
+            Circle((xi, yi), radius, fill=False, lw=1.5, color=colours.get(s, "tab:red"))
         )
         label = f"{int(t)}\n{100 * d:.1f} cm" if np.isfinite(d) else f"{int(t)}\n–"
         ax.annotate(label, (xi, yi), ha="center", va="center", fontsize=6)
@@ -62,13 +61,12 @@ def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0
 
 def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
     """A grid of stem profiles (diameter against height above ground), initial and final."""
-    plt = _pyplot()
     tree_ids = list(tree_ids)
     n = max(len(tree_ids), 1)
     cols = min(6, n)
     rows = math.ceil(n / cols)
     if fig is None:
-        fig = plt.figure(figsize=(2.2 * cols, 2.4 * rows))
+        fig = _figure(2.2 * cols, 2.4 * rows)
     sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
     for k, t in enumerate(tree_ids):
         ax = fig.add_subplot(rows, cols, k + 1)
@@ -79,31 +77,30 @@ def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
         ax.plot(100 * np.clip(d0, 0, 2), z, ".", ms=1.5, color="0.7", label="initial")
         ax.plot(100 * d, z, "-", lw=1.0, color="tab:blue", label="final")
         if np.isfinite(d).any():  # initial fits far off (branches) would squash the profile
-            ax.set_xlim(0, 150 * np.nanmax(d))
+            ax.set_xlim(0, 150 * np.nanpercentile(d, 90))
         ax.set_title(f"tree {int(t)}", fontsize=7)
         ax.tick_params(labelsize=6)
         if k % cols == 0:
             ax.set_ylabel("height (m)", fontsize=6)
         ax.set_xlabel("diameter (cm)", fontsize=6)
-    fig.tight_layout()
+    # fixed margins: tight_layout measures every tick label and costs seconds on a full sheet
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.07, top=0.95, wspace=0.35, hspace=0.6)
     return fig
 
 
 def _save(fig: Any, path: Path) -> Path:
-    plt = _pyplot()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
-    plt.close(fig)
     return path
 
 
 def write_figures(result: Any, folder: str | Path) -> dict[str, Path]:
     """The plot map and the profile sheets of a run; returns ``{"fig_...": path}``."""
-    plt = _pyplot()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
-    fig, ax = plt.subplots(figsize=(7, 7))
+    fig = _figure(7, 7)
+    ax = fig.add_subplot()
     plot_map(
         result.trees, ax=ax, offset_m=(float(result.cloud.offset[0]), float(result.cloud.offset[1]))
     )
