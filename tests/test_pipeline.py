@@ -166,3 +166,21 @@ def test_cli_run_no_trees_says_what_was_measured(tmp_path):
     res = CliRunner().invoke(cli, ["run", str(path), "-o", str(tmp_path / "o"), "--no-figures"])
     assert res.exit_code == 2
     assert "bare.laz" in res.output and "Traceback" not in res.output
+
+
+def test_cli_run_no_ground_and_geographic_inputs_fail_clearly(tmp_path):
+    rng = np.random.default_rng(0)
+    t, z = rng.uniform(0, 2 * np.pi, 20000), rng.uniform(2, 6, 20000)
+    stem_only = np.c_[5e5 + 0.15 * np.cos(t), 4.5e6 + 0.15 * np.sin(t), 600 + z]
+    macif.write_cloud(macif.PointCloud.from_xyz(stem_only), tmp_path / "noground.laz")
+    wkt = 'GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",6378137,298.257223563]],UNIT["degree",0.0174532925199433]]'
+    degrees = np.c_[-3.5 + rng.uniform(0, 3e-4, 20000), 40.6 + rng.uniform(0, 3e-4, 20000), 600 + z]
+    macif.write_cloud(macif.PointCloud.from_xyz(degrees, crs_wkt=wkt), tmp_path / "geo.laz")
+    res = CliRunner().invoke(
+        cli, ["run", str(tmp_path / "noground.laz"), str(tmp_path / "geo.laz"), "-o", str(tmp_path / "o"),
+              "--no-figures", "--workers", "1"],
+    )
+    assert res.exit_code == 2
+    assert "noground.laz: no ground found" in res.output and "height above ground" in res.output
+    assert "geo.laz: coordinates are in a geographic CRS" in res.output
+    assert "Traceback" not in res.output

@@ -130,7 +130,9 @@ def run_batch(
             message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             if not isinstance(exc, MacifError | OSError | ValueError):
                 message = f"{type(exc).__name__}: {message}"
-            logger.error("%s: %s", path, message, exc_info=logger.isEnabledFor(logging.DEBUG))
+            if str(path) not in message and path.name not in message:
+                message = f"{path}: {message}"
+            logger.error("%s", message, exc_info=logger.isEnabledFor(logging.DEBUG))
             outcome.inputs.append(
                 InputOutcome(
                     path, target, "failed", seconds=time.perf_counter() - t0, error=message

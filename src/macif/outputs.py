@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import logging
 import struct
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -136,7 +137,9 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
     ]
     epsg = _epsg_code(crs_wkt)
     crs = f"EPSG:{epsg}" if epsg else crs_wkt
-    with atomic_path(path) as tmp:
+    with atomic_path(path) as tmp, warnings.catch_warnings():
+        # a cloud without a CRS gives a layer without one: say nothing, as for the other outputs
+        warnings.filterwarnings("ignore", message=".*'crs' was not provided", category=UserWarning)
         tmp.unlink()
         ogr_write(
             str(tmp),
