@@ -342,3 +342,11 @@ def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
     if not math.isfinite(rr):
         return np.nan, np.nan, np.nan, np.nan, n_in
     return ra, rb, rr, math.sqrt(_weighted_mse(x, y, wgt, ra, rb, rr) / n_in), n_in
+
+
+@njit(**_JIT)
+def hyper_circle(x, y):  # pragma: no cover - compiled
+    """Hyper circle (a, b, r) of all points ``x, y``: the single-fit path of
+    :func:`macif.fit.algebraic.algebraic_circles` (MACiF's refinements call it thousands of
+    times per stem, where numpy's per-call overhead dominates)."""
+    return _hyper_weighted(x, y, np.ones(len(x)), len(x))

@@ -109,6 +109,11 @@ def algebraic_circles(
 
     Rows whose points are degenerate (collinear, coincident) give NaN.
     """
+    if len(x) == 1 and variant == "hyper" and x.shape[1] >= 3:
+        from ._hyper_rlts_kernel import hyper_circle  # the compiled Hyper fit, same formulas
+
+        a1, b1, r1 = hyper_circle(np.ascontiguousarray(x[0]), np.ascontiguousarray(y[0]))
+        return np.array([a1]), np.array([b1]), np.array([r1])
     moments = _central_moments(x, y)
     if len(x) == 1:  # numpy scalars are several times faster than 1-element arrays
         a, b, r = circles_from_moments(*(np.float64(m[0]) for m in moments), variant)
