@@ -79,6 +79,7 @@ def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
         if np.isfinite(d).any():  # initial fits far off (branches) would squash the profile
             ax.set_xlim(0, 150 * np.nanpercentile(d, 90))
         ax.set_title(f"tree {int(t)}", fontsize=7)
+        ax.locator_params(nbins=3)  # few ticks: tick layout is most of a sheet's drawing time
         ax.tick_params(labelsize=6)
         if k % cols == 0:
             ax.set_ylabel("height (m)", fontsize=6)
