@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import timeit
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -45,13 +46,19 @@ def sections(n_sections: int, n_points: int = 1000) -> list[np.ndarray]:
     return out
 
 
-def median_ms(func, data: list[np.ndarray], repeats: int) -> float:
-    """Median wall time of one call, milliseconds, over ``repeats`` passes over ``data``."""
-    times = []
+def interleaved_medians(funcs: dict[str, Callable[[np.ndarray], object]],
+                        data: list[np.ndarray], repeats: int) -> dict[str, float]:
+    """Median wall time of one call of every function, milliseconds.
+
+    The calls go round-robin (each section through every function in turn, ``repeats`` passes),
+    so a load change on this shared machine slows every function alike and the ratios hold.
+    """
+    times: dict[str, list[float]] = {name: [] for name in funcs}
     for _ in range(repeats):
         for xy in data:
-            times.append(timeit.timeit(lambda xy=xy: func(xy), number=1))
-    return 1e3 * float(np.median(times))
+            for name, func in funcs.items():
+                times[name].append(timeit.timeit(lambda xy=xy, func=func: func(xy), number=1))
+    return {name: 1e3 * float(np.median(t)) for name, t in times.items()}
 
 
 def hyper_rlts_path() -> str:
@@ -74,52 +81,64 @@ print(1e3 * float(np.median(times)))
 """
 
 
-def dendromatics_ms(data: list[np.ndarray], repeats: int, peer: str | None) -> float | None:
-    """Median ms of dendromatics' LS fit: in this process if importable, else in ``peer``.
-
-    dendromatics pins older scipy/laspy, so it usually lives in its own environment; there it is
-    timed in a subprocess on the same sections (saved to a temporary .npy file).
-    """
+def dendromatics_fit() -> Callable[[np.ndarray], object] | None:
+    """3DFin's LS fit on one section, or None when dendromatics is not importable here."""
     try:
         from dendromatics.sections import fit_circle as dendro_fit
     except ImportError:
-        if peer is None:
-            return None
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "sections.npy"
-            np.save(path, np.stack(data))
-            done = subprocess.run([peer, "-c", _PEER_TIMER, str(path), str(repeats)],
-                                  capture_output=True, text=True, check=False)
-        if done.returncode:
-            print(f"dendromatics in {peer} failed: {done.stderr.strip().splitlines()[-1:]}")
-            return None
-        return float(done.stdout.strip())
-    return median_ms(lambda xy: dendro_fit(xy[:, 0], xy[:, 1]), data, repeats)
+        return None
+    return lambda xy: dendro_fit(xy[:, 0], xy[:, 1])
+
+
+def peer_dendromatics_ms(data: list[np.ndarray], repeats: int, peer: str) -> float | None:
+    """Median ms of dendromatics' LS fit timed by ``peer`` (another Python) on the same sections.
+
+    Not interleaved with macif's fits: prefer running this script with a Python that imports both.
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "sections.npy"
+        np.save(path, np.stack(data))
+        done = subprocess.run([peer, "-c", _PEER_TIMER, str(path), str(repeats)],
+                              capture_output=True, text=True, check=False)
+    if done.returncode:
+        print(f"dendromatics in {peer} failed: {done.stderr.strip().splitlines()[-1:]}")
+        return None
+    return float(done.stdout.strip())
 
 
 def speed(repeats: int, peer: str | None = None) -> None:
     data = sections(10)
     fit_circle_hyper_rlts(data[0], rng=0)  # first call: load (or compile) the numba kernel
-    rows = [("macif hyper_rlts (69 it.)", median_ms(lambda xy: fit_circle_hyper_rlts(xy, rng=0),
-                                                   data, repeats)),
-            ("macif hyper_rlts reweight=False", median_ms(
-                lambda xy: fit_circle_hyper_rlts(xy, rng=0, reweight=False), data, repeats)),
-            ("macif lsq", median_ms(fit_circle_lsq, data, repeats))]
-    dendro = dendromatics_ms(data, repeats, peer)
+    funcs: dict[str, Callable[[np.ndarray], object]] = {
+        "macif hyper_rlts (69 it.)": lambda xy: fit_circle_hyper_rlts(xy, rng=0),
+        "macif hyper_rlts reweight=False": lambda xy: fit_circle_hyper_rlts(
+            xy, rng=0, reweight=False),
+        "macif lsq": fit_circle_lsq,
+    }
+    dendro_name = "dendromatics.sections.fit_circle"
+    dendro_fit = dendromatics_fit()
+    if dendro_fit is not None:
+        funcs[dendro_name] = dendro_fit
+    medians = interleaved_medians(funcs, data, repeats)
+    if dendro_fit is None and peer is not None:
+        ms = peer_dendromatics_ms(data, repeats, peer)
+        if ms is not None:
+            medians[dendro_name + " (peer process)"] = ms
+    dendro = next((ms for name, ms in medians.items() if name.startswith(dendro_name)), None)
     if dendro is None:
-        print("dendromatics not importable: pass --peer /tmp/venv-peer/bin/python (an env with "
-              "dendromatics) for the comparison")
-    else:
-        rows.append(("dendromatics.sections.fit_circle", dendro))
-    print(f"\nSpeed: median of {repeats} x {len(data)} calls on 1000-point sections")
+        print("dendromatics not importable: run with a Python that has it (e.g. "
+              "PYTHONPATH=src /tmp/venv-peer/bin/python) or pass --peer PYTHON")
+    print(f"\nSpeed: median of {repeats} x {len(data)} calls on 1000-point sections, "
+          f"{'interleaved' if dendro_fit else 'macif interleaved'}")
     print(f"HyperRLTS path: {hyper_rlts_path()}")
     print(f"{'fit':36s} {'median ms':>10s} {'/ macif lsq':>12s} {'/ dendromatics':>15s}")
-    lsq = rows[2][1]
-    for name, ms in rows:
+    lsq = medians["macif lsq"]
+    for name, ms in medians.items():
         vs_dendro = f"{ms / dendro:15.2f}" if dendro else f"{'-':>15s}"
         print(f"{name:36s} {ms:10.3f} {ms / lsq:12.2f} {vs_dendro}")
-    print(f"HyperRLTS 1000 points, 69 it.: reweight on {rows[0][1]:.3f} ms, "
-          f"off {rows[1][1]:.3f} ms (target <= 1 ms)")
+    on, off = medians["macif hyper_rlts (69 it.)"], medians["macif hyper_rlts reweight=False"]
+    print(f"HyperRLTS 1000 points, 69 it.: reweight on {on:.3f} ms, off {off:.3f} ms "
+          "(target <= 1 ms)")
 
 
 def treescope_sections() -> list[tuple[str, np.ndarray, float]]:

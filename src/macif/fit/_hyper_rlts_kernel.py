@@ -2,10 +2,12 @@
 
 The random triples are drawn by the numpy Generator in :mod:`macif.fit.hyper_rlts`; this module
 does the per-candidate work: residuals to the triple's circle, the h-th smallest by selection, the
-h-subset (ties to the lower point index), its centred moments, the Hyper fit with the Newton
-stopping rules of :func:`macif.fit.algebraic._newton_root_scalar`, and the objective. It mirrors
-:func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) and :func:`macif.robust.robust_z`
-to rounding: sums are sequential here, pairwise in numpy (differences ~1e-16 relative).
+h-subset (ties to the lower point index) gathered into contiguous arrays, its centred moments,
+the Hyper fit with the Newton stopping rules of :func:`macif.fit.algebraic._newton_root_scalar`,
+and the objective. It mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) and
+:func:`macif.robust.robust_z` to rounding: sums run over four fixed accumulators here, pairwise
+in numpy (differences ~1e-16 relative). Loops are written so the compiler vectorises them
+without reassociating anything (no reductions in the residual loops, integer min/max).
 
 ``cache=True`` keeps the machine code in ``__pycache__`` (or numba's user cache directory), so
 only the first call on a machine compiles; ``error_model="numpy"`` gives IEEE results (inf, NaN)
@@ -46,49 +48,59 @@ def _newton_root(a0, a1, a2, a3, a4):  # pragma: no cover - compiled
 
 #: Sums keep their written order (no fastmath reassociation): reassociated SIMD sums depend on
 #: the arrays' memory alignment, so two processes could differ in the last bit, and results
-#: must be identical whichever worker or machine computes them.
-_SUMS: dict[str, object] = {}
+#: must be identical whichever worker or machine computes them. The long sums are instead split
+#: by hand over four accumulators (:func:`_sum4`): a fixed order, and independent dependency
+#: chains the processor overlaps.
 
 
-@njit(**_JIT, **_SUMS)
-def _hyper_weighted(x, y, wgt, n_w):  # pragma: no cover - compiled
-    """Hyper circle (a, b, r) of the points with ``wgt == 1`` (``n_w`` of them); NaN if degenerate.
+@njit(**_JIT)
+def _sum4(x, n):  # pragma: no cover - compiled
+    """Sum of ``x[:n]`` over four accumulators (indices by remainder mod 4), added pairwise."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    for j in range(0, n - 3, 4):
+        s0 += x[j]
+        s1 += x[j + 1]
+        s2 += x[j + 2]
+        s3 += x[j + 3]
+    for j in range(n - n % 4, n):
+        s0 += x[j]
+    return (s0 + s1) + (s2 + s3)
+
+
+@njit(**_JIT)
+def _hyper_points(x, y, n):  # pragma: no cover - compiled
+    """Hyper circle (a, b, r) of the first ``n`` points of ``x, y``; NaN if degenerate.
 
     Mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) on the moments about
-    the subset's centroid.
+    the points' centroid.
     """
-    m = len(x)
-    sx = 0.0
-    sy = 0.0
-    for j in range(m):
-        sx += wgt[j] * x[j]
-        sy += wgt[j] * y[j]
-    xm = sx / n_w
-    ym = sy / n_w
+    xm = _sum4(x, n) / n
+    ym = _sum4(y, n) / n
     sxx = 0.0
     syy = 0.0
     sxy = 0.0
     sxz = 0.0
     syz = 0.0
     szz = 0.0
-    for j in range(m):
+    for j in range(n):
         u = x[j] - xm
         v = y[j] - ym
         z = u * u + v * v
-        wu = wgt[j] * u
-        wv = wgt[j] * v
-        sxx += wu * u
-        syy += wv * v
-        sxy += wu * v
-        sxz += wu * z
-        syz += wv * z
-        szz += wgt[j] * z * z
-    mxx = sxx / n_w
-    myy = syy / n_w
-    mxy = sxy / n_w
-    mxz = sxz / n_w
-    myz = syz / n_w
-    mzz = szz / n_w
+        sxx += u * u
+        syy += v * v
+        sxy += u * v
+        sxz += u * z
+        syz += v * z
+        szz += z * z
+    mxx = sxx / n
+    myy = syy / n
+    mxy = sxy / n
+    mxz = sxz / n
+    myz = syz / n
+    mzz = szz / n
     mz = mxx + myy
     cov_xy = mxx * myy - mxy * mxy
     if cov_xy <= 1e-12 * mz * mz:  # degenerate_scatter
@@ -108,6 +120,46 @@ def _hyper_weighted(x, y, wgt, n_w):  # pragma: no cover - compiled
     if not (math.isfinite(r) and math.isfinite(a) and math.isfinite(b)):
         return np.nan, np.nan, np.nan
     return a + xm, b + ym, r
+
+
+@njit(**_JIT)
+def _sum_squared_residuals(x, y, n, a, b, r, buf):  # pragma: no cover - compiled
+    """Sum of ``(|p - c| - r)**2`` over the first ``n`` points (``buf``: scratch, >= n).
+
+    Two passes: the squared residuals (a loop without a sum, which vectorises), then
+    :func:`_sum4`.
+    """
+    for j in range(n):
+        dx = x[j] - a
+        dy = y[j] - b
+        e = math.sqrt(dx * dx + dy * dy) - r
+        buf[j] = e * e
+    return _sum4(buf, n)
+
+
+@njit(**_JIT)
+def _gather_subset(x, y, values, h, kth, xs, ys):  # pragma: no cover - compiled
+    """Copy to ``xs, ys`` the ``h`` points with the smallest ``values`` (``kth``: the h-th
+    smallest), in index order; ties at ``kth`` go to the lower indices. ``xs, ys``: m + 1."""
+    m = len(x)
+    n = 0
+    for j in range(m):  # branch-free: every point is written, only those kept advance n
+        xs[n] = x[j]
+        ys[n] = y[j]
+        n += values[j] <= kth
+    if n == h:  # no surplus ties (the usual case)
+        return
+    n_tied = h
+    for j in range(m):
+        n_tied -= values[j] < kth
+    n = 0
+    for j in range(m):
+        v = values[j]
+        take = v < kth or (v == kth and n_tied > 0)
+        n_tied -= v == kth and take
+        xs[n] = x[j]
+        ys[n] = y[j]
+        n += take
 
 
 @njit(**_JIT)
@@ -161,19 +213,46 @@ def _count_below(values, t):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
+def _nonnegative_range(values):  # pragma: no cover - compiled
+    """Smallest and largest of non-negative finite ``values`` (at least one).
+
+    Compared as their int64 bit patterns, which order non-negative doubles as their values do:
+    the integer min/max loop vectorises, a float one (NaN rules) does not.
+    """
+    bits = values.view(np.int64)
+    lo = bits[0]
+    top = bits[0]
+    for j in range(len(bits)):
+        b = bits[j]
+        lo = b if b < lo else lo
+        top = b if b > top else top
+    both = np.empty(2, dtype=np.int64)
+    both[0] = lo
+    both[1] = top
+    both_f = both.view(np.float64)
+    return both_f[0], both_f[1]
+
+
+@njit(**_JIT)
 def _kth(values, buf, k):  # pragma: no cover - compiled
-    """The k-th smallest (0-based) of ``values`` (left unchanged; ``buf``: scratch, n + 1).
+    """The k-th smallest (0-based) of ``values`` (left unchanged; ``buf``: scratch, n + 1)."""
+    lo = np.inf
+    top = -np.inf
+    for j in range(len(values)):
+        lo = min(lo, values[j])
+        top = max(top, values[j])
+    return _kth_within(values, buf, k, lo, top)
+
+
+@njit(**_JIT)
+def _kth_within(values, buf, k, lo, top):  # pragma: no cover - compiled
+    """:func:`_kth` given the smallest (``lo``) and largest (``top``) of ``values``.
 
     Narrows a value window ``[lo, hi)`` known to hold it with branch-free counting passes
     (alternately interpolating and bisecting), then selects within the few values left in it
     (:func:`_select`). Exact: the window only decides which values the final selection sees.
     """
     n = len(values)
-    lo = np.inf
-    top = -np.inf
-    for j in range(n):
-        lo = min(lo, values[j])
-        top = max(top, values[j])
     hi = np.inf  # window lo <= v < hi
     n_lo = 0  # values < lo
     n_hi = n  # values < hi
@@ -199,18 +278,6 @@ def _kth(values, buf, k):  # pragma: no cover - compiled
         buf[m] = v
         m += (v >= lo) & (v < hi)
     return _select(buf[:m], k - n_lo)
-
-
-@njit(**_JIT, **_SUMS)
-def _weighted_mse(x, y, wgt, a, b, r):  # pragma: no cover - compiled
-    """Sum of ``wgt * (|p - c| - r)**2``."""
-    s = 0.0
-    for j in range(len(x)):
-        dx = x[j] - a
-        dy = y[j] - b
-        e = math.sqrt(dx * dx + dy * dy) - r
-        s += wgt[j] * (e * e)
-    return s
 
 
 @njit(**_JIT)
@@ -239,7 +306,8 @@ def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
     out = np.empty((k, 4))
     dist = np.empty(m)
     work = np.empty(m + 1)  # +1: branch-free gathers write one past the end
-    wgt = np.empty(m)
+    xs = np.empty(m + 1)
+    ys = np.empty(m + 1)
     for i in range(k):
         ca = seeds[i, 0]
         cb = seeds[i, 1]
@@ -247,28 +315,14 @@ def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
         if not (math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cr)):
             out[i, :] = np.nan
             continue
-        for j in range(m):
+        for j in range(m):  # no reduction in this loop: it vectorises
             dx = x[j] - ca
             dy = y[j] - cb
-            d = abs(math.sqrt(dx * dx + dy * dy) - cr)
-            dist[j] = d
-        kth = _kth(dist, work, h - 1)
-        n_below = 0
-        n_le = 0
-        for j in range(m):
-            n_below += dist[j] < kth
-            n_le += dist[j] <= kth
-        if n_le == h:  # no surplus ties: branch-free weights of d <= kth
-            for j in range(m):
-                wgt[j] = dist[j] <= kth
-        else:  # ties at kth taken in index order
-            n_tied = h - n_below
-            for j in range(m):
-                d = dist[j]
-                take = d < kth or (d == kth and n_tied > 0)
-                n_tied -= d == kth and take
-                wgt[j] = take
-        a, b, r = _hyper_weighted(x, y, wgt, h)
+            dist[j] = abs(math.sqrt(dx * dx + dy * dy) - cr)
+        lo, top = _nonnegative_range(dist)
+        kth = _kth_within(dist, work, h - 1, lo, top)
+        _gather_subset(x, y, dist, h, kth, xs, ys)
+        a, b, r = _hyper_points(xs, ys, h)
         out[i, 0] = a
         out[i, 1] = b
         out[i, 2] = r
@@ -291,7 +345,7 @@ def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
                 n_below += below
             out[i, 3] = (s + (h - n_below) * kth) / h
         else:
-            out[i, 3] = _weighted_mse(x, y, wgt, a, b, r) / h
+            out[i, 3] = _sum_squared_residuals(xs, ys, h, a, b, r, work) / h
     return out
 
 
@@ -330,18 +384,20 @@ def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
     for j in range(n):
         res[j] = abs(res[j] - med)
     spread = 1.4826 * _median(res, buf)
-    wgt = np.empty(n)
+    xs = np.empty(n + 1)
+    ys = np.empty(n + 1)
     n_in = 0
-    for j in range(n):
+    for j in range(n):  # branch-free gather of the inliers, in index order
         z = res[j] / spread if spread > 0 else (np.inf if res[j] > 0 else 0.0)
-        wgt[j] = z <= cutoff
+        xs[n_in] = x[j]
+        ys[n_in] = y[j]
         n_in += z <= cutoff
     if n_in < 3:
         return np.nan, np.nan, np.nan, np.nan, n_in
-    ra, rb, rr = _hyper_weighted(x, y, wgt, n_in)
+    ra, rb, rr = _hyper_points(xs, ys, n_in)
     if not math.isfinite(rr):
         return np.nan, np.nan, np.nan, np.nan, n_in
-    return ra, rb, rr, math.sqrt(_weighted_mse(x, y, wgt, ra, rb, rr) / n_in), n_in
+    return ra, rb, rr, math.sqrt(_sum_squared_residuals(xs, ys, n_in, ra, rb, rr, buf) / n_in), n_in
 
 
 @njit(**_JIT)
@@ -349,4 +405,4 @@ def hyper_circle(x, y):  # pragma: no cover - compiled
     """Hyper circle (a, b, r) of all points ``x, y``: the single-fit path of
     :func:`macif.fit.algebraic.algebraic_circles` (MACiF's refinements call it thousands of
     times per stem, where numpy's per-call overhead dominates)."""
-    return _hyper_weighted(x, y, np.ones(len(x)), len(x))
+    return _hyper_points(x, y, len(x))
