@@ -109,3 +109,51 @@ def test_params_validation_and_record():
     assert MacifParams.from_any({"window": 5}).window == 5
     assert MacifParams().as_dict()["crop_factors"] == [1.1, 1.3, 1.5]
     assert MacifParams.paper().guards == ()
+
+
+def _refine_reference(xy, circle, params):
+    """The refinement in plain numpy, as documented in :func:`macif.continuity._refine`."""
+    from macif.fit.algebraic import algebraic_circles
+    from macif.geometry import circle_iou
+
+    current = tuple(float(v) for v in circle)
+    for band_m in (params.refine_band_m, params.refine_band_m / 2):
+        for _ in range(params.refine_rounds):
+            resid = np.abs(np.hypot(xy[:, 0] - current[0], xy[:, 1] - current[1]) - current[2])
+            inside = np.flatnonzero(resid <= band_m)
+            angle = np.arctan2(xy[inside, 1] - current[1], xy[inside, 0] - current[0])
+            sector = ((angle + np.pi) / (2 * np.pi) * 80).astype(np.int64) % 80
+            counts = np.bincount(sector, minlength=80)
+            cap = max(1, int(np.median(counts[counts > 0]))) if inside.size else 0
+            order = np.lexsort((resid[inside], sector))
+            rank = np.arange(len(order)) - np.searchsorted(sector[order], sector[order])
+            band = xy[inside[order[rank < cap]]]
+            if len(band) < params.min_points:
+                break
+            a, b, r = algebraic_circles(band[None, :, 0] - current[0], band[None, :, 1] - current[1])
+            new = (float(a[0]) + current[0], float(b[0]) + current[1], float(r[0]))
+            if not (np.isfinite(new[2]) and circle_iou(*current, *new) >= params.refine_min_iou):
+                break
+            moved = max(abs(n - c) for n, c in zip(new, current))
+            current = new
+            if moved < 5e-4:
+                break
+    return current
+
+
+def test_refine_equals_the_numpy_reference_and_ignores_a_branch_base():
+    """The compiled refinement gives the documented numpy result on noisy stems with a dense
+    branch base on one side, and that result stays on the stem."""
+    from macif.continuity import _refine
+
+    params = MacifParams()
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        r_true = rng.uniform(0.08, 0.3)
+        stem = circle_points(400, radius_m=r_true, sigma_m=0.004, rng=rng)
+        blob = rng.normal([r_true + 0.03, 0.0], 0.015, (int(rng.integers(50, 400)), 2))
+        xy = np.r_[stem, blob] + rng.uniform(-20, 20, 2)
+        start = (xy[:400, 0].mean() + 0.01, xy[:400, 1].mean(), r_true * 1.08)
+        got = _refine(xy, start, params)
+        assert got == pytest.approx(_refine_reference(xy, start, params), abs=1e-12)
+        assert abs(got[2] - r_true) < 0.01, trial

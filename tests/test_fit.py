@@ -224,7 +224,7 @@ def _hyper_rlts_reference(xy, seed, *, n_iter=69, n_runs=1, reweight=True, mse_o
     sample = local
     if max_points is not None and len(local) > max_points:
         sample = local[np.sort(rng.choice(len(local), max_points, replace=False))]
-    seeds = _draw_triples(sample, n_iter * n_runs, rng)
+    seeds = _draw_triples(sample[:, 0].copy(), sample[:, 1].copy(), n_iter * n_runs, rng)
     h = max(3, math.ceil(0.5 * len(sample)))
     out = []
     for block in np.array_split(np.arange(len(seeds)), n_runs):

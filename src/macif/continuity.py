@@ -47,7 +47,6 @@ from ._typing import FloatArray
 from ._validation import check_choice
 from .errors import InvalidInputError
 from .fit import CircleFit
-from .fit.algebraic import algebraic_circles
 from .fit.hyper_rlts import hyper_rlts_runs
 from .fit.quality import section_quality
 from .geometry import circle_iou
@@ -470,58 +469,34 @@ def _monte_carlo(
     return None
 
 
-def _balanced(
-    xy: FloatArray, circle: Sequence[float], resid: FloatArray, band_m: float
-) -> FloatArray:
-    """Points within ``band_m`` of the circle, at most the median count per 4.5-degree sector.
-
-    In each of 80 sectors the points closest to the circle are kept, so a dense branch base on one
-    side weighs no more than the bark elsewhere.
-    """
-    inside = np.flatnonzero(resid <= band_m)
-    if inside.size == 0:
-        return xy[inside]
-    angle = np.arctan2(xy[inside, 1] - circle[1], xy[inside, 0] - circle[0])
-    sector = ((angle + np.pi) / (2 * np.pi) * 80).astype(np.int64) % 80
-    counts = np.bincount(sector, minlength=80)
-    cap = max(1, int(np.median(counts[counts > 0])))
-    order = np.lexsort((resid[inside], sector))
-    sorted_sector = sector[order]
-    rank = np.arange(len(order)) - np.searchsorted(sorted_sector, sorted_sector, side="left")
-    return xy[inside[order[rank < cap]]]
-
-
 def _refine(
     xy: FloatArray, circle: Sequence[float], params: MacifParams
 ) -> tuple[float, float, float]:
     """Hyper refits on the points within ``refine_band_m`` of the circle, until it settles.
 
-    Then the same with half the band, so branch points near the stem surface drop out. Each
-    sector of the band keeps at most the median number of points (:func:`_balanced`). At most
-    ``refine_rounds`` rounds per band; a band stops when the circle moves less than 0.5 mm, when the band
-    has too few points, or when a refit is not consistent (IoU below ``refine_min_iou`` with the
-    circle it refines: the band jumped to something else). Returns the last consistent circle.
+    Then the same with half the band, so branch points near the stem surface drop out. Each of
+    80 sectors (4.5 degrees) of the band keeps at most the median number of points of the
+    occupied sectors, the closest to the circle, so a dense branch base on one side weighs no
+    more than the bark elsewhere. At most ``refine_rounds`` rounds per band; a band stops when
+    the circle moves less than 0.5 mm, when the band has fewer than ``min_points`` points, or
+    when a refit is not consistent (IoU below ``refine_min_iou`` with the circle it refines: the
+    band jumped to something else). Returns the last consistent circle. Compiled:
+    :func:`macif._continuity_kernel.refine_circle`.
     """
-    current = (float(circle[0]), float(circle[1]), float(circle[2]))
-    for band_m in (params.refine_band_m, params.refine_band_m / 2):
-        for _ in range(params.refine_rounds):
-            resid = np.abs(np.hypot(xy[:, 0] - current[0], xy[:, 1] - current[1]) - current[2])
-            band = _balanced(xy, current, resid, band_m)
-            if len(band) < params.min_points:
-                break
-            a, b, r = algebraic_circles(
-                band[None, :, 0] - current[0], band[None, :, 1] - current[1]
-            )
-            new = (float(a[0]) + current[0], float(b[0]) + current[1], float(r[0]))
-            if not (math.isfinite(new[2]) and _iou(current, new) >= params.refine_min_iou):
-                break
-            moved = max(
-                abs(new[0] - current[0]), abs(new[1] - current[1]), abs(new[2] - current[2])
-            )
-            current = new
-            if moved < 5e-4:
-                break
-    return current
+    from ._continuity_kernel import refine_circle
+
+    a, b, r = refine_circle(
+        np.ascontiguousarray(xy[:, 0]),
+        np.ascontiguousarray(xy[:, 1]),
+        float(circle[0]),
+        float(circle[1]),
+        float(circle[2]),
+        float(params.refine_band_m),
+        int(params.refine_rounds),
+        int(params.min_points),
+        float(params.refine_min_iou),
+    )
+    return float(a), float(b), float(r)
 
 
 def correct_sections(

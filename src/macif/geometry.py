@@ -32,21 +32,38 @@ def circumcircle(
         Centre and radius; NaN where the points are collinear or coincide.
     valid : ndarray of bool, shape (...)
         False for degenerate triples.
+
+    Notes
+    -----
+    Each triple is :func:`_circumcircle`, compiled (:mod:`macif._geometry_kernel`).
     """
-    a = np.asarray(p1, dtype=np.float64)
-    b = np.asarray(p2, dtype=np.float64) - a
-    c = np.asarray(p3, dtype=np.float64) - a
-    cross = b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0]
-    b2 = b[..., 0] ** 2 + b[..., 1] ** 2
-    c2 = c[..., 0] ** 2 + c[..., 1] ** 2
-    scale = np.sqrt(b2 * c2)
-    valid = np.abs(cross) > COLLINEAR_TOLERANCE * np.where(scale > 0, scale, np.inf)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d = np.where(valid, 2.0 * cross, np.nan)
-        ux = (c[..., 1] * b2 - b[..., 1] * c2) / d
-        uy = (b[..., 0] * c2 - c[..., 0] * b2) / d
-    radius = np.hypot(ux, uy)
-    return a[..., 0] + ux, a[..., 1] + uy, radius, valid
+    from ._geometry_kernel import circumcircles
+
+    a, b, c = np.broadcast_arrays(*(np.asarray(p, dtype=np.float64) for p in (p1, p2, p3)))
+    shape = a.shape[:-1]
+    flat = [np.ascontiguousarray(p.reshape(-1, 2)[:, i]) for p in (a, b, c) for i in (0, 1)]
+    x, y, radius, valid = circumcircles(*flat)
+    return x.reshape(shape), y.reshape(shape), radius.reshape(shape), valid.reshape(shape)
+
+
+def _circumcircle(
+    x1: float, y1: float, x2: float, y2: float, x3: float, y3: float
+) -> tuple[float, float, float, bool]:
+    """Centre, radius and validity of the circle through three points, in plain floats.
+
+    Degenerate (collinear or coincident, :data:`COLLINEAR_TOLERANCE`) triples give NaN, False.
+    """
+    bx, by = x2 - x1, y2 - y1
+    cx, cy = x3 - x1, y3 - y1
+    cross = bx * cy - by * cx
+    b2 = bx * bx + by * by
+    c2 = cx * cx + cy * cy
+    scale = math.sqrt(b2 * c2)
+    if not (scale > 0 and abs(cross) > COLLINEAR_TOLERANCE * scale):
+        return math.nan, math.nan, math.nan, False
+    ux = (cy * b2 - by * c2) / (2.0 * cross)
+    uy = (bx * c2 - cx * b2) / (2.0 * cross)
+    return x1 + ux, y1 + uy, math.hypot(ux, uy), True
 
 
 def circle_iou(

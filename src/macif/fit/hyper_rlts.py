@@ -28,7 +28,7 @@ import numpy.typing as npt
 from .._typing import FloatArray, RNGLike
 from .._validation import check_choice, check_xy
 from ..errors import InvalidInputError
-from ..geometry import circumcircle
+from ..geometry import _circumcircle
 from ._result import CircleFit
 
 METHOD = "hyper_rlts"
@@ -52,27 +52,26 @@ def n_iterations(
     return math.ceil(math.log(1 - probability) / math.log(1 - p_clean))
 
 
-def _draw_triples(local: FloatArray, n_iter: int, rng: np.random.Generator) -> FloatArray:
+def _draw_triples(
+    x: FloatArray, y: FloatArray, n_iter: int, rng: np.random.Generator
+) -> FloatArray:
     """Up to ``n_iter`` non-degenerate random triples' circumcircles, shape (k, 3): x, y, r.
 
     Degenerate triples (repeated index, collinear) are redrawn and not counted, with at most
     ``10 * n_iter`` draws in total.
     """
-    n = len(local)
+    from .._geometry_kernel import triple_circles
+
     found: list[FloatArray] = []
     n_found = 0
     n_drawn = 0
     while n_found < n_iter and n_drawn < 10 * n_iter:
         batch = max(2 * (n_iter - n_found), 8)
-        idx = rng.integers(0, n, size=(batch, 3))
+        good = triple_circles(x, y, rng.integers(0, len(x), size=(batch, 3)))
         n_drawn += batch
-        distinct = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
-        corners = local[idx[distinct]]  # (k, 3, 2)
-        cx, cy, r, valid = circumcircle(corners[:, 0], corners[:, 1], corners[:, 2])
-        good = np.column_stack([cx, cy, r])[valid]
         found.append(good)
         n_found += len(good)
-    circles = np.concatenate(found) if found else np.empty((0, 3))
+    circles = found[0] if len(found) == 1 else np.concatenate(found)
     return circles[:n_iter]
 
 
@@ -177,9 +176,9 @@ def hyper_rlts_runs(
     origin = (float(x_all.mean()), float(y_all.mean()))
     x_all -= origin[0]
     y_all -= origin[1]
-    local = np.column_stack((x_all, y_all))
     if n == 3:
-        cx, cy, r, valid = circumcircle(local[0], local[1], local[2])
+        corners = (float(v) for pair in zip(x_all, y_all) for v in pair)
+        cx, cy, r, valid = _circumcircle(*corners)
         if not valid:
             return [CircleFit.failure(METHOD, n, "the 3 points are collinear")] * n_runs
         fit = CircleFit(
@@ -193,12 +192,12 @@ def hyper_rlts_runs(
         )
         return [fit] * n_runs
     # the LTS search runs on at most max_points of the points; the reweighting step uses all
-    x, y, sample = x_all, y_all, local
+    x, y = x_all, y_all
     if max_points is not None and n > max_points:
         keep = np.sort(rng.choice(n, int(max_points), replace=False))
-        x, y, sample = x_all[keep], y_all[keep], local[keep]
-    m = len(sample)
-    seeds = _draw_triples(sample, n_iter * n_runs, rng)
+        x, y = x_all[keep], y_all[keep]
+    m = len(x)
+    seeds = _draw_triples(x, y, n_iter * n_runs, rng)
     if len(seeds) == 0:
         return [
             CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
@@ -230,9 +229,7 @@ def hyper_rlts_runs(
             if n_inliers >= 3 and math.isfinite(rr):  # else keep the LTS circle
                 ca, cb, cr, rmse = ra, rb, rr, rrmse
                 quality["n_inliers"] = float(n_inliers)
-        fits.append(
-            CircleFit(ca + origin[0], cb + origin[1], cr, rmse, n, METHOD, quality=quality)
-        )
+        fits.append(CircleFit(ca + origin[0], cb + origin[1], cr, rmse, n, METHOD, quality=quality))
     return fits
 
 
