@@ -472,3 +472,27 @@ def test_3dfin_clustering_of_dense_sections_is_bounded_and_keeps_the_stem():
     assert len(biggest) == len(branch)  # the branch is one cluster, apart from the stem ring
     ring = largest_cluster(stem, 0.02)  # exact path
     assert len(ring) == len(stem)
+
+
+def test_section_quality_equals_a_numpy_reference():
+    """The compiled quality values equal the documented rules written in numpy."""
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        n = int(rng.integers(5, 2000))
+        xy = rng.normal(0, 0.15, (n, 2)) + rng.uniform(-1e3, 1e3, 2)
+        a, b = xy.mean(axis=0) + rng.normal(0, 0.03, 2)
+        r = rng.uniform(0.05, 0.3)
+        dx, dy = xy[:, 0] - a, xy[:, 1] - b
+        d, angle = np.hypot(dx, dy), np.arctan2(dx, dy)
+
+        def occupied(t, k):
+            return len(np.unique(np.floor(t / (2 * np.pi / k)).astype(np.int64) % k))
+
+        band = (d >= 0.8 * r) & (d <= 1.2 * r)
+        n_cci = int(np.clip(band.sum() // 3, 8, 80))
+        expected = {
+            "sector_occupancy_pct": 100 * occupied(angle[np.abs(d - r) < 0.02], 16) / 16,
+            "inner_points": float((d < 0.5 * r).sum()),
+            "arc_coverage": occupied(angle[band], n_cci) / n_cci,
+        }
+        assert section_quality(xy, a, b, r) == pytest.approx(expected, abs=1e-12)

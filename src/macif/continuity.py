@@ -379,31 +379,40 @@ class _Chain:
     """The growing reference chain of one propagation direction; gives predictions."""
 
     def __init__(self, z: FloatArray, circles: FloatArray, params: MacifParams) -> None:
-        self.z = list(z)
-        self.c = [tuple(c) for c in circles]
+        self.n = len(z)
+        self._z = np.empty(self.n + 64)  # grown by doubling
+        self._c = np.empty((self.n + 64, 3))
+        self._z[: self.n] = z
+        self._c[: self.n] = circles
         self.params = params
 
     @property
     def last(self) -> tuple[float, float, float]:
-        return self.c[-1]  # type: ignore[return-value]
+        a, b, r = self._c[self.n - 1]
+        return float(a), float(b), float(r)
 
     def append(self, z: float, circle: tuple[float, float, float]) -> None:
-        self.z.append(z)
-        self.c.append(circle)
+        if self.n == len(self._z):
+            self._z = np.resize(self._z, 2 * self.n)
+            self._c = np.resize(self._c, (2 * self.n, 3))
+        self._z[self.n] = z
+        self._c[self.n] = circle
+        self.n += 1
 
     def predict(self, z: float) -> tuple[float, float, float]:
         """Centre and radius at height ``z``: the median of the last ``window`` circles plus the
-        slope over the last ``prediction_span_m``."""
-        zs = np.asarray(self.z)
-        cs = np.asarray(self.c)
-        recent = slice(max(0, len(zs) - self.params.window), len(zs))
+        least-squares slope over the last ``prediction_span_m``."""
+        zs = self._z[: self.n]
+        cs = self._c[: self.n]
+        recent = slice(max(0, self.n - self.params.window), self.n)
         span = np.abs(zs - zs[-1]) <= self.params.prediction_span_m
-        z_bar = float(zs[recent].mean())
-        out = []
-        for m in range(3):
-            slope = _line(zs[span], cs[span, m])[1]
-            out.append(float(np.median(cs[recent, m]) + slope * (z - z_bar)))
-        return out[0], out[1], max(out[2], 1e-6)
+        z_span, c_span = zs[span], cs[span]
+        slope = np.zeros(3)
+        if len(z_span) >= 2 and np.ptp(z_span) > 0:  # as _line, for the three columns at once
+            dz = z_span - z_span.mean()
+            slope = dz @ (c_span - c_span.mean(axis=0)) / (dz @ dz)
+        out = np.median(cs[recent], axis=0) + slope * (z - float(zs[recent].mean()))
+        return float(out[0]), float(out[1]), max(float(out[2]), 1e-6)
 
 
 def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -131,6 +132,23 @@ def _section_rng(entropy: int, stream: int, key: int) -> np.random.Generator:
     return np.random.default_rng(
         np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET))
     )
+
+
+class _LazySectionRngs(Sequence[np.random.Generator]):
+    """Every section's generator of one stream, created when first used (most sections never
+    need their Monte Carlo generator, and creating one costs ~30 us)."""
+
+    def __init__(self, entropy: int, stream: int, keys: npt.NDArray[np.int64]) -> None:
+        self._entropy, self._stream, self._keys = entropy, stream, keys
+        self._made: dict[int, np.random.Generator] = {}
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def __getitem__(self, i: int) -> np.random.Generator:  # type: ignore[override]
+        if i not in self._made:
+            self._made[i] = _section_rng(self._entropy, self._stream, int(self._keys[i]))
+        return self._made[i]
 
 
 def estimate_axis(
@@ -445,7 +463,7 @@ def fit_stem(
             section_quality(xy, *c)["arc_coverage"] if ok else np.nan
             for xy, c, ok in zip(sections_xy, init, init_ok)
         ])  # fmt: skip
-        rngs = [_section_rng(seed, _STREAM_MC, int(k)) for k in keys]
+        rngs = _LazySectionRngs(seed, _STREAM_MC, keys)
         corr = correct_sections(
             sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=mparams
         )

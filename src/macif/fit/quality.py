@@ -21,7 +21,6 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from .._typing import FloatArray
 from .._validation import check_xy
 
 #: FSCT's circumferential completeness index: 80 sectors of 4.5 degrees ...
@@ -31,12 +30,6 @@ CCI_POINTS_PER_SECTOR = 3
 CCI_MIN_SECTORS = 8
 #: ... counting points with 0.8 R <= d <= 1.2 R.
 CCI_BAND = (0.8, 1.2)
-
-
-def _occupied_sectors(angle_rad: FloatArray, n_sectors: int) -> int:
-    """Number of distinct sectors of ``2 pi / n_sectors`` hit by the angles."""
-    sector = np.floor(angle_rad / (2 * np.pi / n_sectors)).astype(np.int64) % n_sectors
-    return int(np.count_nonzero(np.bincount(sector, minlength=n_sectors)))
 
 
 def section_quality(
@@ -89,23 +82,28 @@ def section_quality(
     >>> q["sector_occupancy_pct"], q["inner_points"], round(q["arc_coverage"], 3)
     (56.25, 0.0, 0.533)
     """
+    from ._quality_kernel import quality_values
+
     pts = check_xy(xy)
     if not (math.isfinite(radius_m) and radius_m > 0 and math.isfinite(x_m) and math.isfinite(y_m)):
         nan = math.nan
         return {"sector_occupancy_pct": nan, "inner_points": nan, "arc_coverage": nan}
-    dx = pts[:, 0] - x_m
-    dy = pts[:, 1] - y_m
-    d = np.hypot(dx, dy)
-    angle = np.arctan2(dx, dy)
-    ring = (d > radius_m - width_m) & (d < radius_m + width_m)
-    band = (d >= CCI_BAND[0] * radius_m) & (d <= CCI_BAND[1] * radius_m)
-    n_band = int(np.count_nonzero(band))
-    n_cci = int(np.clip(n_band // CCI_POINTS_PER_SECTOR, CCI_MIN_SECTORS, CCI_SECTORS))
-    return {
-        "sector_occupancy_pct": 100.0 * _occupied_sectors(angle[ring], n_sectors) / n_sectors,
-        "inner_points": float(np.count_nonzero(d < times_r * radius_m)),
-        "arc_coverage": _occupied_sectors(angle[band], n_cci) / n_cci,
-    }
+    occupancy, inner, coverage = quality_values(
+        np.ascontiguousarray(pts[:, 0]),
+        np.ascontiguousarray(pts[:, 1]),
+        float(x_m),
+        float(y_m),
+        float(radius_m),
+        int(n_sectors),
+        float(width_m),
+        float(times_r),
+        CCI_BAND[0],
+        CCI_BAND[1],
+        CCI_POINTS_PER_SECTOR,
+        CCI_MIN_SECTORS,
+        CCI_SECTORS,
+    )
+    return {"sector_occupancy_pct": occupancy, "inner_points": inner, "arc_coverage": coverage}
 
 
 __all__ = ["CCI_BAND", "CCI_SECTORS", "section_quality"]

@@ -1,0 +1,54 @@
+"""Compiled (numba) loop of :func:`macif.fit.quality.section_quality`.
+
+A stem fit asks for the quality of several circles of every section (the initial fit, MACiF's
+candidates, the final circle): a few thousand calls per tree, where numpy's per-call overhead
+dominated. Imported on first use, so ``import macif`` does not load numba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._hyper_rlts_kernel import _JIT
+
+
+@njit(**_JIT)
+def _sector(angle, n_sectors):  # pragma: no cover - compiled
+    """Sector index of ``angle`` among ``n_sectors`` equal sectors (taken modulo the count)."""
+    return np.int64(math.floor(angle / (2 * math.pi / n_sectors))) % n_sectors
+
+
+@njit(**_JIT)
+def quality_values(
+    x, y, a, b, r, n_sectors, width_m, times_r, band_lo, band_hi, per_sector, min_cci, max_cci
+):  # pragma: no cover - compiled
+    """Sector occupancy (%), inner points and arc coverage of the circle (a, b, r) over ``x, y``.
+
+    The parameters and rules are those of :func:`macif.fit.quality.section_quality`.
+    """
+    n = len(x)
+    dist = np.empty(n)
+    angle = np.empty(n)
+    ring_hit = np.zeros(n_sectors, dtype=np.bool_)
+    n_band = 0
+    n_inner = 0
+    for j in range(n):
+        dx = x[j] - a
+        dy = y[j] - b
+        d = math.hypot(dx, dy)
+        t = math.atan2(dx, dy)  # 3DFin's angle convention (x and y swapped)
+        dist[j] = d
+        angle[j] = t
+        if r - width_m < d < r + width_m:
+            ring_hit[_sector(t, n_sectors)] = True
+        n_band += band_lo * r <= d <= band_hi * r
+        n_inner += d < times_r * r
+    n_cci = min(max(n_band // per_sector, min_cci), max_cci)
+    band_hit = np.zeros(n_cci, dtype=np.bool_)
+    for j in range(n):
+        if band_lo * r <= dist[j] <= band_hi * r:
+            band_hit[_sector(angle[j], n_cci)] = True
+    return 100.0 * ring_hit.sum() / n_sectors, float(n_inner), band_hit.sum() / n_cci
