@@ -49,7 +49,7 @@ from .errors import InvalidInputError
 from .fit import CircleFit
 from .fit.hyper_rlts import hyper_rlts_runs
 from .fit.quality import section_quality
-from .geometry import circle_iou
+from .geometry import _disc_iou
 from .robust import robust_z
 
 logger = logging.getLogger(__name__)
@@ -411,12 +411,18 @@ class _Chain:
         if len(z_span) >= 2 and np.ptp(z_span) > 0:  # as _line, for the three columns at once
             dz = z_span - z_span.mean()
             slope = dz @ (c_span - c_span.mean(axis=0)) / (dz @ dz)
-        out = np.median(cs[recent], axis=0) + slope * (z - float(zs[recent].mean()))
+        last = np.sort(cs[recent], axis=0)
+        k = len(last)
+        median = (last[(k - 1) // 2] + last[k // 2]) / 2  # np.median's values, without its overhead
+        out = median + slope * (z - float(zs[recent].sum()) / k)
         return float(out[0]), float(out[1]), max(float(out[2]), 1e-6)
 
 
 def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:
-    return float(circle_iou(c1[0], c1[1], c1[2], c2[0], c2[1], c2[2]))
+    """:func:`macif.geometry.circle_iou` of two (x, y, r) circles."""
+    return _disc_iou(
+        float(c1[0]), float(c1[1]), float(c1[2]), float(c2[0]), float(c2[1]), float(c2[2])
+    )
 
 
 def _plausible(

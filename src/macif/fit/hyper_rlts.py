@@ -173,7 +173,7 @@ def hyper_rlts_runs(
     # array costs more than the whole rest of this set-up)
     x_all = pts[:, 0].copy()
     y_all = pts[:, 1].copy()
-    origin = (float(x_all.mean()), float(y_all.mean()))
+    origin = (float(x_all.sum()) / n, float(y_all.sum()) / n)  # = .mean(), without its overhead
     x_all -= origin[0]
     y_all -= origin[1]
     if n == 3:
