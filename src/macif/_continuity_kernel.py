@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .fit._hyper_rlts_kernel import _JIT, _hyper_points
+from .fit._hyper_rlts_kernel import _JIT, _hyper_points, _shell_sort
 from .geometry import _disc_iou
 
 #: Angular sectors of the balanced band (4.5 degrees each).
@@ -27,6 +27,19 @@ BAND_SECTORS = 80
 SETTLED_M = 5e-4
 
 _disc_iou_compiled = njit(**_JIT)(_disc_iou)
+
+
+@njit(**_JIT)
+def _stable_sort_by(idx, key):  # pragma: no cover - compiled
+    """Sort the indices ``idx`` in place by ``key[idx]``, equal keys keeping their order
+    (insertion sort: a sector holds a few dozen points)."""
+    for i in range(1, len(idx)):
+        v = idx[i]
+        j = i
+        while j > 0 and key[idx[j - 1]] > key[v]:
+            idx[j] = idx[j - 1]
+            j -= 1
+        idx[j] = v
 
 
 @njit(**_JIT)
@@ -56,7 +69,8 @@ def _balanced_band(x, y, a, b, r, band_m, xs, ys):  # pragma: no cover - compile
         s = np.int64((angle + math.pi) / (2 * math.pi) * BAND_SECTORS) % BAND_SECTORS
         sector[i] = s
         counts[s] += 1
-    occupied = np.sort(counts[counts > 0])
+    occupied = counts[counts > 0]
+    _shell_sort(occupied)
     k = len(occupied)
     cap = max(1, int((occupied[(k - 1) // 2] + occupied[k // 2]) / 2))
     starts = np.zeros(BAND_SECTORS + 1, dtype=np.int64)
@@ -73,7 +87,8 @@ def _balanced_band(x, y, a, b, r, band_m, xs, ys):  # pragma: no cover - compile
         members = by_sector[starts[s] : starts[s + 1]]
         if len(members) == 0:
             continue
-        closest = members[np.argsort(resid[members], kind="mergesort")]
+        closest = members.copy()
+        _stable_sort_by(closest, resid)
         for i in closest[:cap]:
             j = inside[i]
             xs[n_out] = x[j] - a

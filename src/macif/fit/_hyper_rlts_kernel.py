@@ -162,6 +162,25 @@ def _gather_subset(x, y, values, h, kth, xs, ys):  # pragma: no cover - compiled
         n += take
 
 
+#: Shell sort gaps (Ciura), largest first.
+_GAPS = (701, 301, 132, 57, 23, 10, 4, 1)
+
+
+@njit(**_JIT)
+def _shell_sort(a):  # pragma: no cover - compiled
+    """Sort ``a`` in place (Shell sort: a few lines, where ``np.sort`` takes seconds to
+    compile)."""
+    n = len(a)
+    for gap in _GAPS:
+        for i in range(gap, n):
+            v = a[i]
+            j = i
+            while j >= gap and a[j - gap] > v:
+                a[j] = a[j - gap]
+                j -= gap
+            a[j] = v
+
+
 @njit(**_JIT)
 def _select(work, k):  # pragma: no cover - compiled
     """The k-th smallest (0-based) of ``work`` (reordered in place): quickselect, median of 3.
@@ -174,7 +193,7 @@ def _select(work, k):  # pragma: no cover - compiled
     while hi > lo:
         budget -= 1
         if budget == 0:
-            work[lo : hi + 1] = np.sort(work[lo : hi + 1])
+            _shell_sort(work[lo : hi + 1])
             return work[k]
         mid = (lo + hi) >> 1
         a = work[lo]
