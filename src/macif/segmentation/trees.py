@@ -39,9 +39,6 @@ CROWN_BIN_M = 0.5
 CROWN_SHARE = 0.5
 #: This many empty bins in a row end the stem too (an occluded gap of 1.5 m).
 MAX_EMPTY_BINS = 3
-#: Distance matrix entries (points x stems) computed at once.
-CHUNK_ENTRIES = 4_000_000
-
 
 @dataclass(frozen=True)
 class TreeSegmentation:
@@ -75,23 +72,15 @@ class TreeSegmentation:
 
 
 def _nearest_axis(xyz: FloatArray, stems: list[StemAxis]) -> tuple[np.ndarray, FloatArray]:
-    """Index of the nearest axis of every point and its horizontal distance, metres."""
+    """Index of the nearest axis of every point and its horizontal distance, metres (at the
+    point's elevation; compiled: :func:`macif.segmentation._trees_kernel.nearest_axis`)."""
+    from ._trees_kernel import nearest_axis
+
     origin = np.array([[s.x_m, s.y_m, s.z_m] for s in stems])
     direction = np.array([s.direction for s in stems])
     slope = direction[:, :2] / direction[:, 2:3]  # planar shift per metre of elevation
-    nearest = np.empty(len(xyz), dtype=np.intp)
-    distance = np.empty(len(xyz))
-    step = max(1, CHUNK_ENTRIES // len(stems))
-    for start in range(0, len(xyz), step):
-        chunk = xyz[start : start + step]
-        rise = chunk[:, 2:3] - origin[None, :, 2]
-        dx = chunk[:, 0:1] - (origin[None, :, 0] + rise * slope[None, :, 0])
-        dy = chunk[:, 1:2] - (origin[None, :, 1] + rise * slope[None, :, 1])
-        d2 = dx * dx + dy * dy
-        best = np.argmin(d2, axis=1)
-        nearest[start : start + step] = best
-        distance[start : start + step] = np.sqrt(d2[np.arange(len(chunk)), best])
-    return nearest, distance
+    columns = [np.ascontiguousarray(v) for v in (*xyz.T, *origin.T, *slope.T)]
+    return nearest_axis(*columns)  # type: ignore[no-any-return]
 
 
 def _stem_top(hag: FloatArray, distance: FloatArray, stem: StemAxis, top_m: float) -> float:
