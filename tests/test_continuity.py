@@ -174,3 +174,20 @@ def test_compiled_sorts_match_numpy():
         expected = idx[np.argsort(a[idx], kind="stable")]
         _stable_sort_by(idx, a)
         np.testing.assert_array_equal(idx, expected)
+
+
+def test_prediction_radius_slope_is_bounded():
+    """The taper prediction keeps the radius level by default; None follows the fitted slope."""
+    from macif.continuity import _Chain
+
+    z = 0.9 + 0.035 * np.arange(10)
+    circles = np.c_[np.zeros(10), 0.01 * (z - 0.9), 0.2 - 0.2 * (z - 0.9)]  # steep, as noise
+    level = _Chain(z, circles, MacifParams()).predict(2.0)
+    free = _Chain(z, circles, MacifParams(max_radius_slope=None)).predict(2.0)  # radius floor 1e-6
+    assert level[2] == pytest.approx(np.median(circles[:, 2]))
+    assert _Chain(z, circles, MacifParams(max_radius_slope=None)).predict(1.5)[2] == pytest.approx(
+        0.2 - 0.2 * (1.5 - 0.9)
+    )
+    assert level[1] == pytest.approx(free[1]) == pytest.approx(0.01 * (2.0 - 0.9))
+    with pytest.raises(InvalidInputError, match="max_radius_slope"):
+        MacifParams(max_radius_slope=-0.1)

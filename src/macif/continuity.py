@@ -136,6 +136,13 @@ class MacifParams:
     prediction_span_m : float, default=1.0
         Height span of the last reference circles whose radius slope gives the taper prediction,
         metres; the level is the median of the last ``window`` reference circles.
+    max_radius_slope : float or None, default=0.0
+        Largest magnitude of the radius slope of the taper prediction, metres of radius per
+        metre of height (None: unbounded). The default 0 predicts the radius level (the median
+        of the last ``window`` circles, which follows the taper as the chain grows): a slope
+        fitted over a few sparse, noisy sections extrapolates into nonsense across a run of
+        carried sections (synthetic UAV-like stems, DBH mean absolute error 3.74 cm unbounded,
+        1.45 cm level; unchanged on the other synthetic kinds) [not in the paper].
     max_carried : int, default=30
         Propagation in a direction stops after this many consecutive carried sections (about
         1 m: the crown or the stem top is reached); the sections beyond are "failed" [not in the
@@ -176,6 +183,7 @@ class MacifParams:
     radius_tolerance_m: float = 0.005
     min_arc_coverage: float = 0.25
     prediction_span_m: float = 1.0
+    max_radius_slope: float | None = 0.0
     max_carried: int = 30
     refine: bool = True
     refine_band_m: float = 0.02
@@ -197,6 +205,10 @@ class MacifParams:
         if not self.crop_factors or min(self.crop_factors) <= 0:
             raise InvalidInputError(
                 f"crop_factors must be positive numbers, got {self.crop_factors!r}"
+            )
+        if self.max_radius_slope is not None and not self.max_radius_slope >= 0:
+            raise InvalidInputError(
+                f"max_radius_slope must be >= 0 or None, got {self.max_radius_slope!r}"
             )
         if not 0 < self.iou_threshold <= 1:
             raise InvalidInputError(f"iou_threshold must be in (0, 1], got {self.iou_threshold!r}")
@@ -401,7 +413,8 @@ class _Chain:
 
     def predict(self, z: float) -> tuple[float, float, float]:
         """Centre and radius at height ``z``: the median of the last ``window`` circles plus the
-        least-squares slope over the last ``prediction_span_m``."""
+        least-squares slope over the last ``prediction_span_m`` (the radius slope bounded by
+        ``max_radius_slope``)."""
         zs = self._z[: self.n]
         cs = self._c[: self.n]
         recent = slice(max(0, self.n - self.params.window), self.n)
@@ -411,6 +424,9 @@ class _Chain:
         if len(z_span) >= 2 and np.ptp(z_span) > 0:  # as _line, for the three columns at once
             dz = z_span - z_span.mean()
             slope = dz @ (c_span - c_span.mean(axis=0)) / (dz @ dz)
+            if self.params.max_radius_slope is not None:
+                bound = self.params.max_radius_slope
+                slope[2] = min(max(slope[2], -bound), bound)
         last = np.sort(cs[recent], axis=0)
         k = len(last)
         median = (last[(k - 1) // 2] + last[k // 2]) / 2  # np.median's values, without its overhead
