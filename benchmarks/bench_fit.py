@@ -47,17 +47,22 @@ def sections(n_sections: int, n_points: int = 1000) -> list[np.ndarray]:
 
 
 def interleaved_medians(funcs: dict[str, Callable[[np.ndarray], object]],
-                        data: list[np.ndarray], repeats: int) -> dict[str, float]:
+                        data: list[np.ndarray], repeats: int, rounds: int = 10) -> dict[str, float]:
     """Median wall time of one call of every function, milliseconds.
 
-    The calls go round-robin (each section through every function in turn, ``repeats`` passes),
-    so a load change on this shared machine slows every function alike and the ratios hold.
+    The functions take turns in ``rounds`` rounds, each running ``repeats / rounds`` passes over
+    the sections in a block: a load change on this shared machine slows every function alike,
+    and within a block the caches are warm as in real use (a stem fit calls one method on
+    hundreds of sections in a row; alternating call by call would charge every function with
+    the others' cache misses).
     """
     times: dict[str, list[float]] = {name: [] for name in funcs}
-    for _ in range(repeats):
-        for xy in data:
-            for name, func in funcs.items():
-                times[name].append(timeit.timeit(lambda xy=xy, func=func: func(xy), number=1))
+    per_round = max(1, repeats // rounds)
+    for _ in range(rounds):
+        for name, func in funcs.items():
+            for _ in range(per_round):
+                for xy in data:
+                    times[name].append(timeit.timeit(lambda xy=xy, func=func: func(xy), number=1))
     return {name: 1e3 * float(np.median(t)) for name, t in times.items()}
 
 
@@ -129,7 +134,7 @@ def speed(repeats: int, peer: str | None = None) -> None:
         print("dendromatics not importable: run with a Python that has it (e.g. "
               "PYTHONPATH=src /tmp/venv-peer/bin/python) or pass --peer PYTHON")
     print(f"\nSpeed: median of {repeats} x {len(data)} calls on 1000-point sections, "
-          f"{'interleaved' if dendro_fit else 'macif interleaved'}")
+          f"{'all' if dendro_fit else 'macif fits'} taking turns in 10 rounds")
     print(f"HyperRLTS path: {hyper_rlts_path()}")
     print(f"{'fit':36s} {'median ms':>10s} {'/ macif lsq':>12s} {'/ dendromatics':>15s}")
     lsq = medians["macif lsq"]
