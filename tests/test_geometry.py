@@ -123,3 +123,10 @@ def test_circle_iou_scalar_path_equals_vector_path():
     np.testing.assert_allclose(scalar, vector, rtol=1e-12, atol=1e-15)
     assert np.count_nonzero((vector > 0) & (vector < 1)) > 0
     assert math.isnan(float(circle_iou(0.0, 0.0, math.nan, 0.0, 0.0, 1.0)))
+
+
+def test_circle_iou_of_nearly_concentric_discs():
+    """Centres a denormal apart (found by hypothesis) are concentric, scalar and vectorised."""
+    assert float(circle_iou(0, 0, 0.1, 5e-324, 0, 0.1)) == 1.0
+    np.testing.assert_array_equal(circle_iou([0.0], [0.0], [0.1], [5e-324], [0.0], [0.1]), [1.0])
+    assert float(circle_iou(0, 0, 0.2, 1e-300, 0, 0.1)) == pytest.approx(0.25)

@@ -14,6 +14,9 @@ from ._typing import FloatArray
 
 #: Relative size below which three points count as collinear (|cross| / (|p2-p1| |p3-p1|)).
 COLLINEAR_TOLERANCE = 1e-10
+#: Centre distance, relative to the larger radius, below which two discs count as concentric
+#: (the lens formula divides by the distance; the IoU changes by less than this there).
+CONCENTRIC_TOLERANCE = 1e-12
 
 
 def circumcircle(
@@ -96,7 +99,7 @@ def circle_iou(
     r1s = np.where(ok, r1, 1.0)
     r2s = np.where(ok, r2, 1.0)
     ds = np.where(ok, d, 0.0)
-    contained = ds <= np.abs(r1s - r2s)
+    contained = (ds <= np.abs(r1s - r2s)) | (ds <= CONCENTRIC_TOLERANCE * np.maximum(r1s, r2s))
     disjoint = ds >= r1s + r2s
     partial = ~contained & ~disjoint
     dp = np.where(partial, ds, 1.0)
@@ -119,7 +122,7 @@ def _disc_iou(x1: float, y1: float, r1: float, x2: float, y2: float, r2: float) 
     d = math.hypot(x1 - x2, y1 - y2)
     if not (r1 > 0 and r2 > 0 and math.isfinite(r1) and math.isfinite(r2) and math.isfinite(d)):
         return math.nan
-    if d <= abs(r1 - r2):
+    if d <= abs(r1 - r2) or d <= CONCENTRIC_TOLERANCE * max(r1, r2):
         inter = math.pi * min(r1, r2) ** 2
     elif d >= r1 + r2:
         inter = 0.0
