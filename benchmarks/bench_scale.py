@@ -158,15 +158,18 @@ def _compare(results: dict) -> None:
     def trees(name: str):
         return _table(Path(results[name]["dir"]) / "trees.csv")
 
-    if "untiled" in results and "tiled1" in results:
-        u, t = trees("untiled"), trees("tiled1")
+    untiled = next((name for name in ("untiled", "untiled2") if name in results), None)
+    tiled = next((name for name in ("tiled1", "tiled2") if name in results), None)
+    if untiled and tiled:
+        u, t = trees(untiled), trees(tiled)
         ia, ib, dist = match_trees(u, t, max_distance_m=0.05)
         ddbh = np.abs(np.asarray(u["dbh_m"])[ia] - np.asarray(t["dbh_m"])[ib])
-        ddbh = ddbh[np.isfinite(ddbh)]
+        both = np.isfinite(ddbh)  # a DBH in both runs
         print(
-            f"tiled vs untiled: {len(u)} / {len(t)} trees, {len(ia)} matched; position diff max "
-            f"{dist.max() * 1000:.3f} mm; |dDBH| max {ddbh.max() * 1000:.3f} mm; within "
-            f"1 cm & 1 mm: {int(np.sum((dist < 0.01)[np.isfinite(ddbh)] & (ddbh < 1e-3)))}"
+            f"{tiled} vs {untiled}: {len(u)} / {len(t)} trees, {len(ia)} matched; position diff max "
+            f"{dist.max() * 1000:.3f} mm; |dDBH| max {ddbh[both].max() * 1000:.3f} mm; within "
+            f"1 cm & 1 mm: {int(np.sum((dist < 0.01)[both] & (ddbh[both] < 1e-3)))} of "
+            f"{int(both.sum())} with a DBH in both"
         )
     if "tiled1" in results and "tiled2" in results:
         print(

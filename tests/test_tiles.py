@@ -1,4 +1,5 @@
-"""Tiles: the plan, core ownership, and a tree straddling two tiles measured once, as untiled."""
+"""Tiles: the plan, core ownership, the plot's DTM shared by the tiles, and a tree straddling two
+tiles measured once, as untiled."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 
 from macif.errors import InvalidInputError
-from macif.io import read_bounds
+from macif.io import read_bounds, read_cloud, write_cloud
 from macif.pipeline import PlotConfig, process_plot
 from macif.tiles import TILE_ID_STRIDE, match_trees, plan_tiles, process_tiled
 
@@ -39,7 +40,8 @@ def test_plan_rejects_bad_sizes(kwargs):
 
 @pytest.mark.parametrize("method", ["lsq", "macif"])
 def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, method):
-    # trees are seeded by position, so MACiF's random refits agree tiled and untiled too
+    # the tiles measure heights above the plot's DTM, the one the untiled run builds, and trees
+    # are seeded by position: every tree is measured as untiled, MACiF's random refits too
     config = PlotConfig(method=method)
     whole = process_plot(small_plot, config=config)
     xmin = read_bounds(small_plot)[0]
@@ -54,9 +56,10 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     assert len(tiled.trees) == len(whole.trees)
     ia, ib, dist = match_trees(whole.trees, tiled.trees)
     assert len(ia) == len(whole.trees)
-    assert dist.max() < 0.01
+    assert dist.max() < 1e-9
     np.testing.assert_allclose(
-        np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], atol=1e-3
+        np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], rtol=0,
+        atol=1e-9,
     )
     # the straddling tree belongs to the tile left of the cut (its centre is there), once
     near = np.abs(np.asarray(tiled.trees["x_m"]) - x_tree) < 0.05
@@ -69,6 +72,7 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     per_tile = sorted((tmp_path / "tiles").glob("*/trees.csv"))
     assert len(per_tile) == len(tiled.tiles)
     record = tiled.run_record()
+    assert record["timings_s"]["ground"] > 0  # the plot's DTM, before the tiles
     assert record["peak_memory_mb"]["worker_max"] > 0
     assert record["tiling"] == {"tile_size_m": cut - xmin, "buffer_m": 6.0}
 
@@ -79,3 +83,19 @@ def test_tile_without_trees_is_empty_not_failed(small_plot):
     )
     assert not any(t.error for t in tiled.tiles)
     assert any(len(t.trees) == 0 for t in tiled.tiles)
+
+
+def test_tiles_take_heights_from_a_height_field_without_a_dtm(small_plot, tmp_path):
+    config = PlotConfig(method="lsq")
+    whole = process_plot(small_plot, config=config)
+    normalised = tmp_path / "normalised.laz"
+    write_cloud(read_cloud(small_plot), normalised, attributes={"hag": whole.height_above_ground_m})
+    tiled = process_tiled(normalised, tile_size_m=8.0, buffer_m=4.0, config=config)
+    assert "ground" not in tiled.timings_s  # no DTM: the field is the height above ground
+    assert not any(t.error for t in tiled.tiles)
+    ia, ib, _ = match_trees(whole.trees, tiled.trees)
+    assert len(ia) == len(whole.trees) == len(tiled.trees)
+    np.testing.assert_allclose(
+        np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], rtol=0,
+        atol=1e-9,
+    )

@@ -1,9 +1,9 @@
 """The main job: a plot's point cloud in, a tree table and stem profiles out.
 
-``process_plot`` chains the stages — read, height above ground (CSF ground and a DTM, or an
-existing normalised-height field), stem detection and tree individualisation (or an existing
-tree-id field), then :func:`macif.fit_stem` per tree — and returns a :class:`PlotResult`. One tree
-that fails is recorded with its reason; the plot goes on.
+``process_plot`` chains the stages — read, height above ground (above a DTM of CSF ground or a
+given DTM, or an existing normalised-height field), stem detection and tree individualisation (or
+an existing tree-id field), then :func:`macif.fit_stem` per tree — and returns a
+:class:`PlotResult`. One tree that fails is recorded with its reason; the plot goes on.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +22,9 @@ from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
 from .table import Table
+
+if TYPE_CHECKING:
+    from .segmentation import Dtm
 
 logger = logging.getLogger(__name__)
 
@@ -87,6 +90,13 @@ class PlotConfig:
     cloth_resolution_m: float = 0.5
     class_threshold_m: float = 0.1
     max_height_m: float = 60.0
+
+    def ground_options(self) -> dict[str, float]:
+        """The settings of the ground filter (:func:`macif.segmentation.ground_dtm`)."""
+        return {
+            "cloth_resolution_m": self.cloth_resolution_m,
+            "class_threshold_m": self.class_threshold_m,
+        }
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dictionary for JSON."""
@@ -215,8 +225,10 @@ def _check_projected(cloud: PointCloud) -> None:
 
 
 def _heights(
-    cloud: PointCloud, config: PlotConfig, timings: dict[str, float]
-) -> tuple[FloatArray, Any]:
+    cloud: PointCloud, config: PlotConfig, timings: dict[str, float], dtm: Dtm | None
+) -> tuple[FloatArray, Dtm | None]:
+    """Height above ground of every point (from a height field, else above ``dtm``, else above
+    the cloud's own DTM) and the DTM used."""
     name = config.height_field or cloud.height_field
     if name is not None:
         if name not in cloud.attributes:
@@ -226,11 +238,7 @@ def _heights(
     from .segmentation import height_above_ground
 
     t0 = time.perf_counter()
-    hag, dtm = height_above_ground(
-        cloud.xyz,
-        cloth_resolution_m=config.cloth_resolution_m,
-        class_threshold_m=config.class_threshold_m,
-    )
+    hag, dtm = height_above_ground(cloud.xyz, dtm=dtm, **config.ground_options())
     timings["ground"] = time.perf_counter() - t0
     return hag, dtm
 
@@ -362,6 +370,7 @@ def process_plot(
     config: PlotConfig | None = None,
     progress: ProgressCallback | None = None,
     tree_map: Callable[..., list[Any]] | None = None,
+    dtm: Dtm | None = None,
 ) -> PlotResult:
     """Measure every tree of a plot cloud.
 
@@ -382,6 +391,10 @@ def process_plot(
     tree_map : callable, optional
         ``tree_map(function, list_of_argument_tuples) -> list`` used to run the per-tree fits
         (see :mod:`macif.parallel`); default: a plain loop in this process.
+    dtm : Dtm, optional
+        The terrain, in the cloud's local frame (e.g. :func:`macif.segmentation.dtm_from_file`
+        of the plot a tile is cut from); default :func:`macif.segmentation.ground_dtm` of the
+        cloud. Unused when heights come from a height field.
 
     Returns
     -------
@@ -410,7 +423,7 @@ def process_plot(
     if start is not None:  # workers start up while this process filters the ground
         start()
     try:
-        return _process(path_or_cloud, cfg, timings, t_start, tree_map, progress)
+        return _process(path_or_cloud, cfg, timings, t_start, tree_map, progress, dtm)
     finally:
         close = getattr(tree_map, "close", None)
         if close is not None:
@@ -424,6 +437,7 @@ def _process(
     t_start: float,
     tree_map: Callable[..., list[Any]] | None,
     progress: ProgressCallback | None,
+    dtm: Dtm | None,
 ) -> PlotResult:
     """The stages of :func:`process_plot` after the settings are resolved."""
     if isinstance(path_or_cloud, PointCloud):
@@ -439,7 +453,7 @@ def _process(
             f"{cloud.source or 'cloud'}: only {len(cloud)} points; a plot needs thousands"
         )
     _check_projected(cloud)
-    hag, dtm = _heights(cloud, cfg, timings)
+    hag, dtm = _heights(cloud, cfg, timings, dtm)
     ids, stems, heights, seed_keys = _segment(cloud, hag, cfg, timings)
     if not stems:
         raise NoTreesFoundError(f"{cloud.source or 'cloud'}: no trees in the tree-id field")

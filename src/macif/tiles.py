@@ -6,14 +6,20 @@ buffered tile, never the file), processed as a plot, and keeps only the trees wh
 stem centre at breast height — lies in its core. Cores are half-open boxes
 ``[xmin, xmax) x [ymin, ymax)`` that tile the plane, so every tree belongs to exactly one tile.
 
+The terrain is the plot's, not the tile's: before the tiles, the DTM of the whole file is
+computed once by streaming it (:func:`macif.segmentation.dtm_from_file`, two passes in the
+memory of one chunk) and every tile measures heights above that DTM. It is, bit for bit, the DTM
+an untiled run builds in memory, so a tree's heights above ground, sections and DBH are the same
+tiled and untiled (a tile that filtered its own ground would move them by millimetres).
+
 Tree ids of a tiled run are ``tile.index * TILE_ID_STRIDE + local id`` (the local id is the one
 the plot pipeline gave the tree inside its buffered tile, and seeds its random choices): unique,
 deterministic for a given tiling, and known to the worker without any coordination, so per-tile
 outputs are final as soon as the tile is done. A tiled and an untiled run of one plot number
 their trees differently; match them by position (:func:`match_trees`).
 
-Tiles, not trees, are the unit of parallel work: ground filtering and stem detection take most
-of a plot's time and run inside one tile, so only a map over tiles keeps every core busy, and
+Tiles, not trees, are the unit of parallel work: stem detection and tree individualisation take
+much of a plot's time and run inside one tile, so only a map over tiles keeps every core busy, and
 the memory of a worker is that of one buffered tile whatever the input's size. Trees inside a
 tile are fitted serially (nesting a second pool would only oversubscribe the cores).
 """
@@ -25,7 +31,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -36,6 +42,9 @@ from .parallel import peak_memory_mb
 from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure
 from .table import Table
 
+if TYPE_CHECKING:
+    from .segmentation import Dtm
+
 logger = logging.getLogger(__name__)
 
 Bounds = tuple[float, float, float, float]
@@ -44,7 +53,7 @@ Bounds = tuple[float, float, float, float]
 #: points) stays near 2 GiB in one worker.
 DEFAULT_TILE_SIZE_M = 50.0
 #: Default buffer, metres: at least the largest crown radius plus the stem search radius (1 m),
-#: and wide enough that the ground filter's edge effects stay out of the core.
+#: so stem detection and tree individualisation see around every core tree as in the whole plot.
 DEFAULT_BUFFER_M = 10.0
 #: Tree ids of tile ``i`` are ``i * TILE_ID_STRIDE + local id``.
 TILE_ID_STRIDE = 100_000
@@ -199,13 +208,19 @@ def _core_only(result: PlotResult, tile: Tile) -> tuple[Table, Table, tuple[Tree
 
 
 def process_tile(
-    path: str | Path, tile: Tile, config: PlotConfig, outdir: str | Path | None = None
+    path: str | Path,
+    tile: Tile,
+    config: PlotConfig,
+    outdir: str | Path | None = None,
+    dtm: Dtm | None = None,
 ) -> TileOutcome:
     """Read one buffered tile, process it as a plot and keep its core trees.
 
-    The unit of work of :func:`process_tiled`; it depends only on its arguments. A tile without
-    trees gives empty tables; any other failure is returned in ``error``, never raised. With
-    ``outdir``, the tile's ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
+    The unit of work of :func:`process_tiled`; it depends only on its arguments. Heights are
+    measured above ``dtm`` (the plot's, in the file's local frame), else above the tile's own
+    DTM. A tile without trees gives empty tables; any other failure is returned in ``error``,
+    never raised. With ``outdir``, the tile's ``trees.csv`` and ``sections.csv`` go to
+    ``outdir/tiles/<tile.name>/``.
     """
     from .io import read_cloud
     from .pipeline import process_plot
@@ -219,7 +234,7 @@ def process_tile(
         timings["read"] = time.perf_counter() - t0
         n_points, crs_wkt = len(cloud), cloud.crs_wkt
         try:
-            result = process_plot(cloud, config=config)
+            result = process_plot(cloud, config=config, dtm=dtm)
         except (NoTreesFoundError, InvalidInputError) as exc:
             if n_points >= 100 and not isinstance(exc, NoTreesFoundError):
                 raise
@@ -260,7 +275,8 @@ class TiledResult:
     failures : tuple of TreeFailure
         Failed trees (global ids) and failed tiles (``stage="tile"``, ``tree_id = -tile index-1``).
     timings_s : mapping of stage name to seconds
-        Stage times summed over tiles, plus ``total`` (wall clock).
+        Stage times summed over tiles, plus ``total`` (wall clock); ``ground`` includes the
+        plot's DTM, computed in the calling process before the tiles.
     config : PlotConfig
     source : str
     tile_size_m, buffer_m : float
@@ -333,6 +349,11 @@ def process_tiled(
 ) -> TiledResult:
     """Measure every tree of a large plot file tile by tile, in bounded memory.
 
+    The plot's DTM is computed first, streaming the file in this process
+    (:func:`macif.segmentation.dtm_from_file`, unless heights come from a height field), and
+    shared by every tile, so trees are measured as by :func:`macif.process_plot` on the whole
+    file.
+
     Parameters
     ----------
     path : str or Path
@@ -361,17 +382,24 @@ def process_tiled(
     """
     from .io import read_bounds
     from .parallel import make_map
+    from .segmentation import dtm_from_file
 
     config = config or PlotConfig()
     t_start = time.perf_counter()
-    tiles = plan_tiles(read_bounds(path), tile_size_m=tile_size_m, buffer_m=buffer_m)
+    bounds = read_bounds(path)
+    tiles = plan_tiles(bounds, tile_size_m=tile_size_m, buffer_m=buffer_m)
     logger.info("%s: %d tiles of %g m, buffer %g m", path, len(tiles), tile_size_m, buffer_m)
+    timings: dict[str, float] = {}
+    dtm = None
+    if not _heights_from_field(path, bounds, config):
+        t0 = time.perf_counter()
+        dtm = dtm_from_file(path, **config.ground_options())
+        timings["ground"] = time.perf_counter() - t0
     mapper = tile_map or make_map(workers=workers, scheduler=scheduler, progress=progress)
     outcomes: list[TileOutcome] = mapper(
-        process_tile, [(str(path), tile, config, outdir) for tile in tiles]
+        process_tile, [(str(path), tile, config, outdir, dtm) for tile in tiles]
     )
     failures: list[TreeFailure] = []
-    timings: dict[str, float] = {}
     for o in outcomes:
         failures.extend(o.failures)
         if o.error:
@@ -393,6 +421,17 @@ def process_tiled(
         buffer_m=float(buffer_m),
         crs_wkt=next((o.crs_wkt for o in outcomes if o.crs_wkt), None),
     )
+
+
+def _heights_from_field(path: str | Path, bounds: Sequence[float], config: PlotConfig) -> bool:
+    """Whether the tiles take heights above ground from a field of the file (then no DTM)."""
+    from .io import read_cloud
+
+    if config.height_field is not None:
+        return True
+    # a window beside the file: no point, but the file's fields (LAS/LAZ: from the header alone)
+    beside = (bounds[0] - 1.0, bounds[1] - 1.0, bounds[0] - 1.0, bounds[1] - 1.0)
+    return read_cloud(path, bounds=beside).height_field is not None
 
 
 def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:

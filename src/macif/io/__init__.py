@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ from . import _las, _pcd, _ply, _text
 from ._common import Bounds, cloud_from_file_xyz, window
 from ._crs import crs_is_geographic
 
-__all__ = ["crs_is_geographic", "read_bounds", "read_cloud", "write_cloud"]
+__all__ = ["crs_is_geographic", "iter_xyz_chunks", "read_bounds", "read_cloud", "write_cloud"]
 
 logger = logging.getLogger(__name__)
 
@@ -108,14 +108,53 @@ def read_cloud(
     kind = _format_of(path, format, supported=tuple(_FORMATS))
     win = window(bounds, buffer_m, path)
     if kind == "las":
-        if int(chunk_size) < 1:
-            raise InvalidInputError(f"{path}: chunk_size must be >= 1, got {chunk_size!r}")
-        cloud = _las.read_las(path, win=win, chunk_size=int(chunk_size))
+        cloud = _las.read_las(path, win=win, chunk_size=_checked_chunk_size(chunk_size, path))
     else:
         xyz_file, attributes = _READERS[kind](path)
         cloud = cloud_from_file_xyz(xyz_file, attributes, path, win)
     logger.debug("%s: %d points, offset %s", path, len(cloud), cloud.offset.tolist())
     return cloud
+
+
+def iter_xyz_chunks(
+    path: str | os.PathLike[str],
+    *,
+    format: str | None = None,
+    chunk_size: int = _las.DEFAULT_CHUNK_SIZE,
+) -> Iterator[np.ndarray]:
+    """Coordinates of a file's points, ``chunk_size`` at a time in file order, local frame.
+
+    The frame (offset) is that of :func:`read_cloud` ``(path)``, so the chunks, the whole cloud
+    and any window of the file agree to the bit. LAS/LAZ are streamed (memory of one chunk);
+    other formats are read whole, then sliced.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Any file :func:`read_cloud` reads.
+    format : str, optional
+        Overrides the suffix.
+    chunk_size : int, default=2_000_000
+        Points per chunk (the last may hold fewer).
+
+    Yields
+    ------
+    ndarray of shape (n, 3)
+        Local coordinates, metres.
+    """
+    path = _existing(path)
+    kind = _format_of(path, format, supported=tuple(_FORMATS))
+    chunk_size = _checked_chunk_size(chunk_size, path)
+    if kind == "las":
+        return _las.iter_las_xyz(path, chunk_size=chunk_size)
+    xyz = read_cloud(path, format=format).xyz
+    return (xyz[i : i + chunk_size] for i in range(0, len(xyz), chunk_size))
+
+
+def _checked_chunk_size(chunk_size: int, path: Path) -> int:
+    if int(chunk_size) < 1:
+        raise InvalidInputError(f"{path}: chunk_size must be >= 1, got {chunk_size!r}")
+    return int(chunk_size)
 
 
 def read_bounds(

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +58,17 @@ def _corrupt(path: Path, exc: BaseException | str) -> InvalidInputError:
     return InvalidInputError(f"{path}: corrupt or truncated LAS/LAZ ({exc}); re-export it")
 
 
+@contextmanager
+def _reading(path: Path) -> Iterator[None]:
+    """Turn the errors of a broken file into :func:`_corrupt`'s message."""
+    try:
+        yield
+    except MacifError:
+        raise
+    except _LAS_ERRORS as exc:
+        raise _corrupt(path, exc) from None
+
+
 def _all_vlrs(header: laspy.LasHeader) -> list[Any]:
     return [*header.vlrs, *(header.evlrs or [])]
 
@@ -67,23 +79,48 @@ def _header_offset(header: laspy.LasHeader) -> np.ndarray:
 
 def read_las_bounds(path: Path) -> tuple[float, float, float, float, int]:
     """``(xmin, ymin, xmax, ymax, n_points)`` from the header, file coordinates, metres."""
-    try:
-        with laspy.open(path) as reader:
-            h = reader.header
-            return (float(h.mins[0]), float(h.mins[1]), float(h.maxs[0]), float(h.maxs[1]),
-                    int(h.point_count))
-    except _LAS_ERRORS as exc:
-        raise _corrupt(path, exc) from None
+    with _reading(path), laspy.open(path) as reader:
+        h = reader.header
+        return (float(h.mins[0]), float(h.mins[1]), float(h.maxs[0]), float(h.maxs[1]),
+                int(h.point_count))
+
+
+def _local_xyz(chunk: laspy.ScaleAwarePointRecord, header: laspy.LasHeader) -> np.ndarray:
+    """Local coordinates of a chunk straight from the integers: X * scale + (header offset -
+    local offset), metres."""
+    shift = np.asarray(header.offsets, dtype=np.float64) - _header_offset(header)
+    scales = np.asarray(header.scales, dtype=np.float64)
+    return np.column_stack(
+        [np.asarray(chunk[d], dtype=np.float64) * scales[i] + shift[i] for i, d in enumerate("XYZ")]
+    )
+
+
+def _chunks(
+    reader: laspy.LasReader, path: Path, chunk_size: int
+) -> Iterator[laspy.ScaleAwarePointRecord]:
+    """Every point of the file, ``chunk_size`` at a time in file order; fewer than the header
+    says is a corrupt file."""
+    n_read = 0
+    for chunk in reader.chunk_iterator(chunk_size):
+        n_read += len(chunk)
+        yield chunk
+    if n_read != reader.header.point_count:
+        raise _corrupt(path, f"{n_read} of {reader.header.point_count} points readable")
+
+
+def iter_las_xyz(path: Path, *, chunk_size: int) -> Iterator[np.ndarray]:
+    """Local coordinates of every point of ``path``, chunk by chunk in file order (the frame of
+    :func:`read_las`)."""
+    with _reading(path), laspy.open(path) as reader:
+        check_not_empty(reader.header.point_count, path)
+        for chunk in _chunks(reader, path, chunk_size):
+            yield _local_xyz(chunk, reader.header)
 
 
 def read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
     """Stream ``path`` in chunks, keeping only the points in ``win`` (all when None)."""
-    try:
+    with _reading(path):
         return _read_las(path, win=win, chunk_size=chunk_size)
-    except MacifError:
-        raise
-    except _LAS_ERRORS as exc:
-        raise _corrupt(path, exc) from None
 
 
 def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
@@ -91,18 +128,12 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
         header = reader.header
         check_not_empty(header.point_count, path)
         offset = _header_offset(header)
-        # Local coordinates straight from the integers: X * scale + (header offset - local offset).
-        shift = np.asarray(header.offsets, dtype=np.float64) - offset
-        scales = np.asarray(header.scales, dtype=np.float64)
         names = [d for d in header.point_format.dimension_names if d not in ("X", "Y", "Z")]
         xyz_parts: list[np.ndarray] = []
         attr_parts: dict[str, list[np.ndarray]] = {name: [] for name in names}
 
         def take(chunk: laspy.ScaleAwarePointRecord) -> None:
-            xyz = np.column_stack(
-                [np.asarray(chunk[d], dtype=np.float64) * scales[i] + shift[i]
-                 for i, d in enumerate("XYZ")]
-            )
+            xyz = _local_xyz(chunk, header)
             mask = None if win is None else in_window(xyz, offset, win)
             xyz_parts.append(xyz if mask is None else xyz[mask])
             for name in names:
@@ -113,12 +144,8 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
             win[0] <= header.maxs[0] and win[2] >= header.mins[0]
             and win[1] <= header.maxs[1] and win[3] >= header.mins[1]
         )
-        n_read = 0
-        for chunk in reader.chunk_iterator(chunk_size) if overlaps else ():
-            n_read += len(chunk)
+        for chunk in _chunks(reader, path, chunk_size) if overlaps else ():
             take(chunk)
-        if overlaps and n_read != header.point_count:
-            raise _corrupt(path, f"{n_read} of {header.point_count} points readable")
         if not xyz_parts:  # a window off the file: an empty cloud with the file's fields
             take(laspy.ScaleAwarePointRecord.zeros(0, header=header))
     xyz = _join(xyz_parts)

@@ -1,13 +1,21 @@
 """Plot segmentation: ground and height above ground, stem detection, tree individualisation.
 
-``classify_ground`` / ``build_dtm`` / ``height_above_ground`` (:mod:`.ground`) normalise a plot;
+``ground_dtm`` / ``dtm_from_file`` (streamed) / ``classify_ground`` / ``build_dtm`` /
+``height_above_ground`` (:mod:`.ground`) normalise a plot;
 ``estimate_density`` and ``detect_stems`` (:mod:`.stems`) find stem axes in a height stripe;
 ``individualize_trees`` (:mod:`.trees`) gives every point a tree and marks each tree's stem points.
 """
 
 from __future__ import annotations
 
-from .ground import Dtm, build_dtm, classify_ground, height_above_ground
+from .ground import (
+    Dtm,
+    build_dtm,
+    classify_ground,
+    dtm_from_file,
+    ground_dtm,
+    height_above_ground,
+)
 from .stems import StemAxis, detect_stems, estimate_density
 from .trees import TreeSegmentation, individualize_trees
 
@@ -18,7 +26,9 @@ __all__ = [
     "build_dtm",
     "classify_ground",
     "detect_stems",
+    "dtm_from_file",
     "estimate_density",
+    "ground_dtm",
     "height_above_ground",
     "individualize_trees",
 ]

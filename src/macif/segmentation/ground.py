@@ -1,10 +1,15 @@
-"""Ground points, the digital terrain model (DTM) and height above ground.
+"""Ground, the digital terrain model (DTM) and height above ground.
 
 Ground is found with the cloth simulation filter (CSF, Zhang et al. 2016) from the package
 ``cloth-simulation-filter``, as 3DFin does (the MACiF paper uses a 0.1 m class threshold). CSF runs
 on the lowest point of every small cell (a few per cent of a dense cloud), a DTM is built from the
-points it calls ground, and every point is then classified by its height above that DTM: the
-result is the same surface in a fraction of the time.
+points it calls ground, then rebuilt once from all the points near it: the same surface as CSF on
+every point in a fraction of the time.
+
+Both steps only need the lowest point of every cell of a lattice fixed in the cloud's frame, a
+reduction that merges chunk by chunk, and the DTM's nodes sit on a lattice fixed in that frame
+too. So the DTM of a file streamed in chunks (:func:`dtm_from_file`) is, bit for bit, the DTM of
+the whole cloud in memory (:func:`ground_dtm`), and the tiles of a plot can share it.
 
 References
 ----------
@@ -15,11 +20,12 @@ https://doi.org/10.3390/rs8060501
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import sys
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -35,7 +41,14 @@ from ..errors import InvalidInputError, NoTreesFoundError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Dtm", "build_dtm", "classify_ground", "height_above_ground"]
+__all__ = [
+    "Dtm",
+    "build_dtm",
+    "classify_ground",
+    "dtm_from_file",
+    "ground_dtm",
+    "height_above_ground",
+]
 
 #: CSF runs on the lowest point of cells this many times smaller than the cloth resolution.
 CSF_CELLS_PER_CLOTH_CELL = 4
@@ -49,6 +62,15 @@ THIN_CELLS_PER_NODE = 10
 FILL_NEIGHBOURS = 12
 #: Side (nodes) of the DTM window whose median a spike is compared with.
 SPIKE_WINDOW = 5
+#: Largest difference between a DTM node and its window's median, metres (:func:`build_dtm`).
+SPIKE_M = 0.3
+#: Points per chunk of the ground filter's passes, in memory or streamed (bounds their memory;
+#: the DTM does not depend on it).
+CHUNK_POINTS = 2_000_000
+#: Cell indices must fit in 32 bits (the two of a cell share one int64 key).
+_MAX_CELL_INDEX = 2**31 - 1
+
+Chunks = Callable[[], Iterable[FloatArray]]
 
 
 @dataclass(frozen=True)
@@ -58,7 +80,8 @@ class Dtm:
     Attributes
     ----------
     x0_m, y0_m : float
-        Coordinates of the node ``z[0, 0]``, metres, in the frame of the points it was built from.
+        Coordinates of the node ``z[0, 0]``, metres, in the frame of the points it was built from
+        (multiples of ``resolution_m`` when built here, so the DTMs of one frame share nodes).
     resolution_m : float
         Node spacing, metres.
     z : ndarray of shape (n_y, n_x)
@@ -114,19 +137,70 @@ class Dtm:
         return bottom * (1 - ty) + top * ty  # type: ignore[no-any-return]
 
 
-def _cell_index(xy: FloatArray, origin: FloatArray, size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Integer cell coordinates of planar points (cells of ``size_m`` from ``origin``)."""
-    ij = np.floor((xy - origin) / size_m).astype(np.int64)
+def _cell_ij(xy: FloatArray, size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Column and row of the ``size_m`` cell of every planar point, corners at multiples of
+    ``size_m`` (a lattice fixed in the frame, not in the data)."""
+    ij = np.floor(xy / size_m)
+    if len(ij) and np.abs(ij).max() > _MAX_CELL_INDEX:
+        raise InvalidInputError(
+            f"coordinates up to {np.abs(xy).max():.0f} m are too far from the frame's origin for "
+            f"{size_m:g} m cells; shift them to a local origin (macif.PointCloud.from_xyz)"
+        )
+    ij = ij.astype(np.int64)
     return ij[:, 0], ij[:, 1]
 
 
-def _lowest_per_cell(xyz: FloatArray, size_m: float) -> np.ndarray:
-    """Indices of the lowest point of every occupied ``size_m`` cell."""
-    ix, iy = _cell_index(xyz[:, :2], xyz[:, :2].min(axis=0), size_m)
-    key = ix * (int(iy.max()) + 1) + iy
-    order = np.lexsort((xyz[:, 2], key))
-    first = np.r_[True, key[order][1:] != key[order][:-1]]
-    return order[first]
+def _first_lowest(key: np.ndarray, z: FloatArray) -> np.ndarray:
+    """Index of the lowest point of every key (of equal heights the first), ordered by key."""
+    order = np.argsort(key, kind="stable")  # one sort, not lexsort's two: file order in a cell
+    key, z = key[order], z[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    cell = np.repeat(np.arange(len(start)), np.diff(np.r_[start, len(key)]))
+    at_lowest = np.flatnonzero(z == np.minimum.reduceat(z, start)[cell])
+    return order[at_lowest[np.r_[True, cell[at_lowest][1:] != cell[at_lowest][:-1]]]]  # type: ignore[no-any-return]
+
+
+class _LowestPerCell:
+    """The lowest point of every occupied ``size_m`` cell (:func:`_cell_ij`), gathered chunk by
+    chunk.
+
+    Of equal heights in a cell the point added first wins, so chunks added in file order give
+    the same points, in the same order (by cell), however the cloud was cut.
+    """
+
+    def __init__(self, size_m: float) -> None:
+        self.size_m = size_m
+        self._key = np.empty(0, dtype=np.int64)  # sorted, one per cell
+        self._xyz = np.empty((0, 3))
+
+    def add(self, xyz: FloatArray) -> None:
+        """Merge points ``(n, 3)``, metres, that come after every point added so far."""
+        if len(xyz) == 0:
+            return
+        ix, iy = _cell_ij(xyz[:, :2], self.size_m)
+        key = ix * 2**32 + iy  # sorts by column, then row
+        first = _first_lowest(key, xyz[:, 2])
+        key, xyz = key[first], xyz[first]
+        at = np.searchsorted(self._key, key)
+        known = at < len(self._key)
+        known[known] = self._key[at[known]] == key[known]
+        lower = known.copy()
+        lower[known] = xyz[known, 2] < self._xyz[at[known], 2]  # a tie keeps the earlier point
+        self._xyz[at[lower]] = xyz[lower]
+        self._key = np.insert(self._key, at[~known], key[~known])
+        self._xyz = np.insert(self._xyz, at[~known], xyz[~known], axis=0)
+
+    @property
+    def points(self) -> FloatArray:
+        """The lowest point of every occupied cell, ``(n_cells, 3)``, ordered by cell."""
+        return self._xyz
+
+
+def _lowest_per_cell(xyz: FloatArray, size_m: float) -> FloatArray:
+    """The lowest point of every occupied ``size_m`` cell of the points ``xyz``."""
+    lowest = _LowestPerCell(size_m)
+    lowest.add(xyz)
+    return lowest.points
 
 
 @contextmanager
@@ -148,8 +222,30 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
+@contextmanager
+def _one_openmp_thread(extension_path: str) -> Iterator[None]:
+    """Run the OpenMP loops of the compiled extension at ``extension_path`` on one thread.
+
+    CSF's cloth depends on its thread count (the benchmark plot: 592 742 of 625 247 cells
+    ground on 2 threads, 593 154 on 1), so one thread gives the same ground in every process
+    (main, pool or Dask worker) on every machine; CSF takes well under a second anyway.
+    """
+    try:
+        openmp = ctypes.CDLL(extension_path)  # its symbols include those of its libgomp
+        get_threads, set_threads = openmp.omp_get_max_threads, openmp.omp_set_num_threads
+    except (OSError, AttributeError):  # built without OpenMP: one thread already
+        yield
+        return
+    threads = get_threads()
+    set_threads(1)
+    try:
+        yield
+    finally:
+        set_threads(threads)
+
+
 def _run_csf(points: FloatArray, **params: Any) -> np.ndarray:
-    """Boolean ground mask of ``points`` from CSF (cloth-simulation-filter)."""
+    """Boolean ground mask of ``points`` from CSF (cloth-simulation-filter), on one thread."""
     import CSF
 
     csf = CSF.CSF()
@@ -161,11 +257,116 @@ def _run_csf(points: FloatArray, **params: Any) -> np.ndarray:
     local = points - points.min(axis=0)  # CSF is happier near the origin (large UTM offsets)
     csf.setPointCloud(local)
     ground, non_ground = CSF.VecInt(), CSF.VecInt()
-    with _quiet_stdout():
+    with _quiet_stdout(), _one_openmp_thread(CSF._CSF.__file__):
         csf.do_filtering(ground, non_ground, exportCloth=False)
     mask = np.zeros(len(points), dtype=bool)
     mask[np.asarray(ground, dtype=np.intp)] = True
     return mask
+
+
+def _in_memory_chunks(xyz: FloatArray) -> Chunks:
+    """``xyz`` as consecutive slices of :data:`CHUNK_POINTS` points."""
+    return lambda: (xyz[i : i + CHUNK_POINTS] for i in range(0, len(xyz), CHUNK_POINTS))
+
+
+def _ground_dtm(
+    chunks: Chunks,
+    *,
+    cloth_resolution_m: float = 0.5,
+    class_threshold_m: float = 0.1,
+    rigidness: int = 2,
+    slope_smooth: bool = True,
+    iterations: int = 500,
+) -> Dtm:
+    """The DTM of a cloud given as chunks in file order (each call of ``chunks`` starts again).
+
+    Two passes: the lowest point per CSF cell, CSF on those and a first DTM; then the lowest
+    point per thinning cell of the points within ``2 * class_threshold_m`` of it, and the DTM.
+    """
+    cloth_resolution_m = check_positive(cloth_resolution_m, "cloth_resolution_m")
+    class_threshold_m = check_positive(class_threshold_m, "class_threshold_m")
+    cell_m = cloth_resolution_m / CSF_CELLS_PER_CLOTH_CELL
+    lowest = _LowestPerCell(cell_m)
+    n_points = 0
+    for xyz in chunks():
+        lowest.add(xyz)
+        n_points += len(xyz)
+    if n_points < 3:
+        raise InvalidInputError(f"ground classification needs at least 3 points, got {n_points}")
+    low = lowest.points
+    _check_has_ground(len(low), len(low), cell_m)  # too small a footprint: skip CSF
+    on_cloth = _run_csf(
+        low,
+        cloth_resolution_m=cloth_resolution_m,
+        class_threshold_m=class_threshold_m,
+        rigidness=rigidness,
+        slope_smooth=slope_smooth,
+        iterations=iterations,
+    )
+    _check_has_ground(len(low), int(on_cloth.sum()), cell_m)
+    cloth = build_dtm(low[on_cloth], resolution_m=cloth_resolution_m)
+    # one refinement from all the points near the cloth (the cloth is stiff at edges and slopes)
+    near = _LowestPerCell(cloth_resolution_m / THIN_CELLS_PER_NODE)
+    for xyz in chunks():
+        near.add(xyz[np.abs(xyz[:, 2] - cloth.height_at(xyz[:, :2])) <= 2 * class_threshold_m])
+    dtm = _dtm_of_thinned(near.points, cloth_resolution_m, SPIKE_M)
+    logger.info(
+        "ground: CSF on %d of %d points (lowest per %.3f m cell); DTM of %d x %d nodes from %d "
+        "points near the cloth", len(low), n_points, cell_m, *dtm.z.shape, len(near.points),
+    )
+    return dtm
+
+
+def ground_dtm(xyz: npt.ArrayLike, **csf_options: Any) -> Dtm:
+    """The terrain of a cloud: CSF ground, a DTM from it, rebuilt once from the points near it.
+
+    Parameters
+    ----------
+    xyz : array-like of shape (n_points, 3)
+        Coordinates, metres, z up, in file order.
+    **csf_options
+        The settings of :func:`classify_ground` (``cloth_resolution_m`` is also the DTM's node
+        spacing).
+
+    Returns
+    -------
+    Dtm
+        Nodes at multiples of ``cloth_resolution_m`` in the frame of ``xyz``; equal, bit for bit,
+        to :func:`dtm_from_file` of a file holding these points.
+
+    Raises
+    ------
+    NoTreesFoundError
+        When the cloud has no ground (for example a single stem cut above the ground).
+    """
+    return _ground_dtm(_in_memory_chunks(check_xyz(xyz)), **csf_options)
+
+
+def dtm_from_file(
+    path: str | os.PathLike[str], *, chunk_size: int = CHUNK_POINTS, **csf_options: Any
+) -> Dtm:
+    """:func:`ground_dtm` of a point-cloud file, streamed: two passes over LAS/LAZ chunks.
+
+    Memory is that of one chunk plus the lowest point per cell (a few per cent of the points).
+
+    Parameters
+    ----------
+    path : str or path-like
+        Any file :func:`macif.read_cloud` reads (formats other than LAS/LAZ are read whole).
+    chunk_size : int, default=2_000_000
+        Points per chunk; the result does not depend on it.
+    **csf_options
+        The settings of :func:`classify_ground`.
+
+    Returns
+    -------
+    Dtm
+        In the local frame of :func:`macif.read_cloud` ``(path)``, which every window of the file
+        (``bounds=...``) shares.
+    """
+    from ..io import iter_xyz_chunks
+
+    return _ground_dtm(lambda: iter_xyz_chunks(path, chunk_size=chunk_size), **csf_options)
 
 
 def classify_ground(
@@ -181,8 +382,8 @@ def classify_ground(
 
     CSF runs on the lowest point of every cell of ``cloth_resolution_m / 4``; a DTM at
     ``cloth_resolution_m`` is built from the ground it finds, rebuilt once from all the points
-    within ``2 * class_threshold_m`` of it, and every point within ``class_threshold_m`` of that
-    DTM is ground.
+    within ``2 * class_threshold_m`` of it (:func:`ground_dtm`), and every point within
+    ``class_threshold_m`` of that DTM is ground.
 
     Parameters
     ----------
@@ -211,32 +412,15 @@ def classify_ground(
         When the cloud has no ground (for example a single stem cut above the ground).
     """
     xyz = check_xyz(xyz)
-    if len(xyz) < 3:
-        raise InvalidInputError(f"ground classification needs at least 3 points, got {len(xyz)}")
-    cloth_resolution_m = check_positive(cloth_resolution_m, "cloth_resolution_m")
-    class_threshold_m = check_positive(class_threshold_m, "class_threshold_m")
-    cell_m = cloth_resolution_m / CSF_CELLS_PER_CLOTH_CELL
-    lowest = _lowest_per_cell(xyz, cell_m)
-    _check_has_ground(len(lowest), len(lowest), cell_m)  # too small a footprint: skip CSF
-    on_cloth = _run_csf(
-        xyz[lowest],
+    dtm = ground_dtm(
+        xyz,
         cloth_resolution_m=cloth_resolution_m,
         class_threshold_m=class_threshold_m,
         rigidness=rigidness,
         slope_smooth=slope_smooth,
         iterations=iterations,
     )
-    _check_has_ground(len(lowest), int(on_cloth.sum()), cell_m)
-    dtm = build_dtm(xyz[lowest[on_cloth]], resolution_m=cloth_resolution_m)
-    # one refinement from all the points near the cloth (the cloth is stiff at edges and slopes)
-    band = np.abs(xyz[:, 2] - dtm.height_at(xyz[:, :2])) <= 2 * class_threshold_m
-    dtm = build_dtm(xyz[band], resolution_m=cloth_resolution_m)
-    mask = np.abs(xyz[:, 2] - dtm.height_at(xyz[:, :2])) <= class_threshold_m
-    logger.info(
-        "ground: CSF on %d of %d points (lowest per %.3f m cell); %d ground points",
-        len(lowest), len(xyz), cell_m, int(mask.sum()),
-    )
-    return mask
+    return np.abs(xyz[:, 2] - dtm.height_at(xyz[:, :2])) <= class_threshold_m  # type: ignore[no-any-return]
 
 
 def _check_has_ground(n_cells: int, n_ground_cells: int, cell_m: float) -> None:
@@ -299,14 +483,17 @@ def _local_planes(known: FloatArray, values: FloatArray, holes: FloatArray) -> F
     return out
 
 
-def build_dtm(ground_xyz: npt.ArrayLike, *, resolution_m: float = 0.5, spike_m: float = 0.3) -> Dtm:
+def build_dtm(
+    ground_xyz: npt.ArrayLike, *, resolution_m: float = 0.5, spike_m: float = SPIKE_M
+) -> Dtm:
     """Raster of ground heights from ground points: median per cell, spikes removed, gaps filled.
 
     The points are first thinned to the lowest of every ``resolution_m / 10`` cell, so a dense
-    vertical surface in the ground band (a stem's base) weighs no more than its footprint. Each
-    node then takes the median height of the points within half a cell of it; a node more
-    than ``spike_m`` away from the median of its 5 x 5 neighbourhood is dropped; empty nodes are
-    filled from a weighted plane through the 12 nearest filled nodes.
+    vertical surface in the ground band (a stem's base) weighs no more than its footprint. Nodes
+    sit at multiples of ``resolution_m`` in the points' frame; each takes the median height of
+    the points within half a cell of it; a node more than ``spike_m`` away from the median of its
+    5 x 5 neighbourhood is dropped; empty nodes are filled from a weighted plane through the 12
+    nearest filled nodes.
 
     Parameters
     ----------
@@ -330,11 +517,18 @@ def build_dtm(ground_xyz: npt.ArrayLike, *, resolution_m: float = 0.5, spike_m: 
     ground = check_xyz(ground_xyz, name="ground_xyz")
     resolution_m = check_positive(resolution_m, "resolution_m")
     spike_m = check_positive(spike_m, "spike_m")
+    return _dtm_of_thinned(
+        _lowest_per_cell(ground, resolution_m / THIN_CELLS_PER_NODE), resolution_m, spike_m
+    )
+
+
+def _dtm_of_thinned(ground: FloatArray, resolution_m: float, spike_m: float) -> Dtm:
+    """:func:`build_dtm` of ground points already thinned to the lowest per thinning cell."""
     if len(ground) == 0:
         raise InvalidInputError("build_dtm needs at least one ground point, got none")
-    ground = ground[_lowest_per_cell(ground, resolution_m / THIN_CELLS_PER_NODE)]
-    origin = ground[:, :2].min(axis=0)
-    ix, iy = _cell_index(ground[:, :2] + 0.5 * resolution_m, origin, resolution_m)
+    ix, iy = _cell_ij(ground[:, :2] + 0.5 * resolution_m, resolution_m)  # the nearest node
+    ix0, iy0 = int(ix.min()), int(iy.min())
+    ix, iy = ix - ix0, iy - iy0
     shape = (int(iy.max()) + 1, int(ix.max()) + 1)
     grid = _median_per_cell(ix, iy, ground[:, 2], shape)
     if min(shape) >= 3:
@@ -348,7 +542,7 @@ def build_dtm(ground_xyz: npt.ArrayLike, *, resolution_m: float = 0.5, spike_m: 
         holes = np.c_[ix_all[~filled], iy_all[~filled]].astype(np.float64)
         grid[~filled] = _local_planes(known, grid[filled], holes)
         logger.debug("DTM: filled %d of %d nodes", int((~filled).sum()), grid.size)
-    return Dtm(float(origin[0]), float(origin[1]), resolution_m, grid)
+    return Dtm(ix0 * resolution_m, iy0 * resolution_m, resolution_m, grid)
 
 
 def height_above_ground(
@@ -365,11 +559,12 @@ def height_above_ground(
     xyz : array-like of shape (n_points, 3)
         Coordinates, metres.
     dtm : Dtm, optional
-        The terrain to use; by default built from the ground points.
+        The terrain to use, in the frame of ``xyz``; by default :func:`build_dtm` of the
+        ``ground_mask`` points when given, else :func:`ground_dtm` ``(xyz, **csf_options)``.
     ground_mask : array-like of shape (n_points,), bool, optional
-        Known ground points; by default :func:`classify_ground` ``(xyz, **csf_options)``.
+        Known ground points.
     **csf_options
-        Passed to :func:`classify_ground` (``cloth_resolution_m`` also sets the DTM resolution).
+        Passed to :func:`ground_dtm` (``cloth_resolution_m`` also sets the DTM resolution).
 
     Returns
     -------
@@ -379,14 +574,11 @@ def height_above_ground(
         The terrain used.
     """
     xyz = check_xyz(xyz)
-    if dtm is None:
-        if ground_mask is None:
-            mask = classify_ground(xyz, **csf_options)
-        else:
-            mask = np.asarray(ground_mask, dtype=bool)
-            if mask.shape != (len(xyz),):
-                raise InvalidInputError(
-                    f"ground_mask must have shape ({len(xyz)},), got {mask.shape}"
-                )
+    if dtm is None and ground_mask is None:
+        dtm = ground_dtm(xyz, **csf_options)
+    elif dtm is None:
+        mask = np.asarray(ground_mask, dtype=bool)
+        if mask.shape != (len(xyz),):
+            raise InvalidInputError(f"ground_mask must have shape ({len(xyz)},), got {mask.shape}")
         dtm = build_dtm(xyz[mask], resolution_m=csf_options.get("cloth_resolution_m", 0.5))
     return xyz[:, 2] - dtm.height_at(xyz[:, :2]), dtm

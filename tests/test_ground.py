@@ -1,0 +1,92 @@
+"""The DTM as mergeable per-cell reductions: streamed in chunks it equals the in-memory one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_array_equal
+
+from macif.io import iter_xyz_chunks, read_cloud
+from macif.segmentation import build_dtm, dtm_from_file, ground_dtm, height_above_ground
+from macif.segmentation.ground import _lowest_per_cell, _LowestPerCell, _run_csf
+
+
+def assert_same_dtm(a, b):
+    """Same node lattice and the same heights, to the bit."""
+    assert (a.x0_m, a.y0_m, a.resolution_m) == (b.x0_m, b.y0_m, b.resolution_m)
+    assert np.array_equal(a.z, b.z)
+
+
+@pytest.fixture(scope="module")
+def in_memory(small_plot):
+    """The small plot read whole, and the DTM its heights above ground are measured from."""
+    cloud = read_cloud(small_plot)
+    _, dtm = height_above_ground(cloud.xyz)
+    return cloud, dtm
+
+
+@pytest.mark.parametrize("chunk_size", [997, 20_000, 1_000_000])
+def test_streamed_dtm_equals_the_in_memory_dtm(small_plot, in_memory, chunk_size):
+    cloud, dtm = in_memory
+    chunks = list(iter_xyz_chunks(small_plot, chunk_size=chunk_size))
+    assert max(len(c) for c in chunks) == min(chunk_size, len(cloud))
+    assert_array_equal(np.concatenate(chunks), cloud.xyz)  # the frame of read_cloud, to the bit
+    assert_same_dtm(dtm_from_file(small_plot, chunk_size=chunk_size), dtm)
+
+
+def test_dtm_nodes_sit_on_a_lattice_fixed_in_the_frame(in_memory):
+    cloud, dtm = in_memory
+    assert dtm.x0_m / dtm.resolution_m == round(dtm.x0_m / dtm.resolution_m)
+    assert dtm.y0_m / dtm.resolution_m == round(dtm.y0_m / dtm.resolution_m)
+    assert_same_dtm(ground_dtm(cloud.xyz), dtm)
+    # a window of the same ground: its nodes are nodes of the whole, and far from its edges
+    # (spike filter window, no holes) they take the same heights
+    x, y = np.meshgrid(np.arange(0.013, 12, 0.05), np.arange(0.021, 9, 0.05))
+    ground = np.c_[x.ravel(), y.ravel(), 0.1 * x.ravel() + np.sin(y.ravel())]
+    whole = build_dtm(ground, resolution_m=0.5)
+    part = build_dtm(ground[(ground[:, 0] > 3.3) & (ground[:, 1] > 2.2)], resolution_m=0.5)
+    j, i = round((part.x0_m - whole.x0_m) / 0.5), round((part.y0_m - whole.y0_m) / 0.5)
+    assert (j, i) == (7, 4)
+    assert_array_equal(part.z[3:-3, 3:-3], whole.z[i + 3 : -3, j + 3 : -3])
+
+
+def test_lowest_per_cell_merges_chunks_and_keeps_the_first_of_equal_heights():
+    rng = np.random.default_rng(4)
+    xyz = np.c_[rng.uniform(-3, 3, (5000, 2)), np.round(rng.uniform(0, 1, 5000), 1)]
+    whole = _LowestPerCell(0.25)
+    whole.add(xyz)
+    for size in (1, 7, 1000):
+        chunked = _LowestPerCell(0.25)
+        for start in range(0, len(xyz), size):
+            chunked.add(xyz[start : start + size])
+        assert_array_equal(chunked.points, whole.points)
+    # every cell's point is its lowest, and of equal heights the one that comes first
+    cell = np.floor(xyz[:, :2] / 0.25)
+    for point in whole.points[:: 50]:
+        same = np.flatnonzero((cell == np.floor(point[:2] / 0.25)).all(axis=1))
+        first_lowest = same[np.argmin(xyz[same, 2])]  # argmin: the first of equal minima
+        assert_array_equal(point, xyz[first_lowest])
+
+
+def test_cloth_does_not_depend_on_the_openmp_thread_count(in_memory):
+    import ctypes
+
+    import CSF
+
+    try:
+        openmp = ctypes.CDLL(CSF._CSF.__file__)
+        threads = openmp.omp_get_max_threads()
+    except (OSError, AttributeError):
+        pytest.skip("CSF built without OpenMP")
+    cloud, _ = in_memory
+    lowest = _lowest_per_cell(cloud.xyz, 0.125)
+    options = {"cloth_resolution_m": 0.5, "class_threshold_m": 0.1, "rigidness": 2,
+               "slope_smooth": True, "iterations": 500}
+    masks = []
+    try:
+        for n in (1, 4):  # left to itself, CSF finds other ground here on 4 threads than on 1
+            openmp.omp_set_num_threads(n)
+            masks.append(_run_csf(lowest, **options))
+    finally:
+        openmp.omp_set_num_threads(threads)
+    assert_array_equal(*masks)
