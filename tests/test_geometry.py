@@ -130,3 +130,10 @@ def test_circle_iou_of_nearly_concentric_discs():
     assert float(circle_iou(0, 0, 0.1, 5e-324, 0, 0.1)) == 1.0
     np.testing.assert_array_equal(circle_iou([0.0], [0.0], [0.1], [5e-324], [0.0], [0.1]), [1.0])
     assert float(circle_iou(0, 0, 0.2, 1e-300, 0, 0.1)) == pytest.approx(0.25)
+
+
+def test_circle_iou_of_equal_discs_is_exactly_one():
+    """Equal discs (found by hypothesis: rounding gave 1 + 4e-16)."""
+    r = 0.30208042445809236
+    assert float(circle_iou(0, 0, r, 0, 0, r)) == 1.0
+    assert circle_iou([0.0], [0.0], [r], [0.0], [0.0], [r])[0] == 1.0

@@ -114,7 +114,7 @@ def circle_iou(
         )
     inter = np.where(contained, np.pi * np.minimum(r1s, r2s) ** 2, np.where(disjoint, 0.0, lens))
     union = np.pi * r1s**2 + np.pi * r2s**2 - inter
-    return np.where(ok, inter / union, np.nan)
+    return np.where(ok, np.minimum(inter / union, 1.0), np.nan)  # equal discs round to 1 + ulp
 
 
 def _disc_iou(x1: float, y1: float, r1: float, x2: float, y2: float, r2: float) -> float:
@@ -133,4 +133,4 @@ def _disc_iou(x1: float, y1: float, r1: float, x2: float, y2: float, r2: float) 
         inter = (
             r1 * r1 * math.acos(cos1) + r2 * r2 * math.acos(cos2) - 0.5 * math.sqrt(max(kite, 0.0))
         )
-    return inter / (math.pi * r1 * r1 + math.pi * r2 * r2 - inter)
+    return min(inter / (math.pi * r1 * r1 + math.pi * r2 * r2 - inter), 1.0)
