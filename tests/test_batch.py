@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 import macif.pipeline
-from macif.batch import run_batch
+from macif.batch import run_batch, warm_up_worker
 from macif.pipeline import PlotConfig
 
 CONFIG = PlotConfig(method="lsq")
@@ -50,6 +50,22 @@ def test_interrupted_batch_resumes(two_plots, tmp_path, monkeypatch):
 
     forced = run_batch(two_plots[:1], out / "a", config=CONFIG, figures=False, force=True)
     assert forced.inputs[0].status == "done"
+
+
+def test_workers_give_the_same_outputs_and_record_their_memory(two_plots, tmp_path):
+    one = run_batch(two_plots[:1], tmp_path / "one", config=CONFIG, workers=1)
+    two = run_batch(two_plots[:1], tmp_path / "two", config=CONFIG, workers=2)
+    assert [i.status for i in one.inputs + two.inputs] == ["done", "done"]
+    for name in ("trees.csv", "sections.csv", "figures/plot_map.png", "figures/profiles_1.png"):
+        assert (tmp_path / "two" / name).read_bytes() == (tmp_path / "one" / name).read_bytes()
+    memory = json.loads((tmp_path / "two" / "run.json").read_text())["peak_memory_mb"]
+    assert memory["main"] > 0 and memory["worker_max"] > 0
+    assert "worker_max" not in json.loads((tmp_path / "one" / "run.json").read_text())["peak_memory_mb"]
+
+
+@pytest.mark.parametrize(("method", "figures"), [("macif", False), ("lsq", True)])
+def test_the_worker_warm_up_runs(method, figures):
+    warm_up_worker(PlotConfig(method=method), figures)  # a failure would be silent in a worker
 
 
 def test_changed_settings_redo_the_input(two_plots, tmp_path):

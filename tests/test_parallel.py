@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import time
+from functools import partial
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -23,6 +28,66 @@ def test_process_map_keeps_task_order_and_matches_serial():
     mapper = ProcessMap(2, progress=lambda done, total: calls.append((done, total)))
     assert mapper(_draw, TASKS) == serial_map(_draw, TASKS)
     assert calls[-1] == (7, 7)
+
+
+def _mark_warm(folder: str) -> None:
+    Path(folder, str(os.getpid())).touch()
+
+
+def _fail_warm() -> None:
+    raise RuntimeError("warm-up failed")
+
+
+def _pid(_: int) -> int:
+    return os.getpid()
+
+
+def _wait_for(condition, seconds=60.0):
+    deadline = time.monotonic() + seconds
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_started_pool_warms_each_worker_once_and_serves_every_map(tmp_path):
+    mapper = ProcessMap(2, warm_up=partial(_mark_warm, str(tmp_path)))
+    with mapper:
+        # every worker starts and warms up before any map (in the background: no wait here)
+        assert _wait_for(lambda: len(list(tmp_path.iterdir())) == 2)
+        mapper.start()  # nested, as process_plot does with a map it is given
+        pids = mapper(_pid, [(i,) for i in range(6)])
+        mapper.close()  # the outer start keeps the workers
+        pids += [*mapper(_pid, [(0,)]), mapper.submit(os.getpid).result()]
+    warmed = {int(p.name) for p in tmp_path.iterdir()}
+    assert len(warmed) == 2 and set(pids) <= warmed
+    assert mapper.worker_peak_memory_mb is not None and mapper.worker_peak_memory_mb > 10
+    with pytest.raises(RuntimeError, match="started"):
+        mapper.submit(os.getpid)  # closed
+    assert mapper(_draw, TASKS) == serial_map(_draw, TASKS)  # a pool of its own
+
+
+def test_closing_does_not_wait_for_a_warm_up():
+    mapper = ProcessMap(2, warm_up=partial(time.sleep, 60))
+    start = time.monotonic()
+    with mapper:
+        assert mapper(_pid, [(0,), (1,)])
+    assert time.monotonic() - start < 30
+
+
+def test_a_failing_warm_up_does_not_break_the_pool():
+    mapper = ProcessMap(2, warm_up=_fail_warm)
+    mapper.start()
+    try:
+        assert mapper(_draw, TASKS) == serial_map(_draw, TASKS)
+    finally:
+        mapper.close()
+
+
+def test_one_worker_maps_in_this_process():
+    mapper = ProcessMap(1, warm_up=_fail_warm)
+    mapper.start()
+    assert mapper(_pid, [(0,), (1,)]) == [os.getpid()] * 2
+    mapper.close()
 
 
 def test_make_map_rejects_zero_workers():

@@ -7,10 +7,12 @@ or had failures picks up where it stopped when run again.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -169,7 +171,7 @@ def _run_one(
     progress: Callable[[int, int], None] | None,
 ) -> Any:
     """Process one input (whole or tiled) and write its outputs; the result, for the summary."""
-    from .parallel import make_map, peak_memory_mb
+    from .parallel import ProcessMap, make_map, peak_memory_mb
 
     if tiling is not None:
         from .tiles import process_tiled, write_tiled_outputs
@@ -185,26 +187,44 @@ def _run_one(
         )
         write_tiled_outputs(tiled, target)
         return tiled
-    from dataclasses import replace
-
     from .outputs import write_outputs
     from .pipeline import process_plot
 
-    parallel = workers > 1 or scheduler is not None
-    result = process_plot(
-        path,
-        config=config,
-        tree_map=make_map(workers=workers, scheduler=scheduler, progress=progress)
-        if parallel
-        else None,
-        progress=progress,
+    # local workers are kept past the stem fits: one draws the figures while the clouds are written
+    pool = (
+        ProcessMap(workers, progress=progress, warm_up=partial(warm_up_worker, config, figures))
+        if workers > 1 and scheduler is None
+        else None
     )
-    memory = {"main": round(peak_memory_mb(), 1)}
-    if workers > 1 and scheduler is None:
-        memory["worker_max"] = round(peak_memory_mb(children=True), 1)
-    result = replace(result, extra={**result.extra, "peak_memory_mb": memory})
-    write_outputs(result, target, figures=figures)
+    tree_map = make_map(scheduler=scheduler, progress=progress) if scheduler is not None else pool
+    with pool if pool is not None else contextlib.nullcontext():
+        result = process_plot(path, config=config, tree_map=tree_map, progress=progress)
+        memory = {"main": round(peak_memory_mb(), 1)}
+        if pool is not None and pool.worker_peak_memory_mb is not None:
+            memory["worker_max"] = round(pool.worker_peak_memory_mb, 1)
+        result = replace(result, extra={**result.extra, "peak_memory_mb": memory})
+        write_outputs(result, target, figures=figures, executor=pool)
     return result
+
+
+def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
+    """Load the stem fit's modules and compiled kernels in a new worker (by fitting a tiny
+    synthetic stem), and matplotlib when it will draw ``figures``.
+
+    Run as the workers start, while the main process reads the cloud and finds the trees.
+    """
+    import numpy as np
+
+    from .pipeline import measure_tree
+
+    rng = np.random.default_rng(0)
+    angle = rng.uniform(0.0, 2 * np.pi, 200)
+    xy = 0.15 * np.c_[np.cos(angle), np.sin(angle)] + rng.normal(0.0, 0.003, (200, 2))
+    measure_tree(xy, rng.uniform(0.0, 2.0, 200), 0, config)
+    if figures:
+        from .report import import_matplotlib
+
+        import_matplotlib()
 
 
 def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:

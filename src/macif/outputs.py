@@ -158,10 +158,11 @@ def write_tree_cloud(result: Any, path: str | Path) -> None:
     """The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions."""
     from .io import write_cloud
 
-    attrs = {k: v for k, v in result.cloud.attributes.items()}
-    attrs["treeID"] = np.asarray(result.tree_id, dtype=np.int32)
-    attrs["HeightAboveGround"] = np.asarray(result.height_above_ground_m, dtype=np.float32)
-    write_cloud(result.cloud.with_attributes(**attrs), path)
+    extra = {
+        "treeID": np.asarray(result.tree_id, dtype=np.int32),
+        "HeightAboveGround": np.asarray(result.height_above_ground_m, dtype=np.float32),
+    }
+    write_cloud(result.cloud, path, attributes=extra)
 
 
 def circle_cloud(result: Any) -> PointCloud | None:
@@ -220,17 +221,31 @@ def circle_cloud(result: Any) -> PointCloud | None:
     )
 
 
-def write_outputs(result: Any, outdir: str | Path, *, figures: bool = True) -> dict[str, Path]:
+def write_outputs(
+    result: Any, outdir: str | Path, *, figures: bool = True, executor: Any = None
+) -> dict[str, Path]:
     """Write every output of a :class:`macif.pipeline.PlotResult` into ``outdir``.
 
-    Returns the written files by kind.
+    With an ``executor`` (``submit(function, *args)`` returning a Future, e.g. a started
+    :class:`macif.parallel.ProcessMap`), the figures are drawn there while this process writes
+    the tables and point clouds. ``run.json`` comes last. Returns the written files by kind.
     """
     from .io import write_cloud
+    from .report import write_figures, write_report
 
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     name = result.cloud.name
     written: dict[str, Path] = {}
+    figure_args = (
+        result.trees,
+        result.sections,
+        out / "figures",
+        (float(result.cloud.offset[0]), float(result.cloud.offset[1])),
+    )
+    drawing = None
+    if figures and executor is not None:
+        drawing = executor.submit(write_figures, *figure_args)
 
     written["trees_csv"] = out / "trees.csv"
     result.trees.to_csv(written["trees_csv"])
@@ -247,9 +262,7 @@ def write_outputs(result: Any, outdir: str | Path, *, figures: bool = True) -> d
         written["circles_laz"] = out / f"{name}_circles.laz"
         write_cloud(circles, written["circles_laz"])
     if figures:
-        from .report import write_figures, write_report
-
-        written.update(write_figures(result, out / "figures"))
+        written.update(drawing.result() if drawing is not None else write_figures(*figure_args))
         written["report"] = out / "report.html"
         write_report(
             result,

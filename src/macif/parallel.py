@@ -6,12 +6,14 @@ results are identical, seed for seed, whichever way the map runs.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import multiprocessing
 import os
+import threading
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from typing import Any
 
 from .errors import InvalidInputError, MissingDependencyError
@@ -21,26 +23,71 @@ logger = logging.getLogger(__name__)
 TaskMap = Callable[[Callable[..., Any], Sequence[tuple[Any, ...]]], list[Any]]
 
 
-def _star(args: tuple[Callable[..., Any], tuple[Any, ...]]) -> Any:
-    function, task = args
-    return function(*task)
-
-
 def serial_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
     """Run ``function(*task)`` for every task in this process."""
     return [function(*task) for task in tasks]
 
 
 class ProcessMap:
-    """``function(*task)`` over a local pool of ``workers`` processes, results in task order."""
+    """``function(*task)`` over a local pool of ``workers`` processes, results in task order.
 
-    def __init__(self, workers: int, *, progress: Callable[[int, int], None] | None = None) -> None:
+    :meth:`start` launches the workers ahead of the first map, each running ``warm_up`` once
+    (imports, compiled kernels) while the caller goes on working. Starts nest: the last matching
+    :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
+    closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
+    its own.
+
+    Attributes
+    ----------
+    worker_peak_memory_mb : float or None
+        The largest peak memory a worker reported with a mapped task, MiB.
+    """
+
+    def __init__(
+        self,
+        workers: int,
+        *,
+        progress: Callable[[int, int], None] | None = None,
+        warm_up: Callable[[], None] | None = None,
+    ) -> None:
         if workers < 1:
             raise InvalidInputError(f"workers must be at least 1, got {workers}")
         self.workers = workers
         self.progress = progress
+        self.warm_up = warm_up
+        self.worker_peak_memory_mb: float | None = None
+        self._pool: ProcessPoolExecutor | None = None
+        self._starts = 0
+
+    def start(self) -> None:
+        """Launch the worker processes, unless started already (no-op with one worker)."""
+        self._starts += 1
+        if self._pool is None and self.workers > 1:
+            self._pool = self._new_pool()
+
+    def close(self) -> None:
+        """End one :meth:`start`; the last shuts the workers down (waiting for their work)."""
+        self._starts = max(self._starts - 1, 0)
+        if self._starts == 0 and self._pool is not None:
+            pool, self._pool = self._pool, None
+            pool.shutdown()
+
+    def __enter__(self) -> ProcessMap:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def submit(self, function: Callable[..., Any], *args: Any) -> Future[Any]:
+        """Run ``function(*args)`` in a worker of the started pool."""
+        if self._pool is None:
+            raise RuntimeError("ProcessMap.submit needs started workers (two or more)")
+        return self._pool.submit(function, *args)
 
     def __call__(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
+        if self._pool is not None:
+            return self._map(self._pool, function, tasks)
         if self.workers == 1 or len(tasks) <= 1:
             out = []
             for i, task in enumerate(tasks, 1):
@@ -48,23 +95,67 @@ class ProcessMap:
                 if self.progress:
                     self.progress(i, len(tasks))
             return out
+        with self._new_pool() as pool:
+            return self._map(pool, function, tasks)
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
+        # whose locks a forked child would inherit held, and deadlock on
+        context = multiprocessing.get_context("spawn")
+        with _single_threaded_children():
+            pool = ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=context,
+                initializer=_start_worker,
+                initargs=(self.warm_up, context.Lock()),
+            )
+            for _ in range(self.workers):  # a spawn pool starts one worker per pending task
+                pool.submit(os.getpid)
+        return pool
+
+    def _map(
+        self,
+        pool: ProcessPoolExecutor,
+        function: Callable[..., Any],
+        tasks: Sequence[tuple[Any, ...]],
+    ) -> list[Any]:
         results: list[Any] = [None] * len(tasks)
         # largest tasks first (by the size of their first array: a tree's points), so the
         # last worker does not start a big tree when the others are done
         order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
-        # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
-        # whose locks a forked child would inherit held, and deadlock on
-        context = multiprocessing.get_context("spawn")
-        with (
-            _single_threaded_children(),
-            ProcessPoolExecutor(max_workers=self.workers, mp_context=context) as pool,
-        ):
-            futures = {pool.submit(function, *tasks[i]): i for i in order}
-            for done, future in enumerate(as_completed(futures), 1):
-                results[futures[future]] = future.result()
-                if self.progress:
-                    self.progress(done, len(tasks))
+        futures = {pool.submit(_with_peak_memory, function, *tasks[i]): i for i in order}
+        for done, future in enumerate(as_completed(futures), 1):
+            results[futures[future]], memory_mb = future.result()
+            self.worker_peak_memory_mb = max(self.worker_peak_memory_mb or 0.0, memory_mb)
+            if self.progress:
+                self.progress(done, len(tasks))
         return results
+
+
+def _start_worker(warm_up: Callable[[], None] | None, turn: Any) -> None:
+    """A worker's initializer: run ``warm_up`` in a daemon thread, one worker at a time (holding
+    the lock ``turn``) to leave a core to the caller, so that a pool shut down early does not wait
+    for it; and let the worker skip the interpreter's teardown when it exits.
+
+    A worker exits when the pool shuts down, its results sent; tearing down numba and
+    matplotlib module by module would hold the shutdown up for most of a second.
+    """
+    atexit.register(os._exit, 0)
+    if warm_up is not None:
+        threading.Thread(target=_warm_up, args=(warm_up, turn), daemon=True).start()
+
+
+def _warm_up(warm_up: Callable[[], None], turn: Any) -> None:
+    with turn:
+        try:
+            warm_up()
+        except Exception:  # the tasks will say what is wrong
+            logger.debug("worker warm-up failed", exc_info=True)
+
+
+def _with_peak_memory(function: Callable[..., Any], *task: Any) -> tuple[Any, float]:
+    """``function(*task)`` in a worker, and the worker's peak memory so far (MiB)."""
+    return function(*task), peak_memory_mb()
 
 
 def _task_size(task: tuple[Any, ...]) -> int:

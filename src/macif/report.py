@@ -22,6 +22,14 @@ def _figure(width_in: float, height_in: float) -> Any:
     return Figure(figsize=(width_in, height_in))
 
 
+def import_matplotlib() -> None:
+    """Import the parts of matplotlib the figures use (a worker does it while it waits)."""
+    import importlib
+
+    for name in ("matplotlib.figure", "matplotlib.patches", "matplotlib.backends.backend_agg"):
+        importlib.import_module(name)
+
+
 def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
     """Tree positions as circles scaled by DBH (x10 for visibility), labelled with id and DBH.
 
@@ -78,7 +86,8 @@ def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
         ax.plot(100 * d, z, "-", lw=1.0, color="tab:blue", label="final")
         if np.isfinite(d).any():  # initial fits far off (branches) would squash the profile
             ax.set_xlim(0, 150 * np.nanpercentile(d, 90))
-        ax.set_title(f"tree {int(t)}", fontsize=7)
+        # a fixed y: placing the title automatically measures every tick label of the panel
+        ax.set_title(f"tree {int(t)}", fontsize=7, y=1.0)
         ax.locator_params(nbins=3)  # few ticks: tick layout is most of a sheet's drawing time
         ax.tick_params(labelsize=6)
         if k % cols == 0:
@@ -91,24 +100,28 @@ def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
 
 def _save(fig: Any, path: Path) -> Path:
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
+        # fastest zlib level: a third less encoding time than the default for ~20% more bytes
+        fig.savefig(tmp, dpi=110, pil_kwargs={"compress_level": 1})
     return path
 
 
-def write_figures(result: Any, folder: str | Path) -> dict[str, Path]:
-    """The plot map and the profile sheets of a run; returns ``{"fig_...": path}``."""
+def write_figures(
+    trees: Any, sections: Any, folder: str | Path, offset_m: tuple[float, float] = (0.0, 0.0)
+) -> dict[str, Path]:
+    """The plot map and the profile sheets of a run's tables; returns ``{"fig_...": path}``.
+
+    ``offset_m`` is subtracted from the map's x and y (the cloud's local origin).
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
     fig = _figure(7, 7)
     ax = fig.add_subplot()
-    plot_map(
-        result.trees, ax=ax, offset_m=(float(result.cloud.offset[0]), float(result.cloud.offset[1]))
-    )
+    plot_map(trees, ax=ax, offset_m=offset_m)
     out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
-    ids = [int(t) for t in result.trees["tree_id"]] if len(result.trees) else []
+    ids = [int(t) for t in trees["tree_id"]] if len(trees) else []
     for sheet, start in enumerate(range(0, len(ids), PROFILES_PER_SHEET), 1):
-        fig = plot_profiles(result.sections, ids[start : start + PROFILES_PER_SHEET])
+        fig = plot_profiles(sections, ids[start : start + PROFILES_PER_SHEET])
         out[f"fig_profiles_{sheet}"] = _save(fig, folder / f"profiles_{sheet}.png")
     return out
 

@@ -1,0 +1,82 @@
+"""write_outputs: every file is written, listed in run.json, and complete; failures surface."""
+
+from __future__ import annotations
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+
+import macif.outputs
+from macif.outputs import RING_POINTS, write_outputs
+from macif.parallel import ProcessMap
+from macif.pipeline import PlotConfig, process_plot
+
+
+@pytest.fixture(scope="module")
+def result(small_plot):
+    return process_plot(small_plot, config=PlotConfig(method="lsq"))
+
+
+def _files(folder):
+    return {str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()}
+
+
+def test_every_file_is_listed_in_run_json_and_complete(result, tmp_path):
+    written = write_outputs(result, tmp_path)
+    record = json.loads((tmp_path / "run.json").read_text())
+    assert list(record["outputs"]) == list(written)
+    assert _files(tmp_path) == set(record["outputs"].values())  # nothing else, no temporary files
+    assert list(written)[:2] == ["trees_csv", "sections_csv"] and list(written)[-1] == "run_json"
+    name = result.cloud.name
+    assert written["trees_laz"].name == f"{name}_trees.laz"
+    trees_laz = laspy.read(written["trees_laz"])
+    assert len(trees_laz.points) == len(result.cloud)
+    np.testing.assert_array_equal(trees_laz["treeID"], result.tree_id)
+    np.testing.assert_allclose(trees_laz["HeightAboveGround"], result.height_above_ground_m, atol=1e-4)
+    circles = laspy.read(written["circles_laz"])
+    radius = np.asarray(result.sections["radius_m"], dtype=float)
+    assert len(circles.points) == RING_POINTS * int((np.isfinite(radius) & (radius > 0)).sum())
+    figures = [k for k in written if k.startswith("fig_")]
+    assert figures == ["fig_plot_map", "fig_profiles_1"]
+    page = written["report"].read_text()
+    for key in figures:
+        assert written[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f'src="{record["outputs"][key]}"' in page
+
+
+def test_figures_drawn_by_a_worker_give_the_same_files(result, tmp_path):
+    here = write_outputs(result, tmp_path / "here")
+    with ProcessMap(2) as pool:
+        there = write_outputs(result, tmp_path / "pool", executor=pool)
+    assert list(there) == list(here)
+    for kind, path in here.items():
+        if kind != "gpkg":  # a GeoPackage records when it was written
+            assert there[kind].read_bytes() == path.read_bytes(), kind
+
+
+def test_a_figure_failing_in_a_worker_is_raised_and_leaves_no_run_json(result, tmp_path):
+    (tmp_path / "figures").write_text("a file where the folder should be")
+    with ProcessMap(2) as pool, pytest.raises(OSError):
+        write_outputs(result, tmp_path, executor=pool)
+    assert not (tmp_path / "run.json").exists() and not (tmp_path / "report.html").exists()
+    assert (tmp_path / "trees.csv").exists()  # written here meanwhile
+
+
+def test_no_figures_means_no_figures_and_no_report(result, tmp_path):
+    written = write_outputs(result, tmp_path, figures=False)
+    assert not any(k.startswith("fig_") or k == "report" for k in written)
+    assert not (tmp_path / "figures").exists() and not (tmp_path / "report.html").exists()
+    assert (tmp_path / f"{result.cloud.name}_trees.laz").exists()
+
+
+def test_a_failing_cloud_is_raised_and_leaves_no_run_json(result, tmp_path, monkeypatch):
+    def disk_full(*args):
+        raise OSError("no space left on device")
+
+    monkeypatch.setattr(macif.outputs, "write_tree_cloud", disk_full)
+    with pytest.raises(OSError, match="no space"):
+        write_outputs(result, tmp_path)
+    assert not (tmp_path / "run.json").exists()
+    assert not list(tmp_path.rglob(".*part*"))
