@@ -21,29 +21,12 @@ import math
 import numpy as np
 from numba import njit
 
-#: Same cap as :data:`macif.fit.algebraic._NEWTON_MAX_ITER` (Chernov's reference code).
-_NEWTON_MAX_ITER = 99
+from .algebraic import _newton_root_scalar
 
 _JIT = {"cache": True, "error_model": "numpy", "nogil": True}
 
-
-@njit(**_JIT)
-def _newton_root(a0, a1, a2, a3, a4):  # pragma: no cover - compiled
-    eta = 0.0
-    p = a0
-    for _ in range(_NEWTON_MAX_ITER):
-        dp = a1 + eta * (2 * a2 + eta * (3 * a3 + 4 * a4 * eta))
-        if dp == 0.0:
-            break
-        eta_new = eta - p / dp
-        if not math.isfinite(eta_new) or eta_new == eta:
-            break
-        p_new = a0 + eta_new * (a1 + eta_new * (a2 + eta_new * (a3 + a4 * eta_new)))
-        if not abs(p_new) < abs(p):
-            break
-        eta = eta_new
-        p = p_new
-    return eta
+#: The Hyper fit's Newton root: the plain-float function of :mod:`macif.fit.algebraic`, compiled.
+_newton_root = njit(**_JIT)(_newton_root_scalar)
 
 
 #: Sums keep their written order (no fastmath reassociation): reassociated SIMD sums depend on
