@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
@@ -32,6 +34,35 @@ def test_streamed_dtm_equals_the_in_memory_dtm(small_plot, in_memory, chunk_size
     assert max(len(c) for c in chunks) == min(chunk_size, len(cloud))
     assert_array_equal(np.concatenate(chunks), cloud.xyz)  # the frame of read_cloud, to the bit
     assert_same_dtm(dtm_from_file(small_plot, chunk_size=chunk_size), dtm)
+
+
+def test_dtm_from_chunks_read_in_worker_processes_equals_the_in_memory_dtm(
+    small_plot, in_memory, tmp_path
+):
+    # each worker seeks to its chunks; merged in chunk order they give the same DTM, and the
+    # first-pass hook sees every chunk once, in whichever process read it
+    from functools import partial
+
+    from macif.io import read_xyz_chunk
+    from macif.parallel import ProcessMap
+
+    chunk_size = 20_000
+    chunks = list(iter_xyz_chunks(small_plot, chunk_size=chunk_size))
+    for k, chunk in enumerate(chunks):
+        assert_array_equal(read_xyz_chunk(small_plot, k, chunk_size=chunk_size), chunk)
+    assert len(read_xyz_chunk(small_plot, len(chunks), chunk_size=chunk_size)) == 0
+    with ProcessMap(2) as pool:
+        dtm = dtm_from_file(
+            small_plot, chunk_size=chunk_size, task_map=pool,
+            on_first_pass=partial(_mark_chunk, tmp_path),
+        )  # fmt: skip
+    assert_same_dtm(dtm, in_memory[1])
+    marks = sorted(int(p.name.split(".")[0]) for p in tmp_path.iterdir())
+    assert marks == list(range(len(chunks)))
+
+
+def _mark_chunk(folder, xyz, k):
+    (folder / f"{k}.{os.getpid()}").write_text(str(len(xyz)))
 
 
 def test_dtm_nodes_sit_on_a_lattice_fixed_in_the_frame(in_memory):

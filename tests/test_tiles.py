@@ -25,6 +25,38 @@ def test_plan_covers_bounds_with_disjoint_cores():
     assert t.buffered == (t.core[0] - 5, t.core[1] - 5, t.core[2] + 5, t.core[3] + 5)
 
 
+def test_last_strip_narrower_than_the_buffer_joins_the_one_before():
+    tiles = plan_tiles((0.0, 0.0, 103.0, 40.0), tile_size_m=50.0, buffer_m=10.0)
+    assert len(tiles) == 2 and tiles[1].core[2] == pytest.approx(103.0)
+    assert len(plan_tiles((0.0, 0.0, 111.0, 40.0), tile_size_m=50.0, buffer_m=10.0)) == 3
+    assert len(plan_tiles((0.0, 0.0, 100.5, 40.0), tile_size_m=50.0, buffer_m=0.0)) == 3
+
+
+@pytest.mark.parametrize(("tile_size_m", "buffer_m"), [(5.0, 2.0), (3.0, 7.0), (50.0, 10.0)])
+def test_cut_tiles_hold_exactly_their_window_in_file_order(
+    small_plot, tmp_path, tile_size_m, buffer_m
+):
+    # what a tile reads from its cut files is what reading its window of the input gives
+    from macif.io import iter_xyz_chunks
+    from macif.tiles import _fields_of, _TileCutter
+
+    tiles = plan_tiles(read_bounds(small_plot), tile_size_m=tile_size_m, buffer_m=buffer_m)
+    cutter = _TileCutter(tiles, _fields_of(small_plot), tmp_path)
+    for k, xyz in enumerate(iter_xyz_chunks(small_plot, chunk_size=997)):
+        cutter(xyz, k)
+    n_cut = 0
+    for tile in tiles:
+        window = read_cloud(small_plot, bounds=tile.buffered)
+        cut = cutter.points(tile)
+        cloud = cut.read(small_plot)
+        assert cut.n_points == len(cloud) == len(window)
+        np.testing.assert_array_equal(cloud.xyz, window.xyz)
+        np.testing.assert_array_equal(cloud.offset, window.offset)
+        assert cloud.crs_wkt == window.crs_wkt and cloud.source == window.source
+        n_cut += cut.n_points
+    assert n_cut >= len(read_cloud(small_plot))
+
+
 def test_core_edge_is_half_open():
     a, b = plan_tiles((0.0, 0.0, 20.0, 10.0), tile_size_m=10.0, buffer_m=0.0)
     assert not a.in_core(10.0, 5.0) and b.in_core(10.0, 5.0)
@@ -75,6 +107,7 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     assert record["timings_s"]["ground"] > 0  # the plot's DTM, before the tiles
     assert record["peak_memory_mb"]["worker_max"] > 0
     assert record["tiling"] == {"tile_size_m": cut - xmin, "buffer_m": 6.0}
+    assert not list(tmp_path.glob(".macif-tiles-*"))  # the cut points are removed
 
 
 def test_tile_without_trees_is_empty_not_failed(small_plot):

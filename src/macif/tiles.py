@@ -26,15 +26,19 @@ tile are fitted serially (nesting a second pool would only oversubscribe the cor
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import shutil
+import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ._atomic import atomic_path
 from ._typing import FloatArray
 from ._version import __version__
 from .errors import InvalidInputError, NoTreesFoundError
@@ -43,6 +47,7 @@ from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure
 from .table import Table
 
 if TYPE_CHECKING:
+    from .cloud import PointCloud
     from .segmentation import Dtm
 
 logger = logging.getLogger(__name__)
@@ -112,7 +117,10 @@ def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) 
     -------
     list of Tile
         Row-major from ``(xmin, ymin)``; the cores of the last row and column end just past
-        ``ymax`` / ``xmax``, so points on the far edges are covered too.
+        ``ymax`` / ``xmax``, so points on the far edges are covered too. A last strip narrower
+        than the buffer joins the one before it (whose buffered window holds all its points
+        anyway), so a plot a few metres wider than whole tiles is not cut into slivers that
+        cost a whole buffered tile each.
 
     Examples
     --------
@@ -121,6 +129,8 @@ def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) 
     (4, (50.0, 0.0), (40.0, -10.0))
     >>> bool(tiles[3].in_core(100.0, 60.0)), bool(tiles[0].in_core(50.0, 10.0))
     (True, False)
+    >>> [t.core for t in plan_tiles((0.0, 0.0, 103.0, 40.0), tile_size_m=50.0, buffer_m=10.0)]
+    [(0.0, 0.0, 50.0, 40.00000000000001), (50.0, 0.0, 103.00000000000001, 40.00000000000001)]
     """
     try:
         xmin, ymin, xmax, ymax = (float(v) for v in bounds[:4])
@@ -135,8 +145,8 @@ def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) 
         raise InvalidInputError(f"tile_size_m must be a positive number, got {tile_size_m!r}")
     if not (np.isfinite(buffer_m) and buffer_m >= 0):
         raise InvalidInputError(f"buffer_m must be a number >= 0, got {buffer_m!r}")
-    n_cols = max(1, int(np.ceil((xmax - xmin) / tile_size_m)))
-    n_rows = max(1, int(np.ceil((ymax - ymin) / tile_size_m)))
+    n_cols = _strips(xmax - xmin, tile_size_m, buffer_m)
+    n_rows = _strips(ymax - ymin, tile_size_m, buffer_m)
     tiles = []
     for row in range(n_rows):
         y0 = ymin + row * tile_size_m
@@ -148,6 +158,15 @@ def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) 
             buffered = (x0 - buffer_m, y0 - buffer_m, float(x1) + buffer_m, float(y1) + buffer_m)
             tiles.append(Tile(len(tiles), row, col, core, buffered))
     return tiles
+
+
+def _strips(extent_m: float, tile_size_m: float, buffer_m: float) -> int:
+    """Number of ``tile_size_m`` strips covering ``extent_m``, a last one narrower than the
+    buffer joined to the one before."""
+    n = max(1, int(np.ceil(extent_m / tile_size_m)))
+    if n > 1 and extent_m - (n - 1) * tile_size_m < buffer_m:
+        n -= 1
+    return n
 
 
 @dataclass(frozen=True)
@@ -213,14 +232,16 @@ def process_tile(
     config: PlotConfig,
     outdir: str | Path | None = None,
     dtm: Dtm | None = None,
+    points: CutPoints | None = None,
 ) -> TileOutcome:
     """Read one buffered tile, process it as a plot and keep its core trees.
 
-    The unit of work of :func:`process_tiled`; it depends only on its arguments. Heights are
-    measured above ``dtm`` (the plot's, in the file's local frame), else above the tile's own
-    DTM. A tile without trees gives empty tables; any other failure is returned in ``error``,
-    never raised. With ``outdir``, the tile's ``trees.csv`` and ``sections.csv`` go to
-    ``outdir/tiles/<tile.name>/``.
+    The unit of work of :func:`process_tiled`; it depends only on its arguments. The tile's
+    points are read from ``points`` (the file :func:`process_tiled` cut for it) if given, else
+    from its window of ``path``. Heights are measured above ``dtm`` (the plot's, in the file's
+    local frame), else above the tile's own DTM. A tile without trees gives empty tables; any
+    other failure is returned in ``error``, never raised. With ``outdir``, the tile's
+    ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
     """
     from .io import read_cloud
     from .pipeline import process_plot
@@ -230,7 +251,7 @@ def process_tile(
     n_points, crs_wkt = 0, None
     try:
         t0 = time.perf_counter()
-        cloud = read_cloud(path, bounds=tile.buffered)
+        cloud = read_cloud(path, bounds=tile.buffered) if points is None else points.read(path)
         timings["read"] = time.perf_counter() - t0
         n_points, crs_wkt = len(cloud), cloud.crs_wkt
         try:
@@ -346,6 +367,7 @@ def process_tiled(
     tile_map: Callable[..., list[Any]] | None = None,
     outdir: str | Path | None = None,
     progress: Callable[[int, int], None] | None = None,
+    scratch_dir: str | Path | None = None,
 ) -> TiledResult:
     """Measure every tree of a large plot file tile by tile, in bounded memory.
 
@@ -375,13 +397,18 @@ def process_tiled(
         Write each tile's ``trees.csv`` and ``sections.csv`` to ``outdir/tiles/<name>/``.
     progress : callable ``(done, total)``, optional
         Called as tiles finish.
+    scratch_dir : str or Path, optional
+        Where the tiles' points are cut to while the DTM's first pass reads the file (24 bytes
+        a point per tile holding it: about twice the file's points with the default buffer),
+        in a temporary folder removed at the end. Default: in ``outdir`` if given (which
+        Dask workers must see anyway), else the system's temporary folder.
 
     Returns
     -------
     TiledResult
     """
     from .io import read_bounds
-    from .parallel import make_map
+    from .parallel import ProcessMap, make_map
     from .segmentation import dtm_from_file
 
     config = config or PlotConfig()
@@ -390,15 +417,29 @@ def process_tiled(
     tiles = plan_tiles(bounds, tile_size_m=tile_size_m, buffer_m=buffer_m)
     logger.info("%s: %d tiles of %g m, buffer %g m", path, len(tiles), tile_size_m, buffer_m)
     timings: dict[str, float] = {}
-    dtm = None
-    if not _heights_from_field(path, bounds, config):
-        t0 = time.perf_counter()
-        dtm = dtm_from_file(path, **config.ground_options())
-        timings["ground"] = time.perf_counter() - t0
     mapper = tile_map or make_map(workers=workers, scheduler=scheduler, progress=progress)
-    outcomes: list[TileOutcome] = mapper(
-        process_tile, [(str(path), tile, config, outdir, dtm) for tile in tiles]
-    )
+    fields = _fields_of(path)
+    with _scratch_folder(scratch_dir if scratch_dir is not None else outdir) as scratch:
+        if config.height_field is not None or fields.height_field is not None:
+            # heights from a field of the file: no DTM; each tile reads its window, every field
+            tasks = [(str(path), tile, config, outdir, None, None) for tile in tiles]
+        else:
+            # the DTM's first pass cuts the file into tiles; both passes read chunks in parallel
+            t0 = time.perf_counter()
+            cutter = _TileCutter(tiles, fields, scratch)
+            chunk_map = tile_map or make_map(workers=workers, scheduler=scheduler)
+            with chunk_map if isinstance(chunk_map, ProcessMap) else contextlib.nullcontext():
+                dtm = dtm_from_file(
+                    path, task_map=chunk_map, on_first_pass=cutter, **config.ground_options()
+                )
+            timings["ground"] = time.perf_counter() - t0
+            cut = [cutter.points(tile) for tile in tiles]
+            # largest first, so the last worker does not start a big tile when the others are done
+            order = np.argsort([-c.n_points for c in cut], kind="stable")
+            tasks = [(str(path), tiles[i], config, outdir, dtm, cut[i]) for i in order]
+        outcomes: list[TileOutcome] = sorted(
+            mapper(process_tile, tasks), key=lambda o: o.tile.index
+        )
     failures: list[TreeFailure] = []
     for o in outcomes:
         failures.extend(o.failures)
@@ -423,15 +464,127 @@ def process_tiled(
     )
 
 
-def _heights_from_field(path: str | Path, bounds: Sequence[float], config: PlotConfig) -> bool:
-    """Whether the tiles take heights above ground from a field of the file (then no DTM)."""
-    from .io import read_cloud
+def _fields_of(path: str | Path) -> PointCloud:
+    """The file as an empty cloud: its frame, CRS and fields (LAS/LAZ: from the header alone)."""
+    from .io import read_bounds, read_cloud
 
-    if config.height_field is not None:
-        return True
-    # a window beside the file: no point, but the file's fields (LAS/LAZ: from the header alone)
-    beside = (bounds[0] - 1.0, bounds[1] - 1.0, bounds[0] - 1.0, bounds[1] - 1.0)
-    return read_cloud(path, bounds=beside).height_field is not None
+    xmin, ymin = read_bounds(path)[:2]
+    return read_cloud(path, bounds=(xmin - 1.0, ymin - 1.0, xmin - 1.0, ymin - 1.0))
+
+
+@contextlib.contextmanager
+def _scratch_folder(parent: str | Path | None) -> Iterator[Path]:
+    """A new temporary folder (in ``parent`` if given), removed with its files afterwards."""
+    if parent is not None:
+        Path(parent).mkdir(parents=True, exist_ok=True)
+    folder = Path(tempfile.mkdtemp(prefix=".macif-tiles-", dir=parent))
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@dataclass(frozen=True)
+class CutPoints:
+    """One tile's points as cut from the input by :func:`process_tiled`, and their frame.
+
+    Attributes
+    ----------
+    paths : tuple of str
+        Files of raw ``float64`` local x, y, z rows, one per chunk of the input holding some of
+        the tile's points, in file order.
+    offset : (x, y, z)
+        The input's local frame, metres.
+    scale : (x, y, z) or None
+        The input's coordinate quantum, metres (LAS/LAZ).
+    crs_wkt : str or None
+        The input's coordinate reference system.
+    """
+
+    paths: tuple[str, ...]
+    offset: tuple[float, float, float]
+    scale: tuple[float, float, float] | None
+    crs_wkt: str | None
+
+    @property
+    def n_points(self) -> int:
+        """Number of points of the tile."""
+        return sum(Path(p).stat().st_size for p in self.paths) // _ROW_BYTES
+
+    def read(self, source: str | Path) -> PointCloud:
+        """The tile's cloud: the points ``read_cloud(source, bounds=tile.buffered)`` reads."""
+        from .cloud import PointCloud
+
+        xyz = np.empty((self.n_points, 3), dtype="<f8")
+        row = 0
+        for path in self.paths:
+            with open(path, "rb") as fh:
+                part = xyz[row : row + Path(path).stat().st_size // _ROW_BYTES]
+                fh.readinto(memoryview(part).cast("B"))
+            row += len(part)
+        return PointCloud(
+            xyz, offset=self.offset, scale=self.scale, crs_wkt=self.crs_wkt, source=str(source)
+        )
+
+
+#: Bytes of one point in a tile's cut files (x, y, z as float64).
+_ROW_BYTES = 24
+
+
+class _TileCutter:
+    """Cuts the chunks of a file into one file of points per (buffered tile, chunk).
+
+    Called by the DTM's first pass with every chunk, in whichever process read it. A tile's
+    files, in chunk order, hold its window's points in file order: exactly the points
+    ``read_cloud(path, bounds=tile.buffered)`` reads, without decompressing the whole input once
+    per tile. Points are sorted into the grid of cores first, so each tile tests only the points
+    of the cores its buffer reaches (work grows with the points, not with points x tiles).
+    """
+
+    def __init__(self, tiles: Sequence[Tile], fields: PointCloud, folder: Path) -> None:
+        self.tiles = list(tiles)
+        self.folder = folder
+        self.offset = fields.offset
+        self.scale = None if fields.scale is None else tuple(float(v) for v in fields.scale)
+        self.crs_wkt = fields.crs_wkt
+        self._n_cols = 1 + max(t.col for t in self.tiles)
+        self._n_rows = 1 + max(t.row for t in self.tiles)
+        # first edges of the columns and rows of cores, local frame (cores are >= tile size)
+        self._x_edges = np.array([t.core[0] for t in self.tiles[: self._n_cols]]) - self.offset[0]
+        self._y_edges = np.array([t.core[1] for t in self.tiles[:: self._n_cols]]) - self.offset[1]
+        tile = self.tiles[0]
+        size = min(tile.core[2] - tile.core[0], tile.core[3] - tile.core[1])
+        self._reach = int((tile.core[0] - tile.buffered[0]) // size) + 1  # cores a buffer reaches
+
+    def points(self, tile: Tile) -> CutPoints:
+        """``tile``'s points, once the first pass is done."""
+        paths = sorted(self.folder.glob(f"{tile.name}.*.xyz"))  # chunk numbers are zero-padded
+        offset = tuple(float(v) for v in self.offset)
+        return CutPoints(tuple(map(str, paths)), offset, self.scale, self.crs_wkt)  # type: ignore[arg-type]
+
+    def __call__(self, xyz: FloatArray, k: int) -> None:
+        """Write the points of chunk ``k`` ``(n, 3)``, local frame, to their tiles' files."""
+        from .io._common import in_window
+
+        col = np.clip(np.searchsorted(self._x_edges, xyz[:, 0], side="right") - 1, 0, None)
+        row = np.clip(np.searchsorted(self._y_edges, xyz[:, 1], side="right") - 1, 0, None)
+        cell = row * self._n_cols + col
+        order = np.argsort(cell, kind="stable")
+        starts = np.searchsorted(cell[order], np.arange(len(self.tiles) + 1))
+        for tile in self.tiles:
+            c0 = max(tile.col - self._reach, 0)
+            c1 = min(tile.col + self._reach, self._n_cols - 1)
+            r0 = max(tile.row - self._reach, 0)
+            rows = range(r0, min(tile.row + self._reach, self._n_rows - 1) + 1)
+            near = np.sort(np.concatenate([
+                order[starts[r * self._n_cols + c0] : starts[r * self._n_cols + c1 + 1]]
+                for r in rows
+            ]))  # fmt: skip
+            keep = near[in_window(xyz[near], self.offset, tile.buffered)]
+            if len(keep):
+                path = self.folder / f"{tile.name}.{k:09d}.xyz"
+                with atomic_path(path) as tmp:
+                    np.ascontiguousarray(xyz[keep], dtype="<f8").tofile(tmp)
 
 
 def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:

@@ -34,7 +34,14 @@ from . import _las, _pcd, _ply, _text
 from ._common import Bounds, cloud_from_file_xyz, window
 from ._crs import crs_is_geographic
 
-__all__ = ["crs_is_geographic", "iter_xyz_chunks", "read_bounds", "read_cloud", "write_cloud"]
+__all__ = [
+    "crs_is_geographic",
+    "iter_xyz_chunks",
+    "read_bounds",
+    "read_cloud",
+    "read_xyz_chunk",
+    "write_cloud",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -149,6 +156,39 @@ def iter_xyz_chunks(
         return _las.iter_las_xyz(path, chunk_size=chunk_size)
     xyz = read_cloud(path, format=format).xyz
     return (xyz[i : i + chunk_size] for i in range(0, len(xyz), chunk_size))
+
+
+def read_xyz_chunk(
+    path: str | os.PathLike[str],
+    index: int,
+    *,
+    format: str | None = None,
+    chunk_size: int = _las.DEFAULT_CHUNK_SIZE,
+) -> np.ndarray:
+    """Chunk ``index`` of :func:`iter_xyz_chunks` ``(path, chunk_size=chunk_size)``, on its own.
+
+    LAS/LAZ seek to it (a LAZ file is decompressed from the compressed chunk holding its first
+    point), so any process can read any chunk: the unit of parallel passes over a file. Other
+    formats are read whole, then sliced. Past the last chunk: no point.
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, pathlib
+    >>> from macif import PointCloud
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "line.laz"
+    >>> write_cloud(PointCloud(np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)]), path)
+    >>> read_xyz_chunk(path, 2, chunk_size=4)[:, 0].tolist()
+    [8.0, 9.0]
+    """
+    path = _existing(path)
+    kind = _format_of(path, format, supported=tuple(_FORMATS))
+    chunk_size = _checked_chunk_size(chunk_size, path)
+    if int(index) < 0:
+        raise InvalidInputError(f"{path}: chunk index must be >= 0, got {index!r}")
+    start = int(index) * chunk_size
+    if kind == "las":
+        return _las.read_las_xyz_slice(path, start=start, count=chunk_size)
+    return read_cloud(path, format=format).xyz[start : start + chunk_size]
 
 
 def _checked_chunk_size(chunk_size: int, path: Path) -> int:

@@ -117,6 +117,24 @@ def iter_las_xyz(path: Path, *, chunk_size: int) -> Iterator[np.ndarray]:
             yield _local_xyz(chunk, reader.header)
 
 
+def read_las_xyz_slice(path: Path, *, start: int, count: int) -> np.ndarray:
+    """Local coordinates of the points ``start`` to ``start + count`` of ``path`` (clipped to the
+    file), read on their own: a LAZ file is decompressed from the compressed chunk holding
+    ``start``."""
+    with _reading(path), laspy.open(path) as reader:
+        n_points = reader.header.point_count
+        check_not_empty(n_points, path)
+        count = max(0, min(count, n_points - start))
+        if count and start:
+            reader.seek(start)
+        points = reader.read_points(count) if count else laspy.ScaleAwarePointRecord.zeros(
+            0, header=reader.header
+        )
+        if len(points) != count:
+            raise _corrupt(path, f"{start + len(points)} of {n_points} points readable")
+        return _local_xyz(points, reader.header)
+
+
 def read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
     """Stream ``path`` in chunks, keeping only the points in ``win`` (all when None)."""
     with _reading(path):

@@ -25,9 +25,10 @@ import logging
 import os
 import sys
 import warnings
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -70,7 +71,10 @@ CHUNK_POINTS = 2_000_000
 #: Cell indices must fit in 32 bits (the two of a cell share one int64 key).
 _MAX_CELL_INDEX = 2**31 - 1
 
-Chunks = Callable[[], Iterable[FloatArray]]
+#: ``read_chunk(k)``: chunk ``k`` of a cloud, ``(n, 3)`` local coordinates (chunks in file order).
+ReadChunk = Callable[[int], FloatArray]
+#: Chunk results merged at once: bounds the memory of a pass run as a parallel map.
+_CHUNKS_PER_MERGE = 8
 
 
 @dataclass(frozen=True)
@@ -264,33 +268,70 @@ def _run_csf(points: FloatArray, **params: Any) -> np.ndarray:
     return mask
 
 
-def _in_memory_chunks(xyz: FloatArray) -> Chunks:
-    """``xyz`` as consecutive slices of :data:`CHUNK_POINTS` points."""
-    return lambda: (xyz[i : i + CHUNK_POINTS] for i in range(0, len(xyz), CHUNK_POINTS))
+def _lowest_of_chunk(
+    read_chunk: ReadChunk,
+    k: int,
+    cell_m: float,
+    on_first_pass: Callable[[FloatArray, int], None] | None,
+) -> tuple[FloatArray, int]:
+    """First pass over chunk ``k``: its lowest point per cell and its number of points."""
+    xyz = read_chunk(k)
+    if on_first_pass is not None:
+        on_first_pass(xyz, k)
+    return _lowest_per_cell(xyz, cell_m), len(xyz)
+
+
+def _lowest_near_cloth_of_chunk(
+    read_chunk: ReadChunk, k: int, cloth: Dtm, band_m: float, cell_m: float
+) -> tuple[FloatArray, int]:
+    """Second pass over chunk ``k``: the lowest point per cell of its points within ``band_m``
+    of the cloth."""
+    xyz = read_chunk(k)
+    near = np.abs(xyz[:, 2] - cloth.height_at(xyz[:, :2])) <= band_m
+    return _lowest_per_cell(xyz[near], cell_m), len(xyz)
+
+
+def _merged_pass(
+    task_map: Any, function: Callable[..., tuple[FloatArray, int]], tasks: list[tuple[Any, ...]],
+    cell_m: float,
+) -> tuple[_LowestPerCell, int]:
+    """Run ``function`` over the chunks and merge their lowest points in chunk order (a tie
+    keeps the earlier chunk's point, as one pass over the whole cloud would)."""
+    lowest, n_points = _LowestPerCell(cell_m), 0
+    for first in range(0, len(tasks), _CHUNKS_PER_MERGE):
+        for points, n in task_map(function, tasks[first : first + _CHUNKS_PER_MERGE]):
+            lowest.add(points)
+            n_points += n
+    return lowest, n_points
 
 
 def _ground_dtm(
-    chunks: Chunks,
+    read_chunk: ReadChunk,
+    n_chunks: int,
     *,
+    task_map: Any = None,
+    on_first_pass: Callable[[FloatArray, int], None] | None = None,
     cloth_resolution_m: float = 0.5,
     class_threshold_m: float = 0.1,
     rigidness: int = 2,
     slope_smooth: bool = True,
     iterations: int = 500,
 ) -> Dtm:
-    """The DTM of a cloud given as chunks in file order (each call of ``chunks`` starts again).
+    """The DTM of a cloud read as ``n_chunks`` chunks in file order, each pass a map over them.
 
     Two passes: the lowest point per CSF cell, CSF on those and a first DTM; then the lowest
     point per thinning cell of the points within ``2 * class_threshold_m`` of it, and the DTM.
+    Chunk results merge in chunk order, so the DTM depends neither on the chunks nor on the map
+    (``task_map(function, tasks) -> list``, in this process when None).
     """
+    from ..parallel import serial_map
+
     cloth_resolution_m = check_positive(cloth_resolution_m, "cloth_resolution_m")
     class_threshold_m = check_positive(class_threshold_m, "class_threshold_m")
+    task_map = task_map or serial_map
     cell_m = cloth_resolution_m / CSF_CELLS_PER_CLOTH_CELL
-    lowest = _LowestPerCell(cell_m)
-    n_points = 0
-    for xyz in chunks():
-        lowest.add(xyz)
-        n_points += len(xyz)
+    tasks = [(read_chunk, k, cell_m, on_first_pass) for k in range(n_chunks)]
+    lowest, n_points = _merged_pass(task_map, _lowest_of_chunk, tasks, cell_m)
     if n_points < 3:
         raise InvalidInputError(f"ground classification needs at least 3 points, got {n_points}")
     low = lowest.points
@@ -306,9 +347,9 @@ def _ground_dtm(
     _check_has_ground(len(low), int(on_cloth.sum()), cell_m)
     cloth = build_dtm(low[on_cloth], resolution_m=cloth_resolution_m)
     # one refinement from all the points near the cloth (the cloth is stiff at edges and slopes)
-    near = _LowestPerCell(cloth_resolution_m / THIN_CELLS_PER_NODE)
-    for xyz in chunks():
-        near.add(xyz[np.abs(xyz[:, 2] - cloth.height_at(xyz[:, :2])) <= 2 * class_threshold_m])
+    thin_m = cloth_resolution_m / THIN_CELLS_PER_NODE
+    tasks = [(read_chunk, k, cloth, 2 * class_threshold_m, thin_m) for k in range(n_chunks)]
+    near, _ = _merged_pass(task_map, _lowest_near_cloth_of_chunk, tasks, thin_m)
     dtm = _dtm_of_thinned(near.points, cloth_resolution_m, SPIKE_M)
     logger.info(
         "ground: CSF on %d of %d points (lowest per %.3f m cell); DTM of %d x %d nodes from %d "
@@ -339,15 +380,24 @@ def ground_dtm(xyz: npt.ArrayLike, **csf_options: Any) -> Dtm:
     NoTreesFoundError
         When the cloud has no ground (for example a single stem cut above the ground).
     """
-    return _ground_dtm(_in_memory_chunks(check_xyz(xyz)), **csf_options)
+    xyz = check_xyz(xyz)
+    n_chunks = max(1, -(-len(xyz) // CHUNK_POINTS))
+    return _ground_dtm(
+        lambda k: xyz[k * CHUNK_POINTS : (k + 1) * CHUNK_POINTS], n_chunks, **csf_options
+    )
 
 
 def dtm_from_file(
-    path: str | os.PathLike[str], *, chunk_size: int = CHUNK_POINTS, **csf_options: Any
+    path: str | os.PathLike[str],
+    *,
+    chunk_size: int = CHUNK_POINTS,
+    task_map: Any = None,
+    on_first_pass: Callable[[FloatArray, int], None] | None = None,
+    **csf_options: Any,
 ) -> Dtm:
     """:func:`ground_dtm` of a point-cloud file, streamed: two passes over LAS/LAZ chunks.
 
-    Memory is that of one chunk plus the lowest point per cell (a few per cent of the points).
+    Memory is that of a few chunks plus the lowest point per cell (a few per cent of the points).
 
     Parameters
     ----------
@@ -355,6 +405,14 @@ def dtm_from_file(
         Any file :func:`macif.read_cloud` reads (formats other than LAS/LAZ are read whole).
     chunk_size : int, default=2_000_000
         Points per chunk; the result does not depend on it.
+    task_map : callable, optional
+        ``task_map(function, tasks) -> list`` running each pass's chunks, e.g. a
+        :class:`macif.parallel.ProcessMap` (each task reads its chunk itself: LAS/LAZ are read
+        in parallel); this process when None. The result does not depend on it.
+    on_first_pass : callable ``(xyz, k)``, optional
+        Called with every chunk of the first pass (chunk ``k``, ``(n, 3)`` local coordinates),
+        in the process that read it; :func:`macif.tiles.process_tiled` cuts the file into
+        tiles this way while it is read. Must pickle for a process map.
     **csf_options
         The settings of :func:`classify_ground`.
 
@@ -364,9 +422,32 @@ def dtm_from_file(
         In the local frame of :func:`macif.read_cloud` ``(path)``, which every window of the file
         (``bounds=...``) shares.
     """
-    from ..io import iter_xyz_chunks
+    from ..io import read_bounds
 
-    return _ground_dtm(lambda: iter_xyz_chunks(path, chunk_size=chunk_size), **csf_options)
+    n_points = read_bounds(path)[4]
+    if Path(path).suffix.lower() not in (".las", ".laz"):
+        chunk_size = max(n_points, 1)  # read whole anyway: once, not once per chunk
+    chunk_size = int(chunk_size)
+    if chunk_size < 1:
+        raise InvalidInputError(f"{path}: chunk_size must be >= 1, got {chunk_size!r}")
+    n_chunks = max(1, -(-n_points // chunk_size))
+    return _ground_dtm(
+        _FileChunk(str(path), chunk_size), n_chunks, task_map=task_map,
+        on_first_pass=on_first_pass, **csf_options,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _FileChunk:
+    """``read_chunk(k)`` of a file: its ``k``-th chunk of ``chunk_size`` points (picklable)."""
+
+    path: str
+    chunk_size: int
+
+    def __call__(self, k: int) -> FloatArray:
+        from ..io import read_xyz_chunk
+
+        return read_xyz_chunk(self.path, k, chunk_size=self.chunk_size)
 
 
 def classify_ground(
