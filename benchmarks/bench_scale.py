@@ -136,20 +136,44 @@ def main() -> None:
         default="/tmp/venv-peer/lib/python3.11/site-packages/three_d_fin/3DFinconfig.ini",
         help="3DFin parameter file (its shipped defaults)",
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="run the list this many times in turn (the machine's load drifts; the speed-up is "
+        "also given per round and as the median of the rounds)",
+    )
     args = parser.parse_args()
-    results = {}
-    for name in args.runs.split(","):
-        results[name] = r = _run(name, args)
-        if "skipped" in r:
-            print(f"{name:9s} skipped: {r['skipped']}", flush=True)
-            continue
-        print(
-            f"{name:9s} {r['seconds']:8.1f} s  main {r['main_mb']:7.0f} MiB  "
-            f"worker {r['worker_mb']:7.0f} MiB  trees {r.get('n_trees', '-')}",
-            flush=True,
-        )
+    results: dict[str, dict] = {}
+    rounds: list[dict[str, dict]] = []
+    for round_no in range(args.rounds):
+        rounds.append({})
+        for name in args.runs.split(","):
+            rounds[-1][name] = r = _run(name, args)
+            results.setdefault(name, r)
+            if "skipped" in r:
+                print(f"{name:9s} skipped: {r['skipped']}", flush=True)
+                continue
+            print(
+                f"{name:9s} {r['seconds']:8.1f} s  main {r['main_mb']:7.0f} MiB  "
+                f"worker {r['worker_mb']:7.0f} MiB  trees {r.get('n_trees', '-')}"
+                + (f"  (round {round_no + 1})" if args.rounds > 1 else ""),
+                flush=True,
+            )
     _compare(results)
-    Path(args.workdir, "results.json").write_text(json.dumps(results, indent=2))
+    ratios = [
+        r["tiled1"]["seconds"] / r["tiled2"]["seconds"]
+        for r in rounds
+        if {"tiled1", "tiled2"} <= r.keys()
+    ]
+    if len(ratios) > 1:
+        print(
+            "speed-up 2 workers vs 1 (tiled), per round: "
+            + ", ".join(f"{x:.2f}" for x in ratios)
+            + f"; median {np.median(ratios):.2f} x"
+        )
+    record = rounds if args.rounds > 1 else results
+    Path(args.workdir, "results.json").write_text(json.dumps(record, indent=2))
 
 
 def _compare(results: dict) -> None:

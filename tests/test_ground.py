@@ -51,14 +51,20 @@ def test_dtm_from_chunks_read_in_worker_processes_equals_the_in_memory_dtm(
     for k, chunk in enumerate(chunks):
         assert_array_equal(read_xyz_chunk(small_plot, k, chunk_size=chunk_size), chunk)
     assert len(read_xyz_chunk(small_plot, len(chunks), chunk_size=chunk_size)) == 0
+    marks, raw = tmp_path / "marks", tmp_path / "raw"
+    marks.mkdir()
+    raw.mkdir()
     with ProcessMap(2) as pool:
         dtm = dtm_from_file(
             small_plot, chunk_size=chunk_size, task_map=pool,
-            on_first_pass=partial(_mark_chunk, tmp_path),
+            on_first_pass=partial(_mark_chunk, marks), scratch_dir=raw,
         )  # fmt: skip
     assert_same_dtm(dtm, in_memory[1])
-    marks = sorted(int(p.name.split(".")[0]) for p in tmp_path.iterdir())
-    assert marks == list(range(len(chunks)))
+    assert sorted(int(p.name.split(".")[0]) for p in marks.iterdir()) == list(range(len(chunks)))
+    # the second pass read the raw copies the first wrote: the same coordinates, to the bit
+    copies = sorted(raw.glob("chunk.*.xyz"))
+    assert len(copies) == len(chunks)
+    assert_array_equal(np.fromfile(copies[-1]).reshape(-1, 3), chunks[-1])
 
 
 def _mark_chunk(folder, xyz, k):

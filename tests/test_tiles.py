@@ -132,3 +132,18 @@ def test_tiles_take_heights_from_a_height_field_without_a_dtm(small_plot, tmp_pa
         np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], rtol=0,
         atol=1e-9,
     )
+
+
+def test_tiling_refuses_to_fill_the_disk(small_plot, tmp_path, monkeypatch):
+    import shutil
+
+    import macif.tiles
+
+    usage = shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(
+        macif.tiles.shutil, "disk_usage", lambda _: usage._replace(free=1_000_000)
+    )
+    with pytest.raises(InvalidInputError, match="GB free; write the outputs"):
+        process_tiled(small_plot, tile_size_m=8.0, buffer_m=4.0, outdir=tmp_path)
+    assert not list(tmp_path.glob(".macif-tiles-*"))
+

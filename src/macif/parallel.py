@@ -190,7 +190,11 @@ def _single_threaded_children() -> Iterator[None]:
 
 
 class DaskMap:
-    """``function(*task)`` on a ``dask.distributed`` cluster at ``address``, results in task order."""
+    """``function(*task)`` on a ``dask.distributed`` cluster at ``address``, results in task order.
+
+    ``address`` is a scheduler address or a ``Client``. Each map connects on its own, unless
+    the map is used as a context manager: then one connection serves every map inside it.
+    """
 
     def __init__(self, address: Any, *, progress: Callable[[int, int], None] | None = None) -> None:
         try:
@@ -202,13 +206,28 @@ class DaskMap:
         self._client_factory = Client
         self.address = address
         self.progress = progress
+        self._client: Any = None
+        self._entered = 0
+
+    def __enter__(self) -> DaskMap:
+        self._entered += 1
+        if self._client is None and not hasattr(self.address, "submit"):
+            self._client = self._client_factory(self.address)
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._entered = max(self._entered - 1, 0)
+        if self._entered == 0 and self._client is not None:
+            client, self._client = self._client, None
+            client.close()
 
     def __call__(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
         from dask.distributed import as_completed
 
-        client = (
-            self.address if hasattr(self.address, "submit") else self._client_factory(self.address)
-        )
+        if hasattr(self.address, "submit"):
+            client = self.address
+        else:
+            client = self._client or self._client_factory(self.address)
         try:
             futures = [client.submit(function, *task, pure=False) for task in tasks]
             for done, _ in enumerate(as_completed(futures), 1):
@@ -216,7 +235,7 @@ class DaskMap:
                     self.progress(done, len(tasks))
             return client.gather(futures)
         finally:
-            if client is not self.address:
+            if client is not self.address and client is not self._client:
                 client.close()
 
 

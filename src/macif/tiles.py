@@ -1,16 +1,20 @@
 """Plots larger than memory: square tiles with a buffer, merged without losing or doubling trees.
 
 The semantics are lidR's LAScatalog: the area is cut into square *cores* of ``tile_size_m``;
-each tile is read with ``buffer_m`` of extra points on every side (streamed, so a worker holds one
-buffered tile, never the file), processed as a plot, and keeps only the trees whose base — the
-stem centre at breast height — lies in its core. Cores are half-open boxes
-``[xmin, xmax) x [ymin, ymax)`` that tile the plane, so every tree belongs to exactly one tile.
+each tile holds ``buffer_m`` of extra points on every side (a worker holds one buffered tile,
+never the file), is processed as a plot, and keeps only the trees whose base — the stem centre
+at breast height — lies in its core. Cores are half-open boxes ``[xmin, xmax) x [ymin, ymax)``
+that tile the plane, so every tree belongs to exactly one tile.
 
 The terrain is the plot's, not the tile's: before the tiles, the DTM of the whole file is
-computed once by streaming it (:func:`macif.segmentation.dtm_from_file`, two passes in the
-memory of one chunk) and every tile measures heights above that DTM. It is, bit for bit, the DTM
-an untiled run builds in memory, so a tree's heights above ground, sections and DBH are the same
-tiled and untiled (a tile that filtered its own ground would move them by millimetres).
+computed once (:func:`macif.segmentation.dtm_from_file`: two passes over chunks of the file,
+each chunk read, decompressed and reduced by a worker, merged in file order) and every tile
+measures heights above that DTM. It is, bit for bit, the DTM an untiled run builds in memory, so
+a tree's heights above ground, sections and DBH are the same tiled and untiled (a tile that
+filtered its own ground would move them by millimetres). The first pass also cuts every chunk
+into the tiles' windows (raw files in a scratch folder, removed at the end), so the input is
+decompressed twice in all, not once per tile, and a tile reads exactly the points, in file
+order, that reading its window of the input would give.
 
 Tree ids of a tiled run are ``tile.index * TILE_ID_STRIDE + local id`` (the local id is the one
 the plot pipeline gave the tree inside its buffered tile, and seeds its random choices): unique,
@@ -297,7 +301,7 @@ class TiledResult:
         Failed trees (global ids) and failed tiles (``stage="tile"``, ``tree_id = -tile index-1``).
     timings_s : mapping of stage name to seconds
         Stage times summed over tiles, plus ``total`` (wall clock); ``ground`` includes the
-        plot's DTM, computed in the calling process before the tiles.
+        plot's DTM and the cutting of the tiles, before them (wall clock).
     config : PlotConfig
     source : str
     tile_size_m, buffer_m : float
@@ -379,7 +383,7 @@ def process_tiled(
     Parameters
     ----------
     path : str or Path
-        A point-cloud file; LAS/LAZ are streamed so each tile reads only its window.
+        A point-cloud file; LAS/LAZ are read in chunks (other formats whole, by each pass).
     tile_size_m : float, default=50.0
         Core side of a tile, metres (:data:`DEFAULT_TILE_SIZE_M`).
     buffer_m : float, default=10.0
@@ -388,27 +392,30 @@ def process_tiled(
     config : PlotConfig, optional
         Plot settings, the same for every tile.
     workers : int, default=1
-        Local processes working on tiles at once (peak memory about ``workers`` tiles).
+        Local processes working on the DTM's chunks, then on tiles (peak memory about
+        ``workers`` tiles).
     scheduler : str or dask.distributed.Client, optional
         Run the tiles on this Dask cluster instead (its workers must see ``path`` and ``outdir``).
     tile_map : callable, optional
-        ``tile_map(function, tasks) -> list`` overriding ``workers`` and ``scheduler``.
+        ``tile_map(function, tasks) -> list`` overriding ``workers`` and ``scheduler``, for the
+        DTM's chunks and the tiles.
     outdir : str or Path, optional
         Write each tile's ``trees.csv`` and ``sections.csv`` to ``outdir/tiles/<name>/``.
     progress : callable ``(done, total)``, optional
         Called as tiles finish.
     scratch_dir : str or Path, optional
-        Where the tiles' points are cut to while the DTM's first pass reads the file (24 bytes
-        a point per tile holding it: about twice the file's points with the default buffer),
-        in a temporary folder removed at the end. Default: in ``outdir`` if given (which
-        Dask workers must see anyway), else the system's temporary folder.
+        Where the DTM's first pass writes a raw copy of the file for its second pass, and the
+        tiles' points (24 bytes a point per tile holding it: about three times the file's
+        points in all with the default buffer), in a temporary folder removed at the end.
+        Default: in ``outdir`` if given (which Dask workers must see anyway), else the
+        system's temporary folder.
 
     Returns
     -------
     TiledResult
     """
     from .io import read_bounds
-    from .parallel import ProcessMap, make_map
+    from .parallel import DaskMap, ProcessMap, make_map
     from .segmentation import dtm_from_file
 
     config = config or PlotConfig()
@@ -426,12 +433,16 @@ def process_tiled(
         else:
             # the DTM's first pass cuts the file into tiles; both passes read chunks in parallel
             t0 = time.perf_counter()
+            _check_scratch_space(scratch, tiles, bounds)
             cutter = _TileCutter(tiles, fields, scratch)
             chunk_map = tile_map or make_map(workers=workers, scheduler=scheduler)
-            with chunk_map if isinstance(chunk_map, ProcessMap) else contextlib.nullcontext():
+            # one pool (or Dask connection) for both passes
+            keep_open = isinstance(chunk_map, (ProcessMap, DaskMap))
+            with chunk_map if keep_open else contextlib.nullcontext():
                 dtm = dtm_from_file(
-                    path, task_map=chunk_map, on_first_pass=cutter, **config.ground_options()
-                )
+                    path, task_map=chunk_map, on_first_pass=cutter, scratch_dir=scratch,
+                    **config.ground_options(),
+                )  # fmt: skip
             timings["ground"] = time.perf_counter() - t0
             cut = [cutter.points(tile) for tile in tiles]
             # largest first, so the last worker does not start a big tile when the others are done
@@ -470,6 +481,28 @@ def _fields_of(path: str | Path) -> PointCloud:
 
     xmin, ymin = read_bounds(path)[:2]
     return read_cloud(path, bounds=(xmin - 1.0, ymin - 1.0, xmin - 1.0, ymin - 1.0))
+
+
+def _check_scratch_space(folder: Path, tiles: Sequence[Tile], bounds: Sequence[float]) -> None:
+    """Refuse to start cutting tiles that would fill the disk of ``folder`` (24 bytes a point
+    per tile holding it, points spread evenly over ``bounds``, and a raw copy of the file)."""
+    xmin, ymin, xmax, ymax, n_points = bounds
+
+    def area(box: Bounds) -> float:
+        width = min(box[2], xmax) - max(box[0], xmin)
+        height = min(box[3], ymax) - max(box[1], ymin)
+        return max(width, 0.0) * max(height, 0.0)
+
+    whole = (xmax - xmin) * (ymax - ymin)
+    share = sum(area(t.buffered) for t in tiles) / whole if whole > 0 else len(tiles)
+    needed = _ROW_BYTES * n_points * (share + 1)
+    free = shutil.disk_usage(folder).free
+    if needed > free:
+        raise InvalidInputError(
+            f"cutting {n_points} points into {len(tiles)} tiles needs about {needed / 1e9:.1f} GB "
+            f"in {folder.parent}, which has {free / 1e9:.1f} GB free; write the outputs (or "
+            "scratch_dir) to a larger disk"
+        )
 
 
 @contextlib.contextmanager
@@ -537,24 +570,18 @@ class _TileCutter:
     Called by the DTM's first pass with every chunk, in whichever process read it. A tile's
     files, in chunk order, hold its window's points in file order: exactly the points
     ``read_cloud(path, bounds=tile.buffered)`` reads, without decompressing the whole input once
-    per tile. Points are sorted into the grid of cores first, so each tile tests only the points
-    of the cores its buffer reaches (work grows with the points, not with points x tiles).
+    per tile. Each row of tiles first takes the band of points its buffered windows span, so a
+    tile tests only the points of its band (work grows with points x rows, not x tiles).
     """
 
     def __init__(self, tiles: Sequence[Tile], fields: PointCloud, folder: Path) -> None:
-        self.tiles = list(tiles)
         self.folder = folder
         self.offset = fields.offset
         self.scale = None if fields.scale is None else tuple(float(v) for v in fields.scale)
         self.crs_wkt = fields.crs_wkt
-        self._n_cols = 1 + max(t.col for t in self.tiles)
-        self._n_rows = 1 + max(t.row for t in self.tiles)
-        # first edges of the columns and rows of cores, local frame (cores are >= tile size)
-        self._x_edges = np.array([t.core[0] for t in self.tiles[: self._n_cols]]) - self.offset[0]
-        self._y_edges = np.array([t.core[1] for t in self.tiles[:: self._n_cols]]) - self.offset[1]
-        tile = self.tiles[0]
-        size = min(tile.core[2] - tile.core[0], tile.core[3] - tile.core[1])
-        self._reach = int((tile.core[0] - tile.buffered[0]) // size) + 1  # cores a buffer reaches
+        self.rows: dict[int, list[Tile]] = {}
+        for tile in tiles:
+            self.rows.setdefault(tile.row, []).append(tile)
 
     def points(self, tile: Tile) -> CutPoints:
         """``tile``'s points, once the first pass is done."""
@@ -566,25 +593,17 @@ class _TileCutter:
         """Write the points of chunk ``k`` ``(n, 3)``, local frame, to their tiles' files."""
         from .io._common import in_window
 
-        col = np.clip(np.searchsorted(self._x_edges, xyz[:, 0], side="right") - 1, 0, None)
-        row = np.clip(np.searchsorted(self._y_edges, xyz[:, 1], side="right") - 1, 0, None)
-        cell = row * self._n_cols + col
-        order = np.argsort(cell, kind="stable")
-        starts = np.searchsorted(cell[order], np.arange(len(self.tiles) + 1))
-        for tile in self.tiles:
-            c0 = max(tile.col - self._reach, 0)
-            c1 = min(tile.col + self._reach, self._n_cols - 1)
-            r0 = max(tile.row - self._reach, 0)
-            rows = range(r0, min(tile.row + self._reach, self._n_rows - 1) + 1)
-            near = np.sort(np.concatenate([
-                order[starts[r * self._n_cols + c0] : starts[r * self._n_cols + c1 + 1]]
-                for r in rows
-            ]))  # fmt: skip
-            keep = near[in_window(xyz[near], self.offset, tile.buffered)]
-            if len(keep):
-                path = self.folder / f"{tile.name}.{k:09d}.xyz"
-                with atomic_path(path) as tmp:
-                    np.ascontiguousarray(xyz[keep], dtype="<f8").tofile(tmp)
+        xy = xyz[:, :2]
+        for row in self.rows.values():
+            _, ymin, _, ymax = row[0].buffered
+            band = np.flatnonzero(in_window(xy, self.offset, (-np.inf, ymin, np.inf, ymax)))
+            band_xy = xy[band]
+            for tile in row:
+                keep = band[in_window(band_xy, self.offset, tile.buffered)]
+                if len(keep):
+                    path = self.folder / f"{tile.name}.{k:09d}.xyz"
+                    with atomic_path(path) as tmp:
+                        xyz[keep].astype("<f8", copy=False).tofile(tmp)
 
 
 def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:

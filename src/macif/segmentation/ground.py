@@ -74,7 +74,7 @@ _MAX_CELL_INDEX = 2**31 - 1
 #: ``read_chunk(k)``: chunk ``k`` of a cloud, ``(n, 3)`` local coordinates (chunks in file order).
 ReadChunk = Callable[[int], FloatArray]
 #: Chunk results merged at once: bounds the memory of a pass run as a parallel map.
-_CHUNKS_PER_MERGE = 8
+_CHUNKS_PER_MERGE = 16
 
 
 @dataclass(frozen=True)
@@ -393,6 +393,7 @@ def dtm_from_file(
     chunk_size: int = CHUNK_POINTS,
     task_map: Any = None,
     on_first_pass: Callable[[FloatArray, int], None] | None = None,
+    scratch_dir: str | os.PathLike[str] | None = None,
     **csf_options: Any,
 ) -> Dtm:
     """:func:`ground_dtm` of a point-cloud file, streamed: two passes over LAS/LAZ chunks.
@@ -413,6 +414,9 @@ def dtm_from_file(
         Called with every chunk of the first pass (chunk ``k``, ``(n, 3)`` local coordinates),
         in the process that read it; :func:`macif.tiles.process_tiled` cuts the file into
         tiles this way while it is read. Must pickle for a process map.
+    scratch_dir : str or path-like, optional
+        An existing folder the first pass writes every chunk to, raw (24 bytes a point), for the
+        second pass to read instead of decompressing the file again; the caller removes it.
     **csf_options
         The settings of :func:`classify_ground`.
 
@@ -431,23 +435,37 @@ def dtm_from_file(
     if chunk_size < 1:
         raise InvalidInputError(f"{path}: chunk_size must be >= 1, got {chunk_size!r}")
     n_chunks = max(1, -(-n_points // chunk_size))
+    scratch = None if scratch_dir is None else str(scratch_dir)
     return _ground_dtm(
-        _FileChunk(str(path), chunk_size), n_chunks, task_map=task_map,
+        _FileChunk(str(path), chunk_size, scratch), n_chunks, task_map=task_map,
         on_first_pass=on_first_pass, **csf_options,
     )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class _FileChunk:
-    """``read_chunk(k)`` of a file: its ``k``-th chunk of ``chunk_size`` points (picklable)."""
+    """``read_chunk(k)`` of a file: its ``k``-th chunk of ``chunk_size`` points (picklable).
+
+    With a ``scratch_dir``, the first read of a chunk also writes it there, raw, and later reads
+    take that copy (bit for bit the same coordinates, without decompressing again).
+    """
 
     path: str
     chunk_size: int
+    scratch_dir: str | None = None
 
     def __call__(self, k: int) -> FloatArray:
+        from .._atomic import atomic_path
         from ..io import read_xyz_chunk
 
-        return read_xyz_chunk(self.path, k, chunk_size=self.chunk_size)
+        copy = None if self.scratch_dir is None else Path(self.scratch_dir) / f"chunk.{k:09d}.xyz"
+        if copy is not None and copy.exists():
+            return np.fromfile(copy, dtype="<f8").reshape(-1, 3)
+        xyz = read_xyz_chunk(self.path, k, chunk_size=self.chunk_size)
+        if copy is not None:
+            with atomic_path(copy) as tmp:
+                xyz.astype("<f8", copy=False).tofile(tmp)
+        return xyz
 
 
 def classify_ground(
