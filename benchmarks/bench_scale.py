@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -101,23 +99,36 @@ def _run(name: str, args: argparse.Namespace) -> dict:
 
 
 def _run_3dfin(out: Path, args: argparse.Namespace) -> dict:
+    from _peers import run_3dfin
+
     exe = Path(args.peer)
     if not exe.exists():
         return {"skipped": f"{exe} not found"}
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t0 = time.perf_counter()
-    cmd = [str(exe), "cli", args.plot, str(out), args.params, "--normalize"]
-    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    seconds = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    run = run_3dfin(args.plot, out, executable=str(exe), params=args.params)
     return {
-        "seconds": seconds,
-        "main_mb": peak / 1024,
+        "seconds": run["seconds"],
+        "main_mb": run["peak_tree_mib"],
         "worker_mb": 0.0,
-        "returncode": res.returncode,
-        "peak_is_max_of_children": before < peak,
-        "tail": res.stderr[-400:] if res.returncode else "",
+        "returncode": run["returncode"],
+        "tail": run["stderr"][-400:] if run["returncode"] else "",
+        "dir": str(out),
     }
+
+
+def _score(name: str, result: dict, truth_csv: Path) -> str:
+    """Trees found and DBH within 2 cm of the simulated truth (bench_plot's scoring)."""
+    from bench_plot import read_csv, score_3dfin, score_macif
+
+    truth = read_csv(truth_csv)
+    out = Path(result["dir"])
+    res = score_3dfin(out, truth, 0.02) if name == "3dfin" else score_macif(out, truth, 0.02)
+    if res is None:
+        return f"{name:9s} no tree table"
+    return (
+        f"{name:9s} truth {res['n_truth']}: found {res['found']}, DBH reported for "
+        f"{res['dbh_reliable']}, within 2 cm {res['dbh_within']}; position median "
+        f"{res['pos_median_cm']:.2f} cm"
+    )
 
 
 def main() -> None:
@@ -161,6 +172,11 @@ def main() -> None:
                 flush=True,
             )
     _compare(results)
+    truth_csv = Path(args.plot).with_name(Path(args.plot).stem + "_truth.csv")
+    if truth_csv.exists():
+        for name, r in results.items():
+            if "skipped" not in r:
+                print(_score(name, r, truth_csv))
     ratios = [
         r["tiled1"]["seconds"] / r["tiled2"]["seconds"]
         for r in rounds

@@ -55,6 +55,10 @@ def test_cut_tiles_hold_exactly_their_window_in_file_order(
         assert cloud.crs_wkt == window.crs_wkt and cloud.source == window.source
         n_cut += cut.n_points
     assert n_cut >= len(read_cloud(small_plot))
+    cutter.check_complete(len(read_cloud(small_plot)))
+    (tmp_path / "seen.000000000").unlink()  # a chunk cut where this process cannot see it
+    with pytest.raises(InvalidInputError, match="do not share it"):
+        cutter.check_complete(len(read_cloud(small_plot)))
 
 
 def test_core_edge_is_half_open():

@@ -408,7 +408,7 @@ def process_tiled(
         tiles' points (24 bytes a point per tile holding it: about three times the file's
         points in all with the default buffer), in a temporary folder removed at the end.
         Default: in ``outdir`` if given (which Dask workers must see anyway), else the
-        system's temporary folder.
+        system's temporary folder (then a cluster's workers must run on this machine).
 
     Returns
     -------
@@ -424,9 +424,15 @@ def process_tiled(
     tiles = plan_tiles(bounds, tile_size_m=tile_size_m, buffer_m=buffer_m)
     logger.info("%s: %d tiles of %g m, buffer %g m", path, len(tiles), tile_size_m, buffer_m)
     timings: dict[str, float] = {}
-    mapper = tile_map or make_map(workers=workers, scheduler=scheduler, progress=progress)
+    # one map for the DTM's chunks and the tiles; progress is reported for the tiles
+    mapper = tile_map or make_map(workers=workers, scheduler=scheduler)
     fields = _fields_of(path)
-    with _scratch_folder(scratch_dir if scratch_dir is not None else outdir) as scratch:
+    with contextlib.ExitStack() as stack:
+        if isinstance(mapper, (ProcessMap, DaskMap)):
+            stack.enter_context(mapper)  # workers (connection) kept from the DTM to the tiles
+        scratch = stack.enter_context(
+            _scratch_folder(scratch_dir if scratch_dir is not None else outdir)
+        )
         if config.height_field is not None or fields.height_field is not None:
             # heights from a field of the file: no DTM; each tile reads its window, every field
             tasks = [(str(path), tile, config, outdir, None, None) for tile in tiles]
@@ -435,19 +441,18 @@ def process_tiled(
             t0 = time.perf_counter()
             _check_scratch_space(scratch, tiles, bounds)
             cutter = _TileCutter(tiles, fields, scratch)
-            chunk_map = tile_map or make_map(workers=workers, scheduler=scheduler)
-            # one pool (or Dask connection) for both passes
-            keep_open = isinstance(chunk_map, (ProcessMap, DaskMap))
-            with chunk_map if keep_open else contextlib.nullcontext():
-                dtm = dtm_from_file(
-                    path, task_map=chunk_map, on_first_pass=cutter, scratch_dir=scratch,
-                    **config.ground_options(),
-                )  # fmt: skip
+            dtm = dtm_from_file(
+                path, task_map=mapper, on_first_pass=cutter, scratch_dir=scratch,
+                **config.ground_options(),
+            )  # fmt: skip
             timings["ground"] = time.perf_counter() - t0
+            cutter.check_complete(int(bounds[4]))
             cut = [cutter.points(tile) for tile in tiles]
             # largest first, so the last worker does not start a big tile when the others are done
             order = np.argsort([-c.n_points for c in cut], kind="stable")
             tasks = [(str(path), tiles[i], config, outdir, dtm, cut[i]) for i in order]
+        if tile_map is None:
+            mapper.progress = progress  # type: ignore[attr-defined]
         outcomes: list[TileOutcome] = sorted(
             mapper(process_tile, tasks), key=lambda o: o.tile.index
         )
@@ -604,6 +609,17 @@ class _TileCutter:
                     path = self.folder / f"{tile.name}.{k:09d}.xyz"
                     with atomic_path(path) as tmp:
                         xyz[keep].astype("<f8", copy=False).tofile(tmp)
+        (self.folder / f"seen.{k:09d}").write_text(str(len(xyz)))
+
+    def check_complete(self, n_points: int) -> None:
+        """Refuse to go on unless this process sees every chunk cut (the folder is shared)."""
+        seen = sum(int(p.read_text()) for p in self.folder.glob("seen.*"))
+        if seen != n_points:
+            raise InvalidInputError(
+                f"the tiles' scratch folder {self.folder} holds {seen} of the {n_points} points "
+                "the workers cut: they do not share it with this process; give an outdir (or "
+                "scratch_dir) that every worker sees"
+            )
 
 
 def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:

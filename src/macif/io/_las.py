@@ -37,6 +37,9 @@ DEFAULT_CHUNK_SIZE = 2_000_000
 #: Point format and coordinate quantum of written files without a source header (metres).
 DEFAULT_POINT_FORMAT = 6
 DEFAULT_SCALE_M = 0.001
+#: LAZ layers the coordinate readers decompress (LAS 1.4 point formats 6-10 compress each field
+#: on its own; other files are read whole).
+_XYZ_LAYERS = laspy.DecompressionSelection.base().decompress_z()
 _CRS_VLR_TYPES = (WktCoordinateSystemVlr, GeoKeyDirectoryVlr, GeoDoubleParamsVlr, GeoAsciiParamsVlr)
 _INT32 = np.iinfo(np.int32)
 _LAS_ERRORS: tuple[type[BaseException], ...] = (
@@ -111,7 +114,7 @@ def _chunks(
 def iter_las_xyz(path: Path, *, chunk_size: int) -> Iterator[np.ndarray]:
     """Local coordinates of every point of ``path``, chunk by chunk in file order (the frame of
     :func:`read_las`)."""
-    with _reading(path), laspy.open(path) as reader:
+    with _reading(path), laspy.open(path, decompression_selection=_XYZ_LAYERS) as reader:
         check_not_empty(reader.header.point_count, path)
         for chunk in _chunks(reader, path, chunk_size):
             yield _local_xyz(chunk, reader.header)
@@ -121,7 +124,7 @@ def read_las_xyz_slice(path: Path, *, start: int, count: int) -> np.ndarray:
     """Local coordinates of the points ``start`` to ``start + count`` of ``path`` (clipped to the
     file), read on their own: a LAZ file is decompressed from the compressed chunk holding
     ``start``."""
-    with _reading(path), laspy.open(path) as reader:
+    with _reading(path), laspy.open(path, decompression_selection=_XYZ_LAYERS) as reader:
         n_points = reader.header.point_count
         check_not_empty(n_points, path)
         count = max(0, min(count, n_points - start))
