@@ -67,6 +67,15 @@ def test_dtm_from_chunks_read_in_worker_processes_equals_the_in_memory_dtm(
     assert_array_equal(np.fromfile(copies[-1]).reshape(-1, 3), chunks[-1])
 
 
+def test_dtm_from_a_file_read_whole_equals_the_in_memory_dtm(small_plot, tmp_path):
+    from macif.io import reads_in_chunks, write_cloud
+
+    path = tmp_path / "plot.ply"
+    write_cloud(read_cloud(small_plot), path)
+    assert not reads_in_chunks(path) and reads_in_chunks(small_plot)
+    assert_same_dtm(dtm_from_file(path, chunk_size=997), ground_dtm(read_cloud(path).xyz))
+
+
 def _mark_chunk(folder, xyz, k):
     (folder / f"{k}.{os.getpid()}").write_text(str(len(xyz)))
 

@@ -158,6 +158,12 @@ def iter_xyz_chunks(
     return (xyz[i : i + chunk_size] for i in range(0, len(xyz), chunk_size))
 
 
+def reads_in_chunks(path: str | os.PathLike[str], *, format: str | None = None) -> bool:
+    """Whether :func:`read_xyz_chunk` reads a chunk of ``path`` alone (LAS/LAZ) rather than the
+    whole file."""
+    return _format_of(Path(path), format, supported=tuple(_FORMATS)) == "las"
+
+
 def read_xyz_chunk(
     path: str | os.PathLike[str],
     index: int,

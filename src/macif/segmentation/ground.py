@@ -426,10 +426,10 @@ def dtm_from_file(
         In the local frame of :func:`macif.read_cloud` ``(path)``, which every window of the file
         (``bounds=...``) shares.
     """
-    from ..io import read_bounds
+    from ..io import read_bounds, reads_in_chunks
 
     n_points = read_bounds(path)[4]
-    if Path(path).suffix.lower() not in (".las", ".laz"):
+    if not reads_in_chunks(path):
         chunk_size = max(n_points, 1)  # read whole anyway: once, not once per chunk
     chunk_size = int(chunk_size)
     if chunk_size < 1:
