@@ -4,10 +4,13 @@ Each configuration runs in a fresh process so its peak memory (``ru_maxrss`` of 
 of its pool workers) is its own. The plot is generated once and reused::
 
     PYTHONPATH=src python benchmarks/bench_scale.py --plot /tmp/scale/plot100_15m.laz \
-        --method lsq --runs untiled,tiled1,tiled2,dask2,3dfin
+        --runs untiled2,tiled2,dask2,3dfin
+    PYTHONPATH=src python benchmarks/bench_scale.py --plot /tmp/scale/plot100_15m.laz \
+        --runs tiled1,tiled2 --rounds 3
 
 Prints one line per run (seconds, peak MiB, trees) and the ratios the acceptance asks for:
-tiled vs untiled trees (positions within 1 cm, DBH within 1 mm), 2 workers vs 1, Dask vs local.
+tiled vs untiled trees (positions within 1 cm, DBH within 1 mm), 2 workers vs 1 (per round and
+their median), Dask vs local, and every run's trees against the plot's truth CSV.
 """
 
 from __future__ import annotations
