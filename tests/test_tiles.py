@@ -114,6 +114,17 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     assert not list(tmp_path.glob(".macif-tiles-*"))  # the cut points are removed
 
 
+def test_scratch_left_by_an_interrupted_run_is_removed(tmp_path):
+    from macif.tiles import _scratch_folder
+
+    stale = tmp_path / ".macif-tiles-old"
+    stale.mkdir()
+    (stale / "tile_000_000.000000000.xyz").write_bytes(b"\0" * 24)
+    with _scratch_folder(tmp_path) as folder:
+        assert folder.parent == tmp_path and not stale.exists()
+    assert not list(tmp_path.iterdir())
+
+
 def test_tile_without_trees_is_empty_not_failed(small_plot):
     tiled = process_tiled(
         small_plot, tile_size_m=4.0, buffer_m=0.5, config=PlotConfig(method="lsq")

@@ -510,12 +510,23 @@ def _check_scratch_space(folder: Path, tiles: Sequence[Tile], bounds: Sequence[f
         )
 
 
+#: Prefix of the scratch folders of tiled runs.
+_SCRATCH_PREFIX = ".macif-tiles-"
+
+
 @contextlib.contextmanager
 def _scratch_folder(parent: str | Path | None) -> Iterator[Path]:
-    """A new temporary folder (in ``parent`` if given), removed with its files afterwards."""
+    """A new temporary folder (in ``parent`` if given), removed with its files afterwards.
+
+    In a ``parent`` of its own (the output folder), the scratch folders an interrupted run left
+    are removed first; in the system's temporary folder, which other runs share, they are not.
+    """
     if parent is not None:
         Path(parent).mkdir(parents=True, exist_ok=True)
-    folder = Path(tempfile.mkdtemp(prefix=".macif-tiles-", dir=parent))
+        for stale in Path(parent).glob(f"{_SCRATCH_PREFIX}*"):
+            logger.info("removing %s, left by an interrupted tiled run", stale)
+            shutil.rmtree(stale, ignore_errors=True)
+    folder = Path(tempfile.mkdtemp(prefix=_SCRATCH_PREFIX, dir=parent))
     try:
         yield folder
     finally:
