@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
 
-from macif.io import iter_xyz_chunks, read_cloud
+from macif.io import read_cloud, read_xyz_chunk
 from macif.segmentation import build_dtm, dtm_from_file, ground_dtm, height_above_ground
 from macif.segmentation.ground import _lowest_per_cell, _LowestPerCell, _run_csf
 
@@ -27,10 +27,17 @@ def in_memory(small_plot):
     return cloud, dtm
 
 
+def _chunks(path, chunk_size):
+    """Every chunk of ``path``, each read on its own; past the last one, none."""
+    n_chunks = -(-len(read_cloud(path)) // chunk_size)
+    assert len(read_xyz_chunk(path, n_chunks, chunk_size=chunk_size)) == 0
+    return [read_xyz_chunk(path, k, chunk_size=chunk_size) for k in range(n_chunks)]
+
+
 @pytest.mark.parametrize("chunk_size", [997, 20_000, 1_000_000])
 def test_streamed_dtm_equals_the_in_memory_dtm(small_plot, in_memory, chunk_size):
     cloud, dtm = in_memory
-    chunks = list(iter_xyz_chunks(small_plot, chunk_size=chunk_size))
+    chunks = _chunks(small_plot, chunk_size)
     assert max(len(c) for c in chunks) == min(chunk_size, len(cloud))
     assert_array_equal(np.concatenate(chunks), cloud.xyz)  # the frame of read_cloud, to the bit
     assert_same_dtm(dtm_from_file(small_plot, chunk_size=chunk_size), dtm)
@@ -43,14 +50,10 @@ def test_dtm_from_chunks_read_in_worker_processes_equals_the_in_memory_dtm(
     # first-pass hook sees every chunk once, in whichever process read it
     from functools import partial
 
-    from macif.io import read_xyz_chunk
     from macif.parallel import ProcessMap
 
     chunk_size = 20_000
-    chunks = list(iter_xyz_chunks(small_plot, chunk_size=chunk_size))
-    for k, chunk in enumerate(chunks):
-        assert_array_equal(read_xyz_chunk(small_plot, k, chunk_size=chunk_size), chunk)
-    assert len(read_xyz_chunk(small_plot, len(chunks), chunk_size=chunk_size)) == 0
+    chunks = _chunks(small_plot, chunk_size)
     marks, raw = tmp_path / "marks", tmp_path / "raw"
     marks.mkdir()
     raw.mkdir()

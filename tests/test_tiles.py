@@ -37,13 +37,14 @@ def test_cut_tiles_hold_exactly_their_window_in_file_order(
     small_plot, tmp_path, tile_size_m, buffer_m
 ):
     # what a tile reads from its cut files is what reading its window of the input gives
-    from macif.io import iter_xyz_chunks
+    from macif.io import read_xyz_chunk
     from macif.tiles import _fields_of, _TileCutter
 
-    tiles = plan_tiles(read_bounds(small_plot), tile_size_m=tile_size_m, buffer_m=buffer_m)
-    cutter = _TileCutter(tiles, _fields_of(small_plot), tmp_path)
-    for k, xyz in enumerate(iter_xyz_chunks(small_plot, chunk_size=997)):
-        cutter(xyz, k)
+    bounds = read_bounds(small_plot)
+    tiles = plan_tiles(bounds, tile_size_m=tile_size_m, buffer_m=buffer_m)
+    cutter = _TileCutter(tiles, _fields_of(small_plot, bounds), tmp_path)
+    for k in range(-(-bounds[4] // 997)):
+        cutter(read_xyz_chunk(small_plot, k, chunk_size=997), k)
     n_cut = 0
     for tile in tiles:
         window = read_cloud(small_plot, bounds=tile.buffered)

@@ -375,10 +375,10 @@ def process_tiled(
 ) -> TiledResult:
     """Measure every tree of a large plot file tile by tile, in bounded memory.
 
-    The plot's DTM is computed first, streaming the file in this process
-    (:func:`macif.segmentation.dtm_from_file`, unless heights come from a height field), and
-    shared by every tile, so trees are measured as by :func:`macif.process_plot` on the whole
-    file.
+    The plot's DTM is computed first (:func:`macif.segmentation.dtm_from_file`, its chunks read
+    by the workers; unless heights come from a height field), its first pass cutting the file
+    into the tiles, and shared by every tile, so trees are measured as by
+    :func:`macif.process_plot` on the whole file.
 
     Parameters
     ----------
@@ -426,7 +426,7 @@ def process_tiled(
     timings: dict[str, float] = {}
     # one map for the DTM's chunks and the tiles; progress is reported for the tiles
     mapper = tile_map or make_map(workers=workers, scheduler=scheduler)
-    fields = _fields_of(path)
+    fields = _fields_of(path, bounds)
     with contextlib.ExitStack() as stack:
         if isinstance(mapper, (ProcessMap, DaskMap)):
             stack.enter_context(mapper)  # workers (connection) kept from the DTM to the tiles
@@ -480,12 +480,15 @@ def process_tiled(
     )
 
 
-def _fields_of(path: str | Path) -> PointCloud:
-    """The file as an empty cloud: its frame, CRS and fields (LAS/LAZ: from the header alone)."""
-    from .io import read_bounds, read_cloud
+def _fields_of(path: str | Path, bounds: Sequence[float]) -> PointCloud:
+    """The file as an empty cloud: its frame, CRS and fields (LAS/LAZ: from the header alone).
 
-    xmin, ymin = read_bounds(path)[:2]
-    return read_cloud(path, bounds=(xmin - 1.0, ymin - 1.0, xmin - 1.0, ymin - 1.0))
+    ``bounds`` are the file's (:func:`macif.io.read_bounds`): the window read lies beside them.
+    """
+    from .io import read_cloud
+
+    xmin, ymin = bounds[0] - 1.0, bounds[1] - 1.0
+    return read_cloud(path, bounds=(xmin, ymin, xmin, ymin))
 
 
 def _check_scratch_space(folder: Path, tiles: Sequence[Tile], bounds: Sequence[float]) -> None:

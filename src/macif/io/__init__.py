@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,6 @@ from ._crs import crs_is_geographic
 
 __all__ = [
     "crs_is_geographic",
-    "iter_xyz_chunks",
     "read_bounds",
     "read_cloud",
     "read_xyz_chunk",
@@ -123,41 +122,6 @@ def read_cloud(
     return cloud
 
 
-def iter_xyz_chunks(
-    path: str | os.PathLike[str],
-    *,
-    format: str | None = None,
-    chunk_size: int = _las.DEFAULT_CHUNK_SIZE,
-) -> Iterator[np.ndarray]:
-    """Coordinates of a file's points, ``chunk_size`` at a time in file order, local frame.
-
-    The frame (offset) is that of :func:`read_cloud` ``(path)``, so the chunks, the whole cloud
-    and any window of the file agree to the bit. LAS/LAZ are streamed (memory of one chunk);
-    other formats are read whole, then sliced.
-
-    Parameters
-    ----------
-    path : str or path-like
-        Any file :func:`read_cloud` reads.
-    format : str, optional
-        Overrides the suffix.
-    chunk_size : int, default=2_000_000
-        Points per chunk (the last may hold fewer).
-
-    Yields
-    ------
-    ndarray of shape (n, 3)
-        Local coordinates, metres.
-    """
-    path = _existing(path)
-    kind = _format_of(path, format, supported=tuple(_FORMATS))
-    chunk_size = _checked_chunk_size(chunk_size, path)
-    if kind == "las":
-        return _las.iter_las_xyz(path, chunk_size=chunk_size)
-    xyz = read_cloud(path, format=format).xyz
-    return (xyz[i : i + chunk_size] for i in range(0, len(xyz), chunk_size))
-
-
 def reads_in_chunks(path: str | os.PathLike[str], *, format: str | None = None) -> bool:
     """Whether :func:`read_xyz_chunk` reads a chunk of ``path`` alone (LAS/LAZ) rather than the
     whole file."""
@@ -171,10 +135,11 @@ def read_xyz_chunk(
     format: str | None = None,
     chunk_size: int = _las.DEFAULT_CHUNK_SIZE,
 ) -> np.ndarray:
-    """Chunk ``index`` of :func:`iter_xyz_chunks` ``(path, chunk_size=chunk_size)``, on its own.
+    """Points ``index * chunk_size`` to ``(index + 1) * chunk_size`` of ``path`` (file order,
+    local frame of :func:`read_cloud` ``(path)``: they agree to the bit), read on their own.
 
-    LAS/LAZ seek to it (a LAZ file is decompressed from the compressed chunk holding its first
-    point), so any process can read any chunk: the unit of parallel passes over a file. Other
+    LAS/LAZ seek to the first point (a LAZ file is decompressed from the compressed chunk holding
+    it), so any process can read any chunk: the unit of parallel passes over a file. Other
     formats are read whole, then sliced. Past the last chunk: no point.
 
     Examples

@@ -111,15 +111,6 @@ def _chunks(
         raise _corrupt(path, f"{n_read} of {reader.header.point_count} points readable")
 
 
-def iter_las_xyz(path: Path, *, chunk_size: int) -> Iterator[np.ndarray]:
-    """Local coordinates of every point of ``path``, chunk by chunk in file order (the frame of
-    :func:`read_las`)."""
-    with _reading(path), laspy.open(path, decompression_selection=_XYZ_LAYERS) as reader:
-        check_not_empty(reader.header.point_count, path)
-        for chunk in _chunks(reader, path, chunk_size):
-            yield _local_xyz(chunk, reader.header)
-
-
 def read_las_xyz_slice(path: Path, *, start: int, count: int) -> np.ndarray:
     """Local coordinates of the points ``start`` to ``start + count`` of ``path`` (clipped to the
     file), read on their own: a LAZ file is decompressed from the compressed chunk holding
