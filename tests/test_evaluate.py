@@ -176,7 +176,7 @@ def test_write_evaluation_files_and_headers(tiny_result, tmp_path):
         if p.suffix == ".png":
             assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert _csv_header(written["stems"])[:8] == [
-        "dataset", "stem", "method", "note", "dbh_ref_m", "dbh_m", "error_m", "centre_error_m",
+        "dataset", "stem", "method", "note", "dbh_ref_m", "dbh_m", "error_m", "dbh_unchecked_m",
     ]  # fmt: skip
     summary_header = _csv_header(written["summary"])
     for column in (

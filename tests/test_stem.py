@@ -41,11 +41,25 @@ def test_clean_stem(stem):
 
 
 def test_branches_are_repaired(stem, branched):
-    res = fit_stem(branched.xyz, seed=0)
-    base = fit_stem(branched.xyz, "hyper_rlts", seed=0)
+    res = fit_stem(branched.xyz, seed=0, isolate="none")
+    base = fit_stem(branched.xyz, "hyper_rlts", seed=0, isolate="none")
     assert abs(res.dbh_m - stem.dbh_m) < 0.01
-    assert abs(base.dbh_m - stem.dbh_m) > 0.05  # HyperRLTS alone fails at the 1.3 m branch
+    # HyperRLTS alone fits the 1.3 m branch; the evidence check refuses to report it
+    assert abs(base.unchecked_dbh_m - stem.dbh_m) > 0.05
+    assert base.dbh_status == "failed" and "rejected" in base.message
     assert "corrected" in res.status_counts() or "carried" in res.status_counts()
+
+
+def test_isolation_keeps_the_stem_for_every_method(stem, branched):
+    # with the stem isolated first, even the paper's plain baselines come close on the branched
+    # stem (branch bases inside the annulus still pull a plain least-squares circle a little)
+    for method, tol in (("macif", 0.01), ("lsq", 0.03)):
+        res = fit_stem(branched.xyz, method, seed=0)
+        paper = fit_stem(branched.xyz, method, seed=0, isolate="none")
+        assert res.isolation is not None and res.isolation.found
+        assert res.params["isolate"] == "auto"
+        assert abs(res.dbh_m - stem.dbh_m) < tol, method
+        assert abs(res.dbh_m - stem.dbh_m) <= abs(paper.unchecked_dbh_m - stem.dbh_m), method
 
 
 def test_same_seed_same_result(branched):

@@ -317,12 +317,18 @@ class EvaluationResult:
     Attributes
     ----------
     stems : Table
-        One row per stem and method: ``dataset, stem, method, note, dbh_ref_m, dbh_m, error_m,
-        centre_error_m`` (NaN when the true centre is unknown), ``dbh_status`` (fit_stem's, or
-        ``"error"`` when it raised: see ``message``) and ``seconds``.
+        One row per stem and method: ``dataset, stem, method, note, dbh_ref_m, dbh_m`` (the
+        reported DBH, NaN when failed), ``error_m``, ``dbh_unchecked_m`` (before fit_stem's
+        evidence check), ``centre_error_m`` (NaN when the true centre is unknown),
+        ``dbh_status`` (fit_stem's, or ``"error"`` when it raised: see ``message``),
+        ``dbh_quality`` and ``seconds``.
     summary : Table
-        One row per dataset and method: the :func:`error_table` metrics (cm, %, cm²), the median
-        and mean centre error at breast height (cm), and ``seconds_per_stem``.
+        One row per dataset and method: the :func:`error_table` metrics (cm, %, cm²) of every
+        prediction regardless of its quality (``dbh_unchecked_m``, as the MACiF paper's tables),
+        and of what a user is shown: ``n_reported``, ``abs_error_reported_cm``,
+        ``n_gross_reported`` and ``n_gross_good`` (reported DBHs, and those of quality "good",
+        off by more than :data:`GROSS_ERROR_CM`); the median and mean centre error at breast
+        height (cm), and ``seconds_per_stem``.
     profile : Table
         One row per reference diameter along a stem and method (stems with a ``truth``):
         ``dataset, stem, method, z_m, diameter_ref_m, diameter_m, error_m``.
@@ -345,20 +351,26 @@ class EvaluationResult:
         return tuple(dict.fromkeys(self.summary["dataset"].tolist())) if len(self.summary) else ()
 
 
-def _fit_one(xyz: FloatArray, method: str, seed: int, breast_height: float) -> dict[str, Any]:
+def _fit_one(
+    xyz: FloatArray, method: str, seed: int, breast_height: float, isolate: str
+) -> dict[str, Any]:
     """Fit one stem with one method; a macif error becomes a failed row (logged)."""
     from .stem import fit_stem
 
     start = time.perf_counter()
     try:
-        res = fit_stem(xyz, method=method, seed=seed, breast_height=breast_height)
+        res = fit_stem(
+            xyz, method=method, seed=seed, breast_height=breast_height, isolate=isolate  # type: ignore[arg-type]
+        )
     except MacifError as exc:
         logger.warning("%s failed: %s", method, exc)
         return {
             "dbh_m": math.nan,
+            "dbh_unchecked_m": math.nan,
             "x_m": math.nan,
             "y_m": math.nan,
             "dbh_status": "error",
+            "dbh_quality": "none",
             "message": str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
             "seconds": time.perf_counter() - start,
             "z_m": np.empty(0),
@@ -367,10 +379,12 @@ def _fit_one(xyz: FloatArray, method: str, seed: int, breast_height: float) -> d
     seconds = time.perf_counter() - start
     return {
         "dbh_m": float(res.dbh_m),
+        "dbh_unchecked_m": float(res.unchecked_dbh_m),
         "x_m": float(res.x_m),
         "y_m": float(res.y_m),
         "dbh_status": str(res.dbh_status),
-        "message": "",
+        "dbh_quality": str(res.dbh_quality),
+        "message": res.message,
         "seconds": seconds,
         "z_m": np.asarray(res.sections["z_m"], dtype=np.float64),
         "diameter_m": np.asarray(res.sections["diameter_m"], dtype=np.float64),
@@ -405,6 +419,25 @@ def _profile_rows(
     return rows
 
 
+#: A reported DBH off by more than this counts as a confident wrong number, centimetres.
+GROSS_ERROR_CM = 5.0
+
+
+def _reported(sel: Table) -> dict[str, float]:
+    """What a user is shown: DBHs not failed, their mean absolute error (cm), and how many of
+    them are off by more than :data:`GROSS_ERROR_CM` (all of them, and with quality "good")."""
+    err = 100.0 * np.abs(np.asarray(sel["error_m"], dtype=np.float64))
+    shown = np.isfinite(err)
+    gross = shown & (err > GROSS_ERROR_CM)
+    good = np.asarray(sel["dbh_quality"]).astype(str) == "good"
+    return {
+        "n_reported": int(shown.sum()),
+        "abs_error_reported_cm": float(err[shown].mean()) if shown.any() else math.nan,
+        "n_gross_reported": int(gross.sum()),
+        "n_gross_good": int((gross & good).sum()),
+    }
+
+
 def _summary(stems: Table, datasets: Sequence[str], methods: Sequence[str]) -> Table:
     rows = []
     for dataset in datasets:
@@ -418,7 +451,8 @@ def _summary(stems: Table, datasets: Sequence[str], methods: Sequence[str]) -> T
                 {
                     "dataset": dataset,
                     "method": method,
-                    **error_table(sel["dbh_m"], sel["dbh_ref_m"]),
+                    **error_table(sel["dbh_unchecked_m"], sel["dbh_ref_m"]),
+                    **_reported(sel),
                     "centre_error_median_cm": float(np.median(centre_cm))
                     if centre_cm.size
                     else math.nan,
@@ -469,6 +503,7 @@ def evaluate_datasets(
     methods: Sequence[str] = DEFAULT_METHODS,
     seed: int = 0,
     breast_height: float = BREAST_HEIGHT_M,
+    isolate: str = "auto",
     workers: int = 1,
     progress: Callable[[int, int], None] | None = None,
 ) -> EvaluationResult:
@@ -485,6 +520,8 @@ def evaluate_datasets(
         Seed of every fit (each fit gets the same seed, so results do not depend on the order).
     breast_height : float, default=1.3
         Breast height, metres.
+    isolate : {"auto", "none"}, default="auto"
+        Stem isolation of every fit (:func:`macif.fit_stem`); ``"none"`` is the paper's setting.
     workers : int, default=1
         Local worker processes (results are identical for any number).
     progress : callable(done, total), optional
@@ -495,6 +532,7 @@ def evaluate_datasets(
     EvaluationResult
     """
     from ._validation import check_choice
+    from .isolation import ISOLATE_CHOICES
     from .fit import canonical_method
     from .parallel import make_map
     from .stem import STEM_METHODS
@@ -505,6 +543,7 @@ def evaluate_datasets(
     )
     if not methods:
         raise InvalidInputError("methods must name at least one method")
+    check_choice(isolate, ISOLATE_CHOICES, "isolate")
     tasks, keys = [], []
     for dataset, samples in datasets.items():
         for sample in samples:
@@ -513,7 +552,7 @@ def evaluate_datasets(
                     f"{dataset}/{sample.name}: reference DBH must be positive, got {sample.dbh_m}"
                 )
             for method in methods:
-                tasks.append((sample.xyz, method, int(seed), float(breast_height)))
+                tasks.append((sample.xyz, method, int(seed), float(breast_height), isolate))
                 keys.append((dataset, sample, method))
     logger.info("evaluating %d fits (%d methods)", len(tasks), len(methods))
     fits = make_map(workers=workers, progress=progress)(_fit_one, tasks)
@@ -530,8 +569,10 @@ def evaluate_datasets(
                 "dbh_ref_m": float(sample.dbh_m),
                 "dbh_m": fit["dbh_m"],
                 "error_m": fit["dbh_m"] - float(sample.dbh_m),
+                "dbh_unchecked_m": fit["dbh_unchecked_m"],
                 "centre_error_m": float(np.hypot(fit["x_m"] - x_true, fit["y_m"] - y_true)),
                 "dbh_status": fit["dbh_status"],
+                "dbh_quality": fit["dbh_quality"],
                 "message": fit["message"],
                 "seconds": fit["seconds"],
             }
@@ -551,6 +592,7 @@ def evaluate_datasets(
             "methods": list(methods),
             "seed": int(seed),
             "breast_height_m": float(breast_height),
+            "isolate": isolate,
             "macif_version": __version__,
             "n_stems": {name: len(samples) for name, samples in datasets.items()},
         },
@@ -564,6 +606,7 @@ def evaluate_stems(
     methods: Sequence[str] = DEFAULT_METHODS,
     seed: int = 0,
     breast_height: float = BREAST_HEIGHT_M,
+    isolate: str = "auto",
     workers: int = 1,
     progress: Callable[[int, int], None] | None = None,
 ) -> EvaluationResult:
@@ -573,6 +616,7 @@ def evaluate_stems(
         methods=methods,
         seed=seed,
         breast_height=breast_height,
+        isolate=isolate,
         workers=workers,
         progress=progress,
     )

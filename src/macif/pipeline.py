@@ -36,6 +36,7 @@ TREE_COLUMNS: tuple[str, ...] = (
     "z_ground_m",
     "dbh_m",
     "dbh_status",
+    "dbh_quality",
     "height_m",
     "lean_deg",
     "taper_m_per_m",
@@ -74,6 +75,8 @@ class PlotConfig:
         Height band for stem detection (the paper used a 2 m stripe), metres above ground.
     stem_radius_m : float, default=1.0
         Points within this horizontal distance of a stem axis are given to the circle fits.
+    isolate : {"auto", "none"}, default="auto"
+        Stem isolation of every tree's fit (:func:`macif.fit_stem`).
     cloth_resolution_m, class_threshold_m : float
         CSF ground-filter settings (class threshold 0.1 m as in the paper).
     max_height_m : float, default=60.0
@@ -87,6 +90,7 @@ class PlotConfig:
     tree_id_field: str | None = None
     stripe_m: tuple[float, float] = (0.7, 2.7)
     stem_radius_m: float = 1.0
+    isolate: str = "auto"
     cloth_resolution_m: float = 0.5
     class_threshold_m: float = 0.1
     max_height_m: float = 60.0
@@ -327,6 +331,7 @@ def measure_tree(
         method=config.method,
         seed=tree_seed(config.seed, tree_id if seed_key is None else seed_key),
         breast_height=config.breast_height_m,
+        isolate=config.isolate,  # type: ignore[arg-type]
     )
 
 
@@ -348,6 +353,7 @@ def _tree_row(
         "z_ground_m": z_ground,
         "dbh_m": stem.dbh_m,
         "dbh_status": stem.dbh_status,
+        "dbh_quality": stem.dbh_quality,
         "height_m": height_m,
         "lean_deg": stem.lean_deg,
         "taper_m_per_m": stem.taper_m_per_m,

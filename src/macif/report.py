@@ -142,6 +142,7 @@ _REPORT_COLUMNS = (
     "y_m",
     "dbh_m",
     "dbh_status",
+    "dbh_quality",
     "height_m",
     "lean_deg",
     "volume_m3",

@@ -43,3 +43,22 @@ def robust_z(values: npt.ArrayLike) -> FloatArray:
     if spread > 0:
         return deviation / spread
     return np.where(deviation > 0, np.inf, 0.0)
+
+
+def robust_line(
+    z: FloatArray, v: FloatArray, *, cutoff: float = 2.5, n_rounds: int = 3
+) -> tuple[float, float, np.ndarray]:
+    """Line ``v = c0 + c1 z`` refitted without robust-z outliers of its residuals.
+
+    Up to ``n_rounds`` refits, each on the values whose residual's robust z-score is at most
+    ``cutoff``; returns ``c0, c1`` and the mask of the values kept.
+    """
+    keep = np.ones(len(z), dtype=bool)
+    c1, c0 = np.polyfit(z, v, 1)
+    for _ in range(n_rounds):
+        new = robust_z(v - (c0 + c1 * z)) <= cutoff
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+        c1, c0 = np.polyfit(z[keep], v[keep], 1)
+    return float(c0), float(c1), keep

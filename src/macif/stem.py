@@ -31,7 +31,8 @@ from .errors import InvalidInputError
 from .fit import CircleFit, canonical_method, fit_circle
 from .fit.hyper_rlts import fit_circle_hyper_rlts
 from .fit.quality import section_quality
-from .robust import robust_z
+from .isolation import ISOLATE_CHOICES, StemIsolation, isolate_stem
+from .robust import robust_line
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M, SECTION_THICKNESS_M, section_grid
 from .table import Table
 
@@ -51,7 +52,7 @@ AXIS_MIN_LENGTH_M = 1.5
 AXIS_MIN_TILT_DEG = 1.0
 
 # spawn-key streams of the per-section generators (see _section_rng)
-_STREAM_INITIAL, _STREAM_MC, _STREAM_AXIS = 0, 1, 2
+_STREAM_INITIAL, _STREAM_MC, _STREAM_AXIS, _STREAM_ISOLATE = 0, 1, 2, 3
 _KEY_OFFSET = 1 << 20
 _GOOD = ("reference", "accepted", "corrected", "fitted")
 
@@ -111,21 +112,6 @@ def _rotation_to_z(direction: FloatArray) -> FloatArray:
         return np.eye(3)
     k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
     return np.eye(3) + s * k + (1 - c) * (k @ k)
-
-
-def _robust_line(
-    z: FloatArray, v: FloatArray, *, cutoff: float = 2.5, n_rounds: int = 3
-) -> tuple[float, float, np.ndarray]:
-    """Line ``v = c0 + c1 z`` refitted without robust-z outliers of the residuals."""
-    keep = np.ones(len(z), dtype=bool)
-    c1, c0 = np.polyfit(z, v, 1)
-    for _ in range(n_rounds):
-        new = robust_z(v - (c0 + c1 * z)) <= cutoff
-        if new.sum() < 3 or np.array_equal(new, keep):
-            break
-        keep = new
-        c1, c0 = np.polyfit(z[keep], v[keep], 1)
-    return float(c0), float(c1), keep
 
 
 def _section_rng(entropy: int, stream: int, key: int) -> np.random.Generator:
@@ -201,8 +187,8 @@ def estimate_axis(
         if len(zc) < 3:
             return identity
         zc_a, xc_a, yc_a = np.array(zc), np.array(xc), np.array(yc)
-        x0, sx, keep_x = _robust_line(zc_a, xc_a)
-        y0, sy, keep_y = _robust_line(zc_a, yc_a)
+        x0, sx, keep_x = robust_line(zc_a, xc_a)
+        y0, sy, keep_y = robust_line(zc_a, yc_a)
         kept = zc_a[keep_x & keep_y]
         if kept.size < 3 or np.ptp(kept) < AXIS_MIN_LENGTH_M:
             return identity
@@ -233,7 +219,14 @@ class StemResult:
         "measured": the breast-height circle is a reference, accepted or fitted circle;
         "corrected": MACiF replaced it; "interpolated": the section was carried, empty or failed
         and DBH comes from good sections within 0.5 m (``DBH_INTERP_MAX_M``); "failed": nothing
-        to measure.
+        to measure, or a circle without the evidence :func:`breast_height_estimate` asks for
+        (the message says which).
+    dbh_quality : {"good", "one_sided", "few_sections", "low_support", "none"}
+        How much to trust the DBH (:func:`breast_height_estimate`); "none" when failed.
+    unchecked_dbh_m : float
+        The DBH before the evidence check: ``dbh_m``, or the circle the check rejected (for
+        comparisons that include every prediction regardless of its quality, as the MACiF
+        paper's tables do); NaN when there was no circle at all.
     x_m, y_m : float
         Stem centre at breast height, metres, in the frame of the input (the file frame for a
         :class:`~macif.cloud.PointCloud`).
@@ -255,6 +248,8 @@ class StemResult:
 
     dbh_m: float
     dbh_status: str
+    dbh_quality: str
+    unchecked_dbh_m: float
     x_m: float
     y_m: float
     lean_deg: float
@@ -270,6 +265,7 @@ class StemResult:
     message: str
     sections: Table
     axis: StemAxis = field(repr=False)
+    isolation: StemIsolation | None = field(default=None, repr=False)
 
     def status_counts(self) -> dict[str, int]:
         """Number of sections per status."""
@@ -277,6 +273,18 @@ class StemResult:
             np.asarray(self.sections["status"], dtype=str), return_counts=True
         )
         return {str(v): int(c) for v, c in zip(values, counts)}
+
+    def isolation_summary(self) -> dict[str, Any]:
+        """Whether the stem was isolated, its radius at breast height (metres) and why not."""
+        iso = self.isolation
+        if iso is None:
+            return {"used": False, "found": False, "radius_m": None, "message": ""}
+        radius = (
+            float(iso.circle_at(np.array([self.params["breast_height_m"]]))[2][0])
+            if iso.found
+            else None
+        )
+        return {"used": True, "found": iso.found, "radius_m": radius, "message": iso.message}
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON object of DESIGN.md (NaN as None)."""
@@ -289,6 +297,8 @@ class StemResult:
         out = {
             "dbh_m": plain(self.dbh_m),
             "dbh_status": self.dbh_status,
+            "dbh_quality": self.dbh_quality,
+            "unchecked_dbh_m": plain(self.unchecked_dbh_m),
             "x_m": plain(self.x_m),
             "y_m": plain(self.y_m),
             "method": self.method,
@@ -301,6 +311,7 @@ class StemResult:
             "z_min_m": plain(self.z_min_m),
             "z_max_m": plain(self.z_max_m),
             "message": self.message,
+            "isolation": self.isolation_summary(),
             "status_counts": self.status_counts(),
             "params": {k: plain(v) for k, v in self.params.items()},
             "sections": self.sections.rows(),
@@ -329,6 +340,133 @@ def _interp_good(z: FloatArray, values: FloatArray, good: np.ndarray, at: FloatA
     return np.where((at >= zg.min()) & (at <= zg.max()), out, np.nan)
 
 
+#: Evidence a DBH needs (:func:`breast_height_estimate`): good sections within this distance of
+#: breast height, metres ...
+DBH_NEIGHBOUR_SPAN_M = 0.35
+#: ... at least this many of them, with radii within ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's ...
+DBH_MIN_NEIGHBOURS = 3
+DBH_NEIGHBOUR_RADIUS_TOL = 0.15
+#: ... the circle's arc coverage (FSCT CCI, 0-1) at least this (bark on its rim) ...
+DBH_MIN_COVERAGE = 0.15
+#: ... and its IoU with the isolated stem at least this, when the stem was isolated.
+DBH_MIN_ISOLATION_IOU = 0.5
+#: Quality grades: fewer good neighbours than this are "few_sections", a coverage below the
+#: first value "low_support", below the second "one_sided".
+DBH_GOOD_NEIGHBOURS = 6
+DBH_COVERAGE_GRADES = (0.25, 0.6)
+
+
+@dataclass(frozen=True)
+class BreastHeight:
+    """The DBH of a stem profile, its status, quality grade and why it failed (metres)."""
+
+    dbh_m: float
+    x_m: float
+    y_m: float
+    status: str
+    quality: str
+    message: str = ""
+    #: The DBH before the evidence check (NaN when there was no circle at all).
+    unchecked_dbh_m: float = math.nan
+
+    @classmethod
+    def failed(cls, message: str, unchecked_dbh_m: float = math.nan) -> BreastHeight:
+        return cls(math.nan, math.nan, math.nan, "failed", "none", message, unchecked_dbh_m)
+
+
+def breast_height_estimate(
+    z_m: FloatArray,
+    circles: FloatArray,
+    status: npt.ArrayLike,
+    good: np.ndarray,
+    arc_coverage: FloatArray,
+    bh: int,
+    *,
+    isolation: StemIsolation | None = None,
+    offset_m: FloatArray | None = None,
+) -> BreastHeight:
+    """The DBH rule: the breast-height circle, or one interpolated from good sections near it,
+    kept only with evidence.
+
+    Parameters
+    ----------
+    z_m : ndarray of shape (n,)
+        Section heights, metres.
+    circles : ndarray of shape (n, 3)
+        Final ``x, y, radius`` of every section, metres (x, y in the output frame).
+    status : array-like of str, shape (n,)
+        Section statuses; ``good`` marks the usable ones.
+    arc_coverage : ndarray of shape (n,)
+        Arc coverage (0-1) of each final circle over its section's points.
+    bh : int
+        Index of the breast-height section.
+    isolation : StemIsolation, optional
+        The isolated stem (in the output frame less ``offset_m``), when one was found.
+
+    Returns
+    -------
+    BreastHeight
+        "measured" / "corrected": the breast-height section's circle is good; "interpolated":
+        from good sections within ``DBH_INTERP_MAX_M``. Any of them becomes "failed" (with the
+        reason) unless: at least ``DBH_MIN_NEIGHBOURS`` good sections within
+        ``DBH_NEIGHBOUR_SPAN_M`` have radii within ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's,
+        the circle's arc coverage (the best of those neighbours' for an interpolated DBH) is at
+        least ``DBH_MIN_COVERAGE``, and it overlaps the isolated stem by at least
+        ``DBH_MIN_ISOLATION_IOU`` (IoU). The quality grade is "low_support" below the first of
+        ``DBH_COVERAGE_GRADES``, "few_sections" with fewer than ``DBH_GOOD_NEIGHBOURS`` consistent
+        neighbours, "one_sided" below the second grade, else "good".
+    """
+    status = np.asarray(status).astype(str)
+    near = good & (np.abs(z_m - z_m[bh]) <= DBH_INTERP_MAX_M)
+    if good[bh]:
+        kind = "corrected" if status[bh] == "corrected" else "measured"
+        x, y, r = (float(v) for v in circles[bh])
+        coverage = float(arc_coverage[bh])
+    elif near.any():
+        x, y, r = (float(_interp_good(z_m, circles[:, k], near, z_m[bh : bh + 1])[0]) for k in range(3))
+        if not math.isfinite(r):
+            return BreastHeight.failed(
+                f"no usable circle on both sides within {DBH_INTERP_MAX_M:g} m of breast height "
+                f"({status[bh]} section)"
+            )
+        kind = "interpolated"
+        coverage = float(np.nanmax(arc_coverage[near])) if np.isfinite(arc_coverage[near]).any() else math.nan
+    else:
+        return BreastHeight.failed(
+            f"no usable circle within {DBH_INTERP_MAX_M:g} m of breast height ({status[bh]} section)"
+        )
+    span = good & (np.abs(z_m - z_m[bh]) <= DBH_NEIGHBOUR_SPAN_M)
+    consistent = int(np.sum(np.abs(circles[span, 2] / r - 1) <= DBH_NEIGHBOUR_RADIUS_TOL))
+    why = ""
+    if consistent < DBH_MIN_NEIGHBOURS:
+        why = (
+            f"only {consistent} good section(s) within {DBH_NEIGHBOUR_SPAN_M:g} m of breast height "
+            f"agree with its {200 * r:.1f} cm circle (need {DBH_MIN_NEIGHBOURS})"
+        )
+    elif not coverage >= DBH_MIN_COVERAGE:
+        why = f"the {200 * r:.1f} cm breast-height circle has almost no points on its rim (arc coverage {coverage:.2f})"
+    elif isolation is not None:
+        off = np.zeros(2) if offset_m is None else np.asarray(offset_m, dtype=np.float64)[:2]
+        iou = isolation.agreement(x - off[0], y - off[1], r, float(z_m[bh]))
+        if not iou >= DBH_MIN_ISOLATION_IOU:
+            iso_r = float(isolation.circle_at(np.array([z_m[bh]]))[2][0])
+            why = (
+                f"the {200 * r:.1f} cm breast-height circle disagrees with the isolated stem "
+                f"({200 * iso_r:.1f} cm; IoU {iou:.2f})"
+            )
+    if why:
+        return BreastHeight.failed(f"{kind} DBH rejected: {why}", 2 * r)
+    if coverage < DBH_COVERAGE_GRADES[0]:
+        quality = "low_support"
+    elif consistent < DBH_GOOD_NEIGHBOURS:
+        quality = "few_sections"
+    elif coverage < DBH_COVERAGE_GRADES[1]:
+        quality = "one_sided"
+    else:
+        quality = "good"
+    return BreastHeight(2 * r, x, y, kind, quality, "", 2 * r)
+
+
 def fit_stem(
     cloud_or_xyz: PointCloud | npt.ArrayLike,
     method: str = "macif",
@@ -338,6 +476,7 @@ def fit_stem(
     thickness_m: float = SECTION_THICKNESS_M,
     step_m: float = SECTION_STEP_M,
     align: Literal["auto", "none", "pca"] = "auto",
+    isolate: Literal["auto", "none"] = "auto",
     params: MacifParams | dict[str, Any] | None = None,
 ) -> StemResult:
     """Measure one stem: DBH, centre, lean, taper, volume and the section profile.
@@ -361,6 +500,11 @@ def fit_stem(
         Section thickness and spacing, metres (paper section 3.3).
     align : {"auto", "none", "pca"}, default="auto"
         Stem straightening (:func:`estimate_axis`).
+    isolate : {"auto", "none"}, default="auto"
+        Stem isolation before any fit (:func:`macif.isolation.isolate_stem`): ``"auto"`` finds
+        the stem among branches and needles by where surface normals meet, slab after slab, and
+        fits only the points in an annulus around it (all points when no stem is found);
+        ``"none"`` fits every point, as the MACiF paper does.
     params : MacifParams or dict, optional
         MACiF parameters (a dict overrides the defaults); also the HyperRLTS options of the
         ``hyper_rlts`` baseline are taken from it.
@@ -389,6 +533,7 @@ def fit_stem(
     method = "macif" if method == "macif" else canonical_method(method)
     check_choice(method, STEM_METHODS, "method")
     check_choice(align, ("auto", "none", "pca"), "align")
+    check_choice(isolate, ISOLATE_CHOICES, "isolate")
     breast_height = float(breast_height)
     if not math.isfinite(breast_height):
         raise InvalidInputError(
@@ -405,6 +550,7 @@ def fit_stem(
     xyz, offset = input_points(cloud_or_xyz)
     all_params: dict[str, Any] = {
         "breast_height_m": breast_height, "thickness_m": thickness_m, "step_m": step_m, "align": align,
+        "isolate": isolate,
     }  # fmt: skip
     if method in ("macif", "hyper_rlts"):
         all_params.update(
@@ -413,6 +559,16 @@ def fit_stem(
             else {"n_iter": mparams.n_iter, "h_frac": mparams.h_frac}
         )
 
+    isolation: StemIsolation | None = None
+    if isolate == "auto" and len(xyz):
+        isolation = isolate_stem(
+            xyz,
+            breast_height_m=breast_height,
+            r_max_m=mparams.r_max_m,
+            rng=_section_rng(seed, _STREAM_ISOLATE, 0),
+        )
+        if isolation.found:
+            xyz = xyz[isolation.keep(xyz)]
     axis = estimate_axis(xyz, entropy=seed, align=align)
     pts = axis.forward(xyz)
     z = pts[:, 2]
@@ -501,40 +657,27 @@ def fit_stem(
     })  # fmt: skip
 
     good = np.isin(status.astype(str), _GOOD) & np.isfinite(final).all(axis=1)
-    message = ""
-    bh = grid.breast_height_index
-    dbh = cx = cy = math.nan
-    if bh is None:
-        dbh_status = "failed"
-        message = (
+    if grid.breast_height_index is None:
+        dbh = BreastHeight.failed(
             f"no points around breast height {breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
             if len(z)
             else "the stem has no points"
         )
-    elif good[bh]:
-        dbh_status = "corrected" if status[bh] == "corrected" else "measured"
-        dbh, cx, cy = 2 * final[bh, 2], fx[bh], fy[bh]
     else:
-        at = np.array([centers[bh]])
-        # only from good sections close to breast height: np.interp would otherwise carry a
-        # circle from metres away (or an extrapolated "carried" one) into the DBH
-        near = good & (np.abs(centers - centers[bh]) <= DBH_INTERP_MAX_M)
-        vals = [_interp_good(centers, v, near, at)[0] if near.any() else math.nan
-                for v in (final[:, 2], fx, fy)]  # fmt: skip
-        if math.isfinite(vals[0]):
-            dbh_status = "interpolated"
-            dbh, cx, cy = 2 * vals[0], vals[1], vals[2]
-        else:
-            dbh_status = "failed"
-            message = (
-                f"no usable circle within {DBH_INTERP_MAX_M:g} m of breast height "
-                f"({status[bh]} section)"
-            )
+        dbh = breast_height_estimate(
+            centers, np.c_[fx, fy, final[:, 2]], status, good, quality["arc_coverage"], grid.breast_height_index,
+            isolation=isolation if isolation is not None and isolation.found else None,
+            offset_m=offset,
+        )  # fmt: skip
+    message = dbh.message
     if not good.any() and not message:
         message = "no section could be fitted"
 
     taper = volume = z_min = z_max = math.nan
-    if good.any():
+    lean = (axis.lean_deg, axis.lean_azimuth_deg)
+    if dbh.status == "failed":  # a stem without a trustworthy DBH has no profile to report
+        lean = (math.nan, math.nan)
+    elif good.any():
         zg = centers[good]
         z_min, z_max = float(zg.min()), float(zg.max())
         if good.sum() >= 2 and np.ptp(zg) > 0:
@@ -545,11 +688,22 @@ def fit_stem(
     if message:
         logger.info("fit_stem: %s", message)
     return StemResult(
-        dbh_m=float(dbh), dbh_status=dbh_status, x_m=float(cx), y_m=float(cy),
-        lean_deg=axis.lean_deg, lean_azimuth_deg=axis.lean_azimuth_deg, taper_m_per_m=taper,
+        dbh_m=dbh.dbh_m, dbh_status=dbh.status, dbh_quality=dbh.quality,
+        unchecked_dbh_m=dbh.unchecked_dbh_m, x_m=dbh.x_m, y_m=dbh.y_m,
+        lean_deg=lean[0], lean_azimuth_deg=lean[1], taper_m_per_m=taper,
         volume_m3=volume, z_min_m=z_min, z_max_m=z_max, method=method, seed=seed,
         params=all_params, version=__version__, message=message, sections=sections, axis=axis,
+        isolation=isolation,
     )  # fmt: skip
 
 
-__all__ = ["SECTION_COLUMNS", "STEM_METHODS", "StemAxis", "StemResult", "estimate_axis", "fit_stem"]
+__all__ = [
+    "SECTION_COLUMNS",
+    "STEM_METHODS",
+    "BreastHeight",
+    "StemAxis",
+    "StemResult",
+    "breast_height_estimate",
+    "estimate_axis",
+    "fit_stem",
+]

@@ -48,6 +48,20 @@ def friendly_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def isolate_option(func: F) -> F:
+    """``--isolate``: stem isolation before the section fits (``none``: the paper's setting)."""
+    from ..isolation import ISOLATE_CHOICES
+
+    return click.option(
+        "--isolate",
+        type=click.Choice(ISOLATE_CHOICES),
+        default="auto",
+        show_default=True,
+        help="Find the stem among branches before fitting (auto), or fit every point as the "
+        "MACiF paper does (none).",
+    )(func)
+
+
 def seed_option(func: F) -> F:
     """``--seed``: the random seed, recorded in every output."""
     return click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")(func)

@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from ._common import friendly_errors, seed_option, verbosity_options
+from ._common import friendly_errors, isolate_option, seed_option, verbosity_options
 
 
 def _split(value: str) -> tuple[str, ...]:
@@ -44,6 +44,7 @@ def _split(value: str) -> tuple[str, ...]:
     help="Comma-separated section methods.",
 )
 @click.option("--name", default="field", show_default=True, help="Dataset name of the FILES.")
+@isolate_option
 @seed_option
 @click.option("--breast-height", type=float, default=1.3, show_default=True, help="Metres.")
 @click.option(
@@ -70,6 +71,7 @@ def evaluate(
     kinds: str,
     methods: str,
     name: str,
+    isolate: str,
     seed: int,
     breast_height: float,
     workers: int,
@@ -108,6 +110,7 @@ def evaluate(
             datasets,
             methods=method_names,
             seed=seed,
+            isolate=isolate,
             breast_height=breast_height,
             workers=workers,
             progress=progress,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from ._common import friendly_errors, seed_option, verbosity_options
+from ._common import friendly_errors, isolate_option, seed_option, verbosity_options
 
 _METHOD_CHOICES = ("macif", "lsq", "rht", "3dfin", "hyper_rlts", "hyper-rlts")
 
@@ -25,13 +25,15 @@ def _summary(result: object, name: str) -> str:
     res = result  # StemResult; typed loosely so this module does not import the library eagerly
     lines = [
         f"{name}: method {res.method}, seed {res.seed}, macif {res.version}",  # type: ignore[attr-defined]
-        f"  DBH {_cm(res.dbh_m)} ({res.dbh_status})",  # type: ignore[attr-defined]
+        f"  DBH {_cm(res.dbh_m)} ({res.dbh_status}, quality {res.dbh_quality})",  # type: ignore[attr-defined]
         f"  centre x {res.x_m:.3f} m, y {res.y_m:.3f} m",  # type: ignore[attr-defined]
         f"  lean {res.lean_deg:.1f} deg towards {res.lean_azimuth_deg:.0f} deg"  # type: ignore[attr-defined]
         if math.isfinite(res.lean_deg)  # type: ignore[attr-defined]
-        else "  lean n/a (stem too short to tell)",
+        else "  lean n/a",
         f"  taper {100 * res.taper_m_per_m:.2f} cm/m, volume {res.volume_m3:.4f} m3, "  # type: ignore[attr-defined]
-        f"z {res.z_min_m:.2f}-{res.z_max_m:.2f} m",  # type: ignore[attr-defined]
+        f"z {res.z_min_m:.2f}-{res.z_max_m:.2f} m"  # type: ignore[attr-defined]
+        if math.isfinite(res.taper_m_per_m)  # type: ignore[attr-defined]
+        else "  taper, volume n/a",
         "  sections: " + ", ".join(f"{k} {v}" for k, v in res.status_counts().items()),  # type: ignore[attr-defined]
     ]
     if res.message:  # type: ignore[attr-defined]
@@ -51,6 +53,7 @@ def _summary(result: object, name: str) -> str:
 @click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--method", type=click.Choice(_METHOD_CHOICES), default="macif", show_default=True,
               help="MACiF, or a baseline that fits every section and corrects nothing.")
+@isolate_option
 @seed_option
 @click.option("--breast-height", type=float, default=1.3, show_default=True,
               help="Height of the DBH section, metres.")
@@ -59,13 +62,13 @@ def _summary(result: object, name: str) -> str:
               help="Write sections.csv, stem.json and stem.png here.")
 @verbosity_options
 @friendly_errors
-def stem(file: Path, method: str, seed: int, breast_height: float, as_json: bool,
+def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float, as_json: bool,
          outdir: Path | None) -> None:
     """Measure one stem in FILE (z = height above ground): DBH and the stem profile."""
     from .. import fit_stem, read_cloud
 
     cloud = read_cloud(file)
-    result = fit_stem(cloud, method, seed=seed, breast_height=breast_height)
+    result = fit_stem(cloud, method, seed=seed, breast_height=breast_height, isolate=isolate)  # type: ignore[arg-type]
     payload = json.dumps(result.to_dict(), allow_nan=False)
     if outdir is not None:
         from .._atomic import atomic_write_text
