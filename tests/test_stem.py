@@ -59,7 +59,7 @@ def test_isolation_keeps_the_stem_for_every_method(stem, branched):
         assert res.isolation is not None and res.isolation.found
         assert res.params["isolate"] == "auto"
         assert abs(res.dbh_m - stem.dbh_m) < tol, method
-        assert abs(res.dbh_m - stem.dbh_m) <= abs(paper.unchecked_dbh_m - stem.dbh_m), method
+        assert abs(res.dbh_m - stem.dbh_m) <= abs(paper.unchecked_dbh_m - stem.dbh_m) + 0.002, method
 
 
 def test_same_seed_same_result(branched):

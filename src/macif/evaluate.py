@@ -532,8 +532,8 @@ def evaluate_datasets(
     EvaluationResult
     """
     from ._validation import check_choice
-    from .isolation import ISOLATE_CHOICES
     from .fit import canonical_method
+    from .isolation import ISOLATE_CHOICES
     from .parallel import make_map
     from .stem import STEM_METHODS
 
