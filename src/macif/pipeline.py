@@ -335,9 +335,24 @@ def measure_tree(
     )
 
 
+def _tree_position(stem: Any, xyz: FloatArray, hag: FloatArray, breast_height_m: float) -> FloatArray:
+    """A tree's position at breast height (local frame, metres): its DBH circle's centre; for a
+    failed DBH the isolated stem's centre there, else the median of its points within 0.3 m of
+    breast height (a tree without a DBH still stands somewhere: it is counted and mapped)."""
+    if np.isfinite(stem.x_m):
+        return np.array([stem.x_m, stem.y_m])
+    iso = stem.isolation
+    if iso is not None and iso.found:
+        cx, cy, _ = iso.circle_at(np.array([breast_height_m]))
+        return np.array([cx[0], cy[0]])
+    near = np.abs(hag - breast_height_m) <= 0.3
+    return np.median(xyz[near, :2], axis=0) if near.any() else np.full(2, np.nan)  # type: ignore[no-any-return]
+
+
 def _tree_row(
     tree_id: int,
     stem: Any,
+    xy: FloatArray,
     offset: FloatArray,
     height_m: float,
     n_points: int,
@@ -348,8 +363,8 @@ def _tree_row(
     ok = np.isin(status, ["reference", "accepted", "corrected", "fitted"])
     return {
         "tree_id": tree_id,
-        "x_m": stem.x_m + offset[0],
-        "y_m": stem.y_m + offset[1],
+        "x_m": xy[0] + offset[0],
+        "y_m": xy[1] + offset[1],
         "z_ground_m": z_ground,
         "dbh_m": stem.dbh_m,
         "dbh_status": stem.dbh_status,
@@ -479,14 +494,15 @@ def _process(
             failures.append(TreeFailure(t, "stem_fitting", f"{type(outcome).__name__}: {outcome}"))
             continue
         stem = outcome
-        if ground_at is not None and np.isfinite(stem.x_m):
-            z_ground = float(ground_at(np.array([[stem.x_m, stem.y_m]]))[0])
+        xy = _tree_position(stem, cloud.xyz[stems[t]], hag[stems[t]], cfg.breast_height_m)
+        if ground_at is not None and np.isfinite(xy).all():
+            z_ground = float(ground_at(xy[None, :])[0])
         else:  # heights came from a field: the ground is where z - height is
             idx = stems[t]
             z_ground = float(np.median(cloud.xyz[idx, 2] - hag[idx])) if len(idx) else float("nan")
         rows.append(
             _tree_row(
-                t, stem, cloud.offset, heights.get(t, float("nan")), len(stems[t]), z_ground, cfg
+                t, stem, xy, cloud.offset, heights.get(t, float("nan")), len(stems[t]), z_ground, cfg
             )
         )
         if stem.dbh_status == "failed":

@@ -6,12 +6,47 @@ import json
 import math
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import click
 
 from ._common import friendly_errors, isolate_option, seed_option, verbosity_options
 
 _METHOD_CHOICES = ("macif", "lsq", "rht", "3dfin", "hyper_rlts", "hyper-rlts")
+
+
+#: A cloud whose lowest point is outside this range (metres) has elevations, not heights, as z.
+HEIGHT_Z_MIN_RANGE_M = (-1.0, 2.0)
+#: Heights of such a cloud are measured from this quantile of its z (its lowest points, robust
+#: to a few noise points below the ground).
+LOWEST_QUANTILE = 0.001
+
+
+def _with_heights(cloud: Any, z0_field: str | None) -> tuple[Any, str]:
+    """The cloud with heights above ground fit_stem can use, and where they come from."""
+    import numpy as np
+
+    from ..errors import InvalidInputError
+
+    if z0_field is not None:
+        if z0_field not in cloud.attributes:
+            have = ", ".join(sorted(cloud.attributes)) or "none"
+            raise InvalidInputError(
+                f"--z0-field {z0_field!r} is not an attribute of the cloud (it has: {have})"
+            )
+        return cloud.with_attributes(HeightAboveGround=cloud.attributes[z0_field]), f"field {z0_field}"
+    if cloud.height_field is not None:
+        return cloud, f"field {cloud.height_field}"
+    z = np.asarray(cloud.xyz[:, 2], dtype=np.float64) + float(cloud.offset[2])
+    lo, hi = HEIGHT_Z_MIN_RANGE_M
+    if len(z) and not lo <= float(z.min()) <= hi:
+        base = float(np.quantile(z, LOWEST_QUANTILE))
+        return (
+            cloud.with_attributes(HeightAboveGround=z - base),
+            f"lowest points (z {base:.2f} m): z looks like elevation; pass --z0-field for a "
+            "height-above-ground field, or use macif run for a ground model",
+        )
+    return cloud, "z"
 
 
 def _cm(value_m: float) -> str:
@@ -57,19 +92,26 @@ def _summary(result: object, name: str) -> str:
 @seed_option
 @click.option("--breast-height", type=float, default=1.3, show_default=True,
               help="Height of the DBH section, metres.")
+@click.option("--z0-field", default=None,
+              help="Attribute holding height above ground (default: a known height field, "
+              "else z; a z that looks like elevation is measured from the lowest points).")
 @click.option("--json", "as_json", is_flag=True, help="Print only the JSON result.")
 @click.option("-o", "--output", "outdir", type=click.Path(file_okay=False, path_type=Path),
               help="Write sections.csv, stem.json and stem.png here.")
 @verbosity_options
 @friendly_errors
-def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float, as_json: bool,
-         outdir: Path | None) -> None:
-    """Measure one stem in FILE (z = height above ground): DBH and the stem profile."""
+def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
+         z0_field: str | None, as_json: bool, outdir: Path | None) -> None:
+    """Measure one stem in FILE: DBH and the stem profile.
+
+    Heights above ground come from --z0-field, a known height field (Z0, HeightAboveGround,
+    ...), or z; when z looks like elevation, from the cloud's lowest points (said in the output).
+    """
     from .. import fit_stem, read_cloud
 
-    cloud = read_cloud(file)
+    cloud, heights = _with_heights(read_cloud(file), z0_field)
     result = fit_stem(cloud, method, seed=seed, breast_height=breast_height, isolate=isolate)  # type: ignore[arg-type]
-    payload = json.dumps(result.to_dict(), allow_nan=False)
+    payload = json.dumps({**result.to_dict(), "heights_from": heights}, allow_nan=False)
     if outdir is not None:
         from .._atomic import atomic_write_text
         from ..figures import plot_stem
@@ -87,5 +129,6 @@ def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
         click.echo(payload)
     else:
         click.echo(_summary(result, file.name))
+        click.echo(f"  heights from: {heights}")
         if outdir is not None:
             click.echo(f"  wrote {outdir / 'sections.csv'}, {outdir / 'stem.json'}, {outdir / 'stem.png'}")

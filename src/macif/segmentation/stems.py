@@ -22,6 +22,7 @@ clouds. Forestry 97(4), 479-496. https://doi.org/10.1093/forestry/cpae020
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -35,6 +36,7 @@ from .._typing import FloatArray, RNGLike
 from .._validation import check_positive, check_xyz
 from ..errors import InvalidInputError, NoTreesFoundError
 from ..fit import fit_circle
+from ..isolation import isolate_stem
 
 logger = logging.getLogger(__name__)
 
@@ -64,6 +66,8 @@ MAX_RELATIVE_RMSE = 0.35
 MAX_PIECE_TILT_DEG = 60.0
 #: Points given to the circle fit of one stem, at most (random subsample beyond).
 MAX_FIT_POINTS = 3000
+#: Candidates with at least this many points are placed by stem isolation.
+ISOLATE_MIN_POINTS = 500
 #: Cell of the position grid that seeds each candidate's circle fit, metres.
 POSITION_SEED_CELL_M = 0.5
 
@@ -362,18 +366,27 @@ class _StripeStems:
         return candidate
 
     def _fit_circle(self, candidate: _Candidate, target_z: float) -> None:
-        """Move ``candidate.centre`` to the centre of the circle of its points near 1.3 m."""
+        """Place ``candidate`` on its stem: centre (and, when isolated, axis) at 1.3 m.
+
+        A candidate with at least ``ISOLATE_MIN_POINTS`` points is isolated first
+        (:func:`macif.isolation.isolate_stem`): where its surface normals meet, slab after slab,
+        is the stem even when whorls of branches hold most of its voxels, and the isolated
+        centre line replaces the voxels' principal axis (which branches tip over). Otherwise, or
+        when no stem is isolated, a HyperRLTS circle through its points near 1.3 m.
+        """
         idx = self.points_of(candidate.voxels)
+        # the candidate's own generator, seeded by where it is: the same stem gets the same
+        # circle whatever else the cloud (or a tile of it) holds
+        cell = np.floor(candidate.centre[:2] / POSITION_SEED_CELL_M).astype(np.int64)
+        rng = np.random.default_rng([self.entropy, *(int(c) + 2**40 for c in cell)])
+        if len(idx) >= ISOLATE_MIN_POINTS and self._place_isolated(candidate, idx, target_z, rng):
+            return
         pts = self.points[idx]
         d = candidate.direction
         along = (pts - candidate.centre) @ d
         near = np.abs(along) <= SLAB_HALF_M
         if near.sum() >= 20:
             pts = pts[near]
-        # the candidate's own generator, seeded by where it is: the same stem gets the same
-        # circle whatever else the cloud (or a tile of it) holds
-        cell = np.floor(candidate.centre[:2] / POSITION_SEED_CELL_M).astype(np.int64)
-        rng = np.random.default_rng([self.entropy, *(int(c) + 2**40 for c in cell)])
         if len(pts) > MAX_FIT_POINTS:
             pts = pts[rng.choice(len(pts), MAX_FIT_POINTS, replace=False)]
         u, v = _plane_basis(d)
@@ -384,6 +397,28 @@ class _StripeStems:
         centre = candidate.centre + fit.x_m * u + fit.y_m * v
         candidate.centre = centre + d * (target_z - centre[2]) / d[2]
         candidate.radius_m, candidate.rmse_m = fit.radius_m, fit.rmse_m
+
+    def _place_isolated(
+        self, candidate: _Candidate, idx: np.ndarray, target_z: float, rng: np.random.Generator
+    ) -> bool:
+        """Centre, axis, radius and RMSE of ``candidate`` from its isolated stem (False: none)."""
+        pts, hag = self.points[idx], self.hag[idx]
+        iso = isolate_stem(np.c_[pts[:, :2], hag], breast_height_m=AXIS_HEIGHT_M, r_max_m=MAX_RADIUS_M, rng=rng)
+        if not iso.found:
+            return False
+        cx, cy, r = (float(v[0]) for v in iso.circle_at(np.array([AXIS_HEIGHT_M])))
+        _, sx, _, sy = iso.centre_line
+        direction = np.array([sx, sy, 1.0]) / math.sqrt(1.0 + sx * sx + sy * sy)
+        candidate.centre = np.array([cx, cy, target_z])
+        candidate.direction = direction
+        candidate.tilt_deg = float(np.degrees(np.arccos(direction[2])))
+        near = np.abs(hag - AXIS_HEIGHT_M) <= SLAB_HALF_M
+        ax, ay, ar = iso.circle_at(hag[near])
+        resid = np.hypot(pts[near, 0] - ax, pts[near, 1] - ay) - ar
+        band = np.abs(resid) <= max(0.35 * r, 0.03)
+        candidate.radius_m = r
+        candidate.rmse_m = float(np.sqrt(np.mean(resid[band] ** 2))) if band.any() else math.nan
+        return True
 
 
 def _merge(candidates: list[_Candidate], distance_m: FloatArray | float) -> list[np.ndarray]:
