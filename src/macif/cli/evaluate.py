@@ -8,6 +8,7 @@ from typing import Any
 
 import click
 
+from ..simulate.datasets import KINDS
 from ._common import friendly_errors, seed_option, verbosity_options
 
 
@@ -35,7 +36,7 @@ def _split(value: str) -> tuple[str, ...]:
     "--kinds",
     default="original,branches",
     show_default=True,
-    help="Synthetic dataset kinds: original, branches, noise, occlusion, outliers, uav.",
+    help=f"Synthetic dataset kinds: {', '.join(KINDS)}.",
 )
 @click.option(
     "--methods",

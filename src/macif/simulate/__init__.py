@@ -2,13 +2,15 @@
 
 ``simulate_stem`` makes one stem (taper, butt swell, lean, sweep, elliptical and ridged sections,
 occlusion, outliers, clutter, forks); ``add_branches`` adds branches as the paper's section 3.3
-does; ``simulate_plot`` and ``write_plot`` make and write whole plots; ``paper_datasets`` builds
-the evaluation datasets.
+does; ``with_conifer_crown`` puts a stem inside a whorled, needled conifer crown seen by TLS;
+``simulate_plot`` and ``write_plot`` make and write whole plots; ``paper_datasets`` builds the
+evaluation datasets.
 """
 
 from __future__ import annotations
 
 from .branches import BranchedStem, add_branches, with_branches
+from .conifer import with_conifer_crown
 from .datasets import KINDS, paper_datasets
 from .plots import LABEL_CROWN, LABEL_GROUND, SyntheticPlot, simulate_plot, write_plot
 from .stems import (
@@ -36,5 +38,6 @@ __all__ = [
     "simulate_plot",
     "simulate_stem",
     "with_branches",
+    "with_conifer_crown",
     "write_plot",
 ]

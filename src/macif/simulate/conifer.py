@@ -523,3 +523,16 @@ def with_conifer_crown(
         **view,
     }
     return SyntheticStem(xyz, labels, stem.truth, params, stem.name)
+
+
+def one_sided_half(rng: RNGLike, n: int) -> np.ndarray:
+    """Mask of ``n // 2`` items, drawn at random: the ones seen by a single scan.
+
+    Examples
+    --------
+    >>> int(one_sided_half(0, 18).sum())
+    9
+    """
+    flags = np.zeros(n, dtype=bool)
+    flags[np.random.default_rng(rng).permutation(n)[: n // 2]] = True
+    return flags

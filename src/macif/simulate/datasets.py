@@ -2,7 +2,8 @@
 
 The MACiF paper evaluated 18 real stems (*original*) and the same stems with simulated branches
 (*branches*); its section 5 leaves random noise and occlusion untested. ``paper_datasets`` builds
-synthetic pine-like stems with known truth and the same stems under each condition.
+synthetic pine-like stems with known truth and the same stems under each condition, and inside
+a branchy conifer crown (:func:`with_conifer_crown`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 
 from ..errors import InvalidInputError
 from .branches import with_branches
+from .conifer import one_sided_half, with_conifer_crown
 from .stems import SyntheticStem, simulate_stem
 
 #: Bark density of the dataset stems, points per m2 (a 12 m stem holds about 20-60 thousand).
@@ -33,6 +35,8 @@ _KIND_OPTIONS: dict[str, dict[str, Any]] = {
         "density_decay_per_m": (0.1, 0.2),
         "clutter_points": (200, 1500),
     },
+    # last, so the kinds before it keep their random streams (``KINDS.index``)
+    "conifer": {},
 }
 KINDS: tuple[str, ...] = tuple(_KIND_OPTIONS)
 
@@ -60,8 +64,11 @@ def paper_datasets(
         Any of ``"original"`` (pine-like stems: DBH 0.2-0.45 m, heights 8-14 m, lean up to
         4 degrees, slight sweep, mild ellipticity, 3 mm noise), ``"branches"`` (the original
         stems through :func:`add_branches`, the paper's rule), ``"noise"`` (1-2 cm radial noise),
-        ``"occlusion"`` (seen from one or two sides), ``"outliers"`` (10-30 % random outliers)
-        and ``"uav"`` (sparse, 1.2-1.8 cm noise, one- or two-sided, some clutter).
+        ``"occlusion"`` (seen from one or two sides), ``"outliers"`` (10-30 % random
+        outliers), ``"uav"`` (sparse, 1.2-1.8 cm noise, one- or two-sided, some clutter) and
+        ``"conifer"`` (the original stems in a whorled, needled crown from 0.3-1 m up, by
+        :func:`with_conifer_crown`; a random half of them, ``params["one_sided"]``, seen by a
+        single scan, the others by several scans with occluded sectors).
 
     Returns
     -------
@@ -79,6 +86,7 @@ def paper_datasets(
     if unknown:
         raise InvalidInputError(f"unknown dataset kinds {unknown}; choose from {', '.join(KINDS)}")
     rng = np.random.default_rng(seed)
+    one_sided = one_sided_half([seed, KINDS.index("conifer")], n_stems)
     out: dict[str, list[SyntheticStem]] = {kind: [] for kind in kinds}
     for i in range(1, n_stems + 1):
         stem_seed = int(rng.integers(2**31))
@@ -101,6 +109,8 @@ def paper_datasets(
                 stem = original
             elif kind == "branches":
                 stem = with_branches(original, rng=kind_rng)
+            elif kind == "conifer":
+                stem = with_conifer_crown(original, rng=kind_rng, one_sided=bool(one_sided[i - 1]))
             else:
                 options = {k: _draw(kind_rng, v) for k, v in _KIND_OPTIONS[kind].items()}
                 stem = simulate_stem(rng=stem_seed, **{**geometry, **options})
