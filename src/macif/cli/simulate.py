@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from ..simulate.plots import PRESETS
 from ._common import friendly_errors, seed_option, verbosity_options
 
 _OUTPUT = click.option(
@@ -55,10 +56,10 @@ def stem(output: Path, seed: int, branches: bool, dbh: float, height: float) -> 
 @seed_option
 @click.option(
     "--preset",
-    type=click.Choice(["tls", "uav"]),
+    type=click.Choice(list(PRESETS)),
     default="tls",
     show_default=True,
-    help="Sensor-like point densities and noise.",
+    help="Sensor-like point densities and noise (conifer: TLS of a stand of branchy conifers).",
 )
 @click.option(
     "--size",

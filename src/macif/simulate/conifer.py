@@ -22,6 +22,7 @@ with 1-3 occluded sectors on the stem.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -54,7 +55,7 @@ GAP_WIDTH_DEG, GAP_HEIGHT_M = (30.0, 90.0), (0.5, 3.0)
 #: Horizontal distance of a single scanner from the stem, metres, and its height, metres.
 SCANNER_DISTANCE_M, SCANNER_HEIGHT_M = (4.0, 12.0), 1.5
 #: Needle points per cubic metre of haze before calibration, per bark point per square metre.
-NEEDLES_PER_M3_PER_BARK_DENSITY = 60.0
+NEEDLES_PER_M3_PER_BARK_DENSITY = 30.0
 
 
 @dataclass(frozen=True)
@@ -132,12 +133,27 @@ class _Branches:
         u = self.direction()[idx]
         return np.sqrt(u[:, 0] ** 2 + u[:, 1] ** 2 + (u[:, 2] - 2 * self.sag_per_m[idx] * s_m) ** 2)
 
+    def grid(self, n: int = 17) -> tuple[np.ndarray, FloatArray]:
+        """Branch index and distance ``s`` of ``n`` points spread evenly along each branch."""
+        idx = np.repeat(np.arange(len(self)), n)
+        return idx, np.tile(np.linspace(0.0, 1.0, n), len(self)) * self.length_m[idx]
+
+    def near_height(self, z_m: float, margin_m: float) -> np.ndarray:
+        """Mask of the branches whose needle haze may come within ``margin_m`` of height ``z_m``."""
+        idx, s = self.grid()
+        z = self.frame(idx, s)[0][:, 2].reshape(len(self), -1)
+        reach = self.haze_radius_m + self.radius_m + margin_m
+        return (z.min(axis=1) - reach <= z_m) & (z.max(axis=1) + reach >= z_m)
+
+    def take(self, mask: np.ndarray) -> _Branches:
+        return _Branches(*(getattr(self, f.name)[mask] for f in dataclasses.fields(self)))
+
     @staticmethod
     def concat(parts: list[_Branches]) -> _Branches:
         return _Branches(
             *(
-                np.concatenate([getattr(p, f) for p in parts])
-                for f in _Branches.__dataclass_fields__
+                np.concatenate([getattr(p, f.name) for p in parts])
+                for f in dataclasses.fields(_Branches)
             )
         )
 
@@ -259,15 +275,12 @@ def _bark(
     the density decay; the angle around the axis is uniform.
     """
     n_b = len(branches)
-    grid = np.linspace(0, 1, 17)
-    gi = np.repeat(np.arange(n_b), len(grid))
-    gs = np.tile(grid, n_b) * branches.length_m[gi]
 
     def weight(idx: np.ndarray, s: FloatArray) -> FloatArray:
         z = branches.frame(idx, s)[0][:, 2]
         return branches.radius_at(idx, s) * branches.speed(idx, s) * np.exp(-decay_per_m * z)
 
-    w_max = 1.05 * weight(gi, gs).reshape(n_b, len(grid)).max(axis=1) if n_b else np.empty(0)
+    w_max = 1.05 * weight(*branches.grid()).reshape(n_b, -1).max(axis=1) if n_b else np.empty(0)
     counts = rng.poisson(points_per_m2 * 2 * np.pi * w_max * branches.length_m)
     idx = np.repeat(np.arange(n_b), counts)
     s = rng.uniform(0, 1, len(idx)) * branches.length_m[idx]
@@ -280,9 +293,12 @@ def _bark(
     return axis_pt + r[:, None] * normal, normal
 
 
-def _needles(rng: np.random.Generator, branches: _Branches, needles_per_m3: float) -> FloatArray:
+def _needles(
+    rng: np.random.Generator, branches: _Branches, needles_per_m3: float, decay_per_m: float
+) -> FloatArray:
     """Needle and twig haze: points in a tube around each haired branch's outer part, denser
-    near the axis (radial density ~ 1 / distance), shape (n, 3)."""
+    near the axis (radial density ~ 1 / distance) and decaying with height like the bark
+    (``needles_per_m3 exp(-decay z)``), shape (n, 3)."""
     start = rng.uniform(0.2, 0.5, len(branches)) * branches.length_m
     volume = np.pi * branches.haze_radius_m**2 * (branches.length_m - start)
     idx = np.repeat(np.arange(len(branches)), rng.poisson(needles_per_m3 * volume))
@@ -290,50 +306,95 @@ def _needles(rng: np.random.Generator, branches: _Branches, needles_per_m3: floa
     axis_pt, n1, n2 = branches.frame(idx, s)
     rho = (branches.haze_radius_m[idx] * rng.uniform(0, 1, len(idx)))[:, None]
     psi = rng.uniform(0, 2 * np.pi, len(idx))[:, None]
-    return axis_pt + rho * (np.cos(psi) * n1 + np.sin(psi) * n2)
+    xyz = axis_pt + rho * (np.cos(psi) * n1 + np.sin(psi) * n2)
+    return xyz[rng.uniform(0, 1, len(xyz)) < np.exp(-decay_per_m * np.maximum(xyz[:, 2], 0.0))]
 
 
-def _in_shadow(xyz: FloatArray, scanner_m: FloatArray, axis: _StemAxis) -> np.ndarray:
-    """Mask of points whose line of sight to the scanner passes through the stem."""
-    d = xyz - scanner_m
-    dxy2 = np.maximum((d[:, :2] ** 2).sum(axis=1), 1e-12)
-    z = xyz[:, 2]
-    for _ in range(2):  # the stem centre at the height where the ray passes closest to it
-        c = axis.centre(z) - scanner_m[:2]
-        t = (c * d[:, :2]).sum(axis=1) / dxy2
-        z = scanner_m[2] + np.clip(t, 0, 1) * d[:, 2]
-    miss = np.hypot(*(t[:, None] * d[:, :2] - c).T)
-    return (t > 0) & (t < 1) & (miss < axis.radius(z))
+@dataclass(frozen=True)
+class _View:
+    """What the scans see: one scanner at ``scanner_m``, or (None) every side but the stem's
+    occluded sectors ``gaps`` (centre and width, rad; lowest and highest z, metres)."""
 
+    axis: _StemAxis
+    scanner_m: FloatArray | None
+    gaps: tuple[tuple[float, float, float, float], ...]
+    record: dict[str, Any]
 
-def _stem_gaps(
-    rng: np.random.Generator, xyz: FloatArray, axis: _StemAxis
-) -> tuple[np.ndarray, list[dict[str, float]]]:
-    """Multi-scan: mask of the stem points outside 1-3 occluded sectors (spread, not overlapping)."""
-    n_gaps = int(rng.integers(1, 4))
-    phase = rng.uniform(0, 2 * np.pi)
-    rel = xyz[:, :2] - axis.centre(xyz[:, 2])
-    theta = np.arctan2(rel[:, 1], rel[:, 0])
-    keep = np.ones(len(xyz), dtype=bool)
-    gaps = []
-    for k in range(n_gaps):
-        centre = phase + 2 * np.pi * k / n_gaps + np.radians(rng.uniform(-15, 15))
-        width = np.radians(rng.uniform(*GAP_WIDTH_DEG))
-        z_mid = rng.uniform(0.3, min(float(axis.z_m[-1]), 5.0))
-        half_height = rng.uniform(*GAP_HEIGHT_M) / 2
-        hidden = (np.abs(np.angle(np.exp(1j * (theta - centre)))) < width / 2) & (
-            np.abs(xyz[:, 2] - z_mid) < half_height
-        )
-        keep &= ~hidden
-        gaps.append(
-            {
-                "azimuth_deg": math.degrees(centre) % 360,
-                "width_deg": math.degrees(width),
-                "z_lo_m": z_mid - half_height,
-                "z_hi_m": z_mid + half_height,
-            }
-        )
-    return keep, gaps
+    @classmethod
+    def draw(cls, rng: np.random.Generator, axis: _StemAxis, one_sided: bool) -> _View:
+        """One scanner ``SCANNER_DISTANCE_M`` from the stem at a random azimuth; or 1-3 spread
+        (never overlapping) occluded sectors of ``GAP_WIDTH_DEG`` over ``GAP_HEIGHT_M``."""
+        if one_sided:
+            azimuth, distance = rng.uniform(0, 2 * np.pi), rng.uniform(*SCANNER_DISTANCE_M)
+            xy = axis.centre(np.array([BREAST_HEIGHT_M]))[0] + distance * np.array(
+                [math.cos(azimuth), math.sin(azimuth)]
+            )
+            record = {"scanner_azimuth_deg": math.degrees(azimuth), "scanner_distance_m": distance}
+            return cls(axis, np.r_[xy, SCANNER_HEIGHT_M], (), {**record, "gaps": []})
+        n_gaps, phase = int(rng.integers(1, 4)), rng.uniform(0, 2 * np.pi)
+        gaps = []
+        for k in range(n_gaps):
+            centre = phase + 2 * np.pi * k / n_gaps + math.radians(rng.uniform(-15, 15))
+            width = math.radians(rng.uniform(*GAP_WIDTH_DEG))
+            z_mid = rng.uniform(0.3, min(float(axis.z_m[-1]), 5.0))
+            half_height = rng.uniform(*GAP_HEIGHT_M) / 2
+            gaps.append((centre, width, z_mid - half_height, z_mid + half_height))
+        record = {
+            "scanner_azimuth_deg": math.nan,
+            "scanner_distance_m": math.nan,
+            "gaps": [
+                {
+                    "azimuth_deg": math.degrees(c) % 360,
+                    "width_deg": math.degrees(w),
+                    "z_lo_m": lo,
+                    "z_hi_m": hi,
+                }
+                for c, w, lo, hi in gaps
+            ],
+        }
+        return cls(axis, None, tuple(gaps), record)
+
+    def stem(self, xyz: FloatArray, is_stem: np.ndarray) -> np.ndarray:
+        """Mask of the stem's points seen: bark facing the scanner, or outside the sectors (the
+        stem cloud's other points: outside the shadow)."""
+        rel = xyz[:, :2] - self.axis.centre(xyz[:, 2])
+        if self.scanner_m is None:
+            theta = np.arctan2(rel[:, 1], rel[:, 0])
+            hidden = np.zeros(len(xyz), dtype=bool)
+            for centre, width, z_lo, z_hi in self.gaps:
+                off = np.abs(np.angle(np.exp(1j * (theta - centre))))
+                hidden |= (off < width / 2) & (xyz[:, 2] >= z_lo) & (xyz[:, 2] <= z_hi)
+            return ~(hidden & is_stem)
+        faces = np.einsum("ij,ij->i", rel, self.scanner_m[:2] - xyz[:, :2]) > 0
+        return np.where(is_stem, faces, self.unshadowed(xyz))
+
+    def bark(self, xyz: FloatArray, normals: FloatArray) -> np.ndarray:
+        """Mask of the branch bark seen: facing the scanner and outside the stem's shadow."""
+        if self.scanner_m is None:
+            return np.ones(len(xyz), dtype=bool)
+        faces = np.einsum("ij,ij->i", normals, self.scanner_m - xyz) > 0
+        return faces & self.unshadowed(xyz)
+
+    def unshadowed(self, xyz: FloatArray) -> np.ndarray:
+        """Mask of the points whose line of sight to the scanner misses the stem."""
+        if self.scanner_m is None:
+            return np.ones(len(xyz), dtype=bool)
+        d = xyz - self.scanner_m
+        dxy2 = np.maximum((d[:, :2] ** 2).sum(axis=1), 1e-12)
+        z = xyz[:, 2]
+        for _ in range(2):  # the stem centre at the height where the ray passes closest to it
+            c = self.axis.centre(z) - self.scanner_m[:2]
+            t = (c * d[:, :2]).sum(axis=1) / dxy2
+            z = self.scanner_m[2] + np.clip(t, 0, 1) * d[:, 2]
+        miss = np.hypot(*(t[:, None] * d[:, :2] - c).T)
+        return ~((t > 0) & (t < 1) & (miss < self.axis.radius(z)))
+
+    def needles(
+        self, rng: np.random.Generator, branches: _Branches, per_m3: float, decay_per_m: float
+    ) -> FloatArray:
+        """The needle haze of ``branches`` (see :func:`_needles`) outside the stem, as seen."""
+        xyz = _needles(rng, branches, per_m3, decay_per_m)
+        return xyz[~self.axis.inside(xyz) & self.unshadowed(xyz)]
 
 
 def _stem_share(stem_in_slice: int, others_in_slice: int) -> float:
@@ -347,8 +408,8 @@ def _calibrate_needles(
     needles_in_slice: np.ndarray,
     target_share: float,
 ) -> tuple[np.ndarray, float]:
-    """Mask thinning the needles (the same fraction everywhere) so the breast-height slice's stem
-    share reaches ``target_share``; and the kept fraction.
+    """Mask thinning needles so the breast-height slice's stem share reaches ``target_share``,
+    and the kept fraction (then the density factor of every other needle).
 
     ``in_slice`` counts the stem, bark and other visible points in the slice.
     """
@@ -370,49 +431,6 @@ def _bark_density(stem: SyntheticStem) -> float:
     return float(np.count_nonzero(stem.labels == LABEL_STEM)) / area_m2
 
 
-def _visibility(
-    rng: np.random.Generator,
-    axis: _StemAxis,
-    one_sided: bool,
-    stem: SyntheticStem,
-    bark: tuple[FloatArray, FloatArray],
-    needles: FloatArray,
-) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], dict[str, Any]]:
-    """Masks of the stem's, the bark's and the needles' points seen, and what the view was.
-
-    One-sided: a scanner ``SCANNER_DISTANCE_M`` from the stem at a random azimuth sees the stem
-    and bark points facing it, and nothing in the stem's shadow. Multi-scan: every side, but
-    1-3 sectors of the stem hidden over part of its height.
-    """
-    is_stem = stem.labels == LABEL_STEM
-    if not one_sided:
-        keep_stem, gaps = _stem_gaps(rng, stem.xyz, axis)
-        view = {"scanner_azimuth_deg": math.nan, "scanner_distance_m": math.nan, "gaps": gaps}
-        return (
-            keep_stem | ~is_stem,
-            np.ones(len(bark[0]), bool),
-            np.ones(len(needles), bool),
-        ), view
-    azimuth, distance = rng.uniform(0, 2 * np.pi), rng.uniform(*SCANNER_DISTANCE_M)
-    centre = axis.centre(np.array([BREAST_HEIGHT_M]))[0]
-    scanner = np.r_[
-        centre + distance * np.array([math.cos(azimuth), math.sin(azimuth)]), SCANNER_HEIGHT_M
-    ]
-    outward = stem.xyz[:, :2] - axis.centre(stem.xyz[:, 2])
-    faces = np.einsum("ij,ij->i", outward, scanner[:2] - stem.xyz[:, :2]) > 0
-    keep_stem = np.where(is_stem, faces, ~_in_shadow(stem.xyz, scanner, axis))
-    bark_xyz, normals = bark
-    keep_bark = (np.einsum("ij,ij->i", normals, scanner - bark_xyz) > 0) & ~_in_shadow(
-        bark_xyz, scanner, axis
-    )
-    view = {
-        "scanner_azimuth_deg": math.degrees(azimuth),
-        "scanner_distance_m": distance,
-        "gaps": [],
-    }
-    return (keep_stem, keep_bark, ~_in_shadow(needles, scanner, axis)), view
-
-
 def _in_breast_height_slice(xyz: FloatArray) -> np.ndarray:
     return np.abs(xyz[:, 2] - BREAST_HEIGHT_M) <= SECTION_THICKNESS_M / 2
 
@@ -425,7 +443,7 @@ def with_conifer_crown(
     first_whorl_m: tuple[float, float] = (0.3, 1.0),
     whorl_spacing_m: tuple[float, float] = (0.25, 0.5),
     max_branch_length_m: float = 1.5,
-    stem_share: tuple[float, float] = (0.08, 0.28),
+    stem_share: tuple[float, float] = (0.1, 0.28),
 ) -> SyntheticStem:
     """The same stem (same truth) inside a branchy conifer crown, seen by one or several scans.
 
@@ -444,7 +462,7 @@ def with_conifer_crown(
         Range of the distance between whorls (uniform), metres.
     max_branch_length_m : float, default=1.5
         Length of the longest (lowest) branches, metres; lengths shrink towards the top.
-    stem_share : (float, float), default=(0.08, 0.28)
+    stem_share : (float, float), default=(0.1, 0.28)
         Range of the target share of stem points in the 7 cm slice at 1.3 m (the needle
         density is scaled to it; the bark alone may keep the share below it).
 
@@ -465,36 +483,43 @@ def with_conifer_crown(
     """
     options = {k: v for k, v in locals().items() if k not in ("stem", "rng")}
     crown_seed = rng if isinstance(rng, int) else None
-    if len(stem.truth) < 2 or not stem.truth["z_m"][0] < BREAST_HEIGHT_M < stem.truth["z_m"][-1]:
+    z_truth = np.asarray(stem.truth["z_m"], float)
+    if len(z_truth) < 2 or not z_truth[0] < BREAST_HEIGHT_M < z_truth[-1]:
         raise InvalidInputError("the stem's truth must span breast height (1.3 m)")
+    if not 0 <= first_whorl_m[0] <= first_whorl_m[1] < z_truth[-1] - 0.1:
+        raise InvalidInputError(
+            f"first_whorl_m must be a (low, high) range below the stem's top, got {first_whorl_m}"
+        )
     rng = np.random.default_rng(rng)
     axis = _StemAxis.of(stem)
     one_sided = bool(rng.uniform() < 0.5) if one_sided is None else bool(one_sided)
-    density = _bark_density(stem)
+    density, decay = _bark_density(stem), float(stem.params.get("density_decay_per_m", 0.0))
     first = float(rng.uniform(*first_whorl_m))
     live, n_whorls = _live_branches(rng, axis, first, whorl_spacing_m, max_branch_length_m)
     twigs, stubs = _twigs(rng, live), _stubs(rng, axis, first)
+    view = _View.draw(rng, axis, one_sided)
     bark, normals = _bark(
         rng,
         _Branches.concat([live, twigs, stubs]),
         density,
-        float(stem.params.get("density_decay_per_m", 0.0)),
+        decay,
         float(stem.params.get("noise_m", 0.0)),
     )
-    outside = ~axis.inside(bark)
-    needles = _needles(rng, live, NEEDLES_PER_M3_PER_BARK_DENSITY * density)
-    needles = needles[~axis.inside(needles)]
-    (keep_stem, keep_bark, keep_needles), view = _visibility(
-        rng, axis, one_sided, stem, (bark[outside], normals[outside]), needles
-    )
-    bark, needles = bark[outside][keep_bark], needles[keep_needles]
+    bark = bark[~axis.inside(bark) & view.bark(bark, normals)]
+    keep_stem = view.stem(stem.xyz, stem.labels == LABEL_STEM)
     stem_xyz, stem_labels = stem.xyz[keep_stem], stem.labels[keep_stem]
+    # needles: first those that may reach the breast-height slice, to calibrate their density
+    near = live.near_height(BREAST_HEIGHT_M, SECTION_THICKNESS_M / 2)
+    nominal = NEEDLES_PER_M3_PER_BARK_DENSITY * density
+    close = view.needles(rng, live.take(near), nominal, decay)
     at_bh = _in_breast_height_slice(stem_xyz)
     n_stem = int(np.count_nonzero(at_bh & (stem_labels == LABEL_STEM)))
     counts = (n_stem, int(_in_breast_height_slice(bark).sum()), int(at_bh.sum()) - n_stem)
     target = float(rng.uniform(*stem_share))
-    thin, fraction = _calibrate_needles(rng, counts, _in_breast_height_slice(needles), target)
-    needles = needles[thin]
+    thin, fraction = _calibrate_needles(rng, counts, _in_breast_height_slice(close), target)
+    needles = np.concatenate(
+        [close[thin], view.needles(rng, live.take(~near), nominal * fraction, decay)]
+    )
     share = _stem_share(n_stem, sum(counts[1:]) + int(_in_breast_height_slice(needles).sum()))
     xyz = np.concatenate([stem_xyz, bark, needles])
     labels = np.concatenate(
@@ -517,10 +542,10 @@ def with_conifer_crown(
         "n_twigs": len(twigs),
         "n_stubs": len(stubs),
         "bark_points_per_m2": density,
-        "needles_per_m3": NEEDLES_PER_M3_PER_BARK_DENSITY * density * fraction,
+        "needles_per_m3": nominal * fraction,
         "stem_share_target": target,
         "stem_share_breast_height": share,
-        **view,
+        **view.record,
     }
     return SyntheticStem(xyz, labels, stem.truth, params, stem.name)
 

@@ -23,6 +23,7 @@ from ..errors import InvalidInputError
 from ..table import Table
 from ._crs import crs_wkt
 from .branches import add_branches, scatter_segments
+from .conifer import one_sided_half, with_conifer_crown
 from .stems import LABEL_BRANCH, LABEL_CLUTTER, SyntheticStem, simulate_stem
 
 logger = logging.getLogger(__name__)
@@ -54,9 +55,13 @@ class _Preset:
     #: Occluded stems: a hidden sector of this many degrees (multi-scan TLS: the shadow of a
     #: neighbour), or None: seen from one side only (UAV photogrammetry along a flight line).
     occluded_sector_deg: tuple[float, float] | None
+    #: Conifers: stems up to the top inside :func:`with_conifer_crown` crowns (half of them seen
+    #: by one scan), instead of stems up to the crown base under an ellipsoid crown.
+    conifer: bool = False
 
 
-#: ``tls``: terrestrial laser scanning; ``uav``: under-canopy UAV photogrammetry (the paper's data).
+#: ``tls``: terrestrial laser scanning; ``uav``: under-canopy UAV photogrammetry (the paper's data);
+#: ``conifer``: TLS of a spruce stand, whorled crowns down to 0.3-1 m.
 PRESETS: dict[str, _Preset] = {
     "tls": _Preset(
         (3000.0, 6000.0), (0.002, 0.003), 0.1, 170.0, 0.01, 0.02, 2500, 9000, 400.0, 0.0,
@@ -64,6 +69,9 @@ PRESETS: dict[str, _Preset] = {
     ),
     "uav": _Preset(
         (1300.0, 1700.0), (0.013, 0.017), 0.25, 20.0, 0.03, 0.01, 600, 500, 40.0, 0.7, None
+    ),
+    "conifer": _Preset(
+        (2500.0, 5000.0), (0.002, 0.003), 0.1, 170.0, 0.01, 0.02, 2500, 0, 0.0, 0.0, None, True
     ),
 }
 
@@ -127,7 +135,8 @@ class SyntheticPlot:
         One row per tree: ``tree_id``, ``x_m, y_m`` (file frame, stem centre 1.3 m above the
         ground), ``dbh_m``, ``height_m``, ``crown_base_m``, ``lean_deg``, ``has_branches``,
         ``occluded`` (TLS: a 90-180 degree sector hidden, as behind a neighbour in a multi-scan;
-        UAV: seen from one or two sides only).
+        UAV: seen from one or two sides only; conifer: seen by a single scan, and
+        ``crown_base_m`` is the first live whorl).
     params : dict
         The arguments the plot was made with.
     """
@@ -231,11 +240,15 @@ def simulate_plot(
         Plot extent in x and y, metres.
     n_trees : int, default=25
         Number of trees, placed at least ``min_spacing_m`` apart and 1 m from the edges.
-    preset : {"tls", "uav"}, default="tls"
+    preset : {"tls", "uav", "conifer"}, default="tls"
         ``"tls"``: 3000-6000 bark points per m2, 2-3 mm noise, crowns, understory, dense ground
         (about 1.3 million points for the default plot). ``"uav"``: under-canopy photogrammetry
         like the paper's, about 1500 points per m2 and 1.5 cm noise, most stems seen from one or
-        two sides, little crown, sparse ground.
+        two sides, little crown, sparse ground. ``"conifer"``: TLS densities and understory,
+        every stem up to its top inside a :func:`with_conifer_crown` crown (whorls from 0.3-1 m
+        up, needles), a random half of the trees seen by a single scan, the others by several
+        scans with occluded sectors; no ellipsoid crowns and none of the paper's branches
+        (about 3 million points for the default plot).
     origin_m : (float, float, float), default=(500000.0, 4500000.0, 600.0)
         File coordinates of the plot's south-west corner and the ground elevation at its centre,
         metres.
@@ -248,7 +261,8 @@ def simulate_plot(
     understory : bool, default=True
         Shrub clusters 0-1 m above the ground.
     crowns : bool, default=True
-        Crowns (noisy ellipsoid shells and a few branches) from crown base to tree top.
+        Crowns (noisy ellipsoid shells and a few branches) from crown base to tree top; with
+        ``"conifer"``, the conifer crowns.
     branch_fraction : float, default=0.3
         Share of stems given branches (the paper's rule, at random heights below the crown).
     occluded_fraction : float, default=0.2
@@ -271,6 +285,7 @@ def simulate_plot(
     rng = np.random.default_rng(rng)
     ground = _Ground.random(rng, size, origin[2], slope_deg, relief_m)
     positions = _place_trees(rng, int(n_trees), size, float(min_spacing_m))
+    one_sided = one_sided_half(rng, len(positions)) if setting.conifer else None
 
     chunks: list[FloatArray] = []
     labels: list[np.ndarray] = []
@@ -307,10 +322,12 @@ def simulate_plot(
         hidden_deg = 0.0
         if occluded and setting.occluded_sector_deg is not None:
             n_views, hidden_deg = None, rng.uniform(*setting.occluded_sector_deg)
+        if setting.conifer:  # the crown's view hides the stem instead
+            n_views, hidden_deg = None, 0.0
         stem = simulate_stem(
             rng=rng,
             dbh_m=dbh,
-            height_m=crown_base,
+            height_m=height if setting.conifer else crown_base,
             x_m=bx,
             y_m=by,
             points_per_m2=rng.uniform(*setting.bark_points_per_m2),
@@ -326,7 +343,14 @@ def simulate_plot(
         )
         z_base = float(ground(bx, by))
         has_branches = rng.uniform() < branch_fraction
-        if has_branches:
+        if setting.conifer:
+            if crowns:
+                stem = with_conifer_crown(stem, rng=rng, one_sided=bool(one_sided[tree_id - 1]))
+                crown_base = stem.params["first_whorl_height_m"]
+            occluded = crowns and bool(stem.params["one_sided"])
+            has_branches = crowns
+            add(stem.xyz, stem.labels, z_base)
+        elif has_branches:
             branched = add_branches(
                 stem.xyz,
                 rng=rng,
@@ -343,7 +367,7 @@ def simulate_plot(
             )
         else:
             add(stem.xyz, stem.labels, z_base)
-        if crowns:
+        if crowns and not setting.conifer:
             top = np.array([bx, by]) + crown_base * math.tan(math.radians(lean)) * np.array(
                 [math.cos(math.radians(lean_az)), math.sin(math.radians(lean_az))]
             )
