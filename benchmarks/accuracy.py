@@ -6,8 +6,9 @@ Every section method (LSQ, RHT, 3DFin-style, HyperRLTS, MACiF) measures
 
 * the synthetic datasets of :func:`macif.simulate.paper_datasets`: 18 stems *original* and the
   same stems with the paper's *branches*, and under what the paper left untested (*noise*,
-  *occlusion*, *outliers*, *uav*); truth is known, so centre errors and the diameter error along
-  the stem are measured too;
+  *occlusion*, *outliers*, *uav*, and *conifer*: inside a whorled, needled crown, its one-sided
+  half again as *conifer_one_sided*); truth is known, so centre errors and the diameter error
+  along the stem are measured too;
 * real data in ``../shared/data``: the 16 clean TreeScope trunk slices against field DBH (the 4
   suspect ones as a separate dataset), and the TreeLS pine against its field diameter profile.
 
@@ -42,7 +43,9 @@ from macif.evaluate import (
 from macif.simulate import paper_datasets
 
 REPO = Path(__file__).resolve().parents[1]
-SYNTHETIC_KINDS = ("original", "branches", "noise", "occlusion", "outliers", "uav")
+SYNTHETIC_KINDS = ("original", "branches", "noise", "occlusion", "outliers", "uav", "conifer")
+#: The conifer stems seen by a single scan, reported again as a dataset of their own.
+ONE_SIDED_CONIFER = "conifer_one_sided"
 #: Acceptance limits (the lead's checks), centimetres.
 MAX_MACIF_BRANCH_ABS_ERROR_CM = 1.0
 MAX_MACIF_BRANCH_CENTRE_MEDIAN_CM = 1.0
@@ -121,6 +124,14 @@ def _row(result: EvaluationResult, dataset: str, method: str) -> dict:
     return sel.rows()[0] if len(sel) else {}
 
 
+def _abs_errors(result: EvaluationResult, dataset: str) -> str:
+    """``"LSQ 1.23 cm, ..."``: the mean absolute DBH error of every method on a dataset."""
+    return ", ".join(
+        f"{METHOD_LABELS[m]} {_row(result, dataset, m)['abs_error_cm']:.2f} cm"
+        for m in result.params["methods"]
+    )
+
+
 def _check(ok: bool) -> str:
     return "**pass**" if ok else "**FAIL**"
 
@@ -134,10 +145,13 @@ def findings(result: EvaluationResult, *, cli_seconds: float | None, cli_workers
         f"- **Clean synthetic stems (original, {result.params['n_stems']['original']}):** mean absolute "
         f"DBH error {min(clean):.2f}-{max(clean):.2f} cm across the five methods."
     )
-    branch = ", ".join(
-        f"{METHOD_LABELS[m]} {_row(result, 'branches', m)['abs_error_cm']:.2f} cm" for m in methods
-    )
-    lines.append(f"- **Branches:** mean absolute DBH error {branch}.")
+    lines.append(f"- **Branches:** mean absolute DBH error {_abs_errors(result, 'branches')}.")
+    for dataset in ("conifer", ONE_SIDED_CONIFER):
+        if dataset in result.datasets:
+            lines.append(
+                f"- **{dataset.replace('_', ' ').capitalize()} ({result.params['n_stems'][dataset]}):** "
+                f"mean absolute DBH error {_abs_errors(result, dataset)}."
+            )
     mo, mb = _row(result, "original", "macif"), _row(result, "branches", "macif")
     if mo and mb:
         diff = abs(mb["abs_error_cm"] - mo["abs_error_cm"])
@@ -268,7 +282,9 @@ def write_readme(
             "(estimate against reference per method), `profile_error.png` (error by height band).",
             "",
             "Synthetic datasets: `macif.simulate.paper_datasets` (pine-like stems; *branches* follows the "
-            "paper's section 3.3). Real data: `../shared/data/treescope` (16 clean slices as `treescope`, "
+            "paper's section 3.3; *conifer* puts them in whorled, needled crowns, "
+            "`macif.simulate.with_conifer_crown`, and `conifer_one_sided` is its half seen by a single "
+            "scan). Real data: `../shared/data/treescope` (16 clean slices as `treescope`, "
             "the 4 the data README marks suspect as `treescope_suspect`) and `../shared/data/treels` "
             "(`pine`: field diameter profile, 1-15 m).",
             "",
@@ -296,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     datasets: dict[str, list] = dict(
         paper_datasets(n_stems=args.n_stems, seed=args.seed, kinds=SYNTHETIC_KINDS)
     )
+    datasets[ONE_SIDED_CONIFER] = [s for s in datasets["conifer"] if s.params["one_sided"]]
     slices = treescope_samples(args.data / "treescope")
     datasets["treescope"] = [s for s in slices if s.note != "suspect"]
     datasets["treescope_suspect"] = [s for s in slices if s.note == "suspect"]
