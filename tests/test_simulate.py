@@ -13,12 +13,16 @@ from macif import fit_circle
 from macif.errors import InvalidInputError
 from macif.simulate import (
     LABEL_BRANCH,
+    LABEL_CLUTTER,
+    LABEL_GROUND,
     LABEL_OUTLIER,
+    LABEL_STEM,
     add_branches,
     paper_datasets,
     simulate_plot,
     simulate_stem,
     with_branches,
+    with_conifer_crown,
     write_plot,
 )
 
@@ -262,7 +266,15 @@ def test_write_plot_round_trip(small_plot, tmp_path):
 
 def test_paper_datasets_share_truth():
     data = paper_datasets(n_stems=2, seed=1)
-    assert set(data) == {"original", "branches", "noise", "occlusion", "outliers", "uav"}
+    assert set(data) == {
+        "original",
+        "branches",
+        "noise",
+        "occlusion",
+        "outliers",
+        "uav",
+        "conifer",
+    }
     for items in data.values():
         assert [s.name.split("_")[1] for s in items] == ["1", "2"]
     for i in range(2):
@@ -330,3 +342,110 @@ def test_cli_simulate(tmp_path):
         cli, ["simulate", "plot", "-o", str(tmp_path / "q.laz"), "--size", "4", "--trees", "40"]
     )
     assert bad.exit_code == 2 and "could place only" in bad.output
+
+
+@pytest.fixture(scope="module")
+def conifer_stem():
+    return simulate_stem(rng=12, height_m=5.0, dbh_m=0.25, points_per_m2=3000.0, lean_deg=3.0)
+
+
+def _breast_height_slice(xyz):
+    return np.abs(xyz[:, 2] - 1.3) <= 0.035
+
+
+def _stem_span_deg(tree):
+    """Azimuth range (degrees) covered by the stem points at 1.3 m, around the true centre."""
+    sel = (tree.labels == LABEL_STEM) & _breast_height_slice(tree.xyz)
+    rel = tree.xyz[sel, :2] - [tree.x_m, tree.y_m]
+    theta = np.sort(np.degrees(np.arctan2(rel[:, 1], rel[:, 0])))
+    return 360.0 - np.diff(np.r_[theta, theta[0] + 360.0]).max()
+
+
+@pytest.mark.parametrize("one_sided", [True, False])
+def test_conifer_crown_keeps_the_stem_and_hides_it(conifer_stem, one_sided):
+    stem = conifer_stem
+    original = stem.xyz.copy(), stem.labels.copy()
+    for seed in range(3):
+        tree = with_conifer_crown(stem, rng=seed, one_sided=one_sided)
+        assert tree.truth is stem.truth and tree.name == stem.name
+        assert tree.dbh_m == stem.dbh_m
+        assert not tree.xyz.flags.writeable and not tree.labels.flags.writeable
+        # the visible stem points come first, unchanged: a subset of the original ones
+        n = int((tree.labels == LABEL_STEM).sum())
+        assert (tree.labels[:n] == LABEL_STEM).all()
+        assert set(map(tuple, tree.xyz[:n])) <= set(map(tuple, stem.xyz))
+        assert n < len(stem.xyz)
+        assert {LABEL_BRANCH, LABEL_CLUTTER} <= set(np.unique(tree.labels).tolist())
+        # no branch or needle inside the stem
+        other = tree.xyz[n:]
+        z, r = stem.truth["z_m"], stem.truth["radius_m"]
+        low = other[other[:, 2] < z[-1]]
+        centre = np.c_[
+            np.interp(low[:, 2], z, stem.truth["x_m"]), np.interp(low[:, 2], z, stem.truth["y_m"])
+        ]
+        assert (np.hypot(*(low[:, :2] - centre).T) >= np.interp(low[:, 2], z, r) - 1e-9).all()
+        # the stem holds 7-30 % of the breast-height slice, as recorded
+        in_slice = _breast_height_slice(tree.xyz)
+        share = (tree.labels[in_slice] == LABEL_STEM).mean()
+        assert 0.07 <= share <= 0.30
+        assert tree.params["stem_share_breast_height"] == pytest.approx(share)
+        assert tree.params["one_sided"] is one_sided
+        span = _stem_span_deg(tree)
+        if one_sided:
+            assert 150.0 <= span <= 200.0
+        else:
+            assert span > 250.0
+    assert_array_equal(stem.xyz, original[0])
+    assert_array_equal(stem.labels, original[1])
+
+
+def test_conifer_crown_geometry_and_determinism(conifer_stem):
+    a = with_conifer_crown(conifer_stem, rng=5)
+    b = with_conifer_crown(conifer_stem, rng=5)
+    assert_array_equal(a.xyz, b.xyz)
+    assert_array_equal(a.labels, b.labels)
+    assert not np.array_equal(a.xyz[-100:], with_conifer_crown(conifer_stem, rng=6).xyz[-100:])
+    p = a.params
+    assert 0.3 <= p["first_whorl_height_m"] <= 1.0
+    assert 4 * p["n_whorls"] <= p["n_branches"] <= 10 * p["n_whorls"]
+    assert p["n_stubs"] >= 3 and p["crown_seed"] == 5
+    assert p["dbh_m"] == conifer_stem.params["dbh_m"]  # the stem's own parameters are kept
+    branches = a.xyz[a.labels == LABEL_BRANCH]
+    reach = np.hypot(*(branches[:, :2] - [a.x_m, a.y_m]).T)
+    assert 0.5 < reach.max() < 1.6  # up to 1.5 m long
+    assert branches[:, 2].min() < p["first_whorl_height_m"]  # dead stubs below the crown
+    drawn = {with_conifer_crown(conifer_stem, rng=s).params["one_sided"] for s in range(8)}
+    assert drawn == {True, False}
+    with pytest.raises(InvalidInputError):
+        with_conifer_crown(conifer_stem, rng=0, first_whorl_m=(4.0, 6.0))
+
+
+def test_paper_datasets_conifer_half_one_sided():
+    data = paper_datasets(n_stems=4, seed=2, kinds=("original", "conifer"))
+    flags = [s.params["one_sided"] for s in data["conifer"]]
+    assert sum(flags) == 2
+    assert flags == [
+        s.params["one_sided"]
+        for s in paper_datasets(n_stems=4, seed=2, kinds=("conifer",))["conifer"]
+    ]
+    for orig, tree in zip(data["original"], data["conifer"]):
+        assert tree.truth is orig.truth and tree.params["kind"] == "conifer"
+        assert 0.07 <= tree.params["stem_share_breast_height"] <= 0.30
+
+
+def test_plot_preset_conifer():
+    plot = simulate_plot(rng=4, size_m=(8.0, 8.0), n_trees=2, preset="conifer")
+    labels = plot.cloud.attributes["sim_label"]
+    assert {LABEL_STEM, LABEL_BRANCH, LABEL_CLUTTER, LABEL_GROUND} <= set(
+        np.unique(labels).tolist()
+    )
+    assert not (labels == 5).any()  # no ellipsoid crown
+    truth = plot.truth
+    assert len(truth) == 2 and truth["has_branches"].all()
+    assert int(np.sum(truth["occluded"])) == 1  # half the trees seen by a single scan
+    assert ((truth["crown_base_m"] >= 0.3) & (truth["crown_base_m"] <= 1.0)).all()
+    # the stems reach the tree tops
+    xyz_file = plot.cloud.xyz + plot.cloud.offset
+    stem = xyz_file[labels == LABEL_STEM]
+    hag = stem[:, 2] - plot.ground_height(stem[:, 0], stem[:, 1])
+    assert hag.max() > 0.9 * truth["height_m"].min()
