@@ -6,13 +6,9 @@ thinner internodal branches between them; dead stubs sit below the first whorl. 
 tapered cylinder whose axis leaves the stem surface at an elevation of -10 to +40 degrees and
 droops, ``p(s) = start + s u - sag s^2 z``; its bark is sampled at the stem's density (points per
 square metre of surface) and its outer part carries a haze of needles and twigs. The numbers are
-chosen to match a real 16 m Norway spruce TLS scan (DBH 22.6 cm, live whorls from 1 m up) in which
-the stem held well under half of each 7 cm slice's points; they are in the range forest
-mensuration reports for Norway spruce (branches per whorl, insertion angles, branch diameters of
-a few centimetres: Mäkinen, H. and Colin, F. (1998), Predicting branch angle and branch diameter
-of Scots pine from usual tree measurements and stand structural information, Can. J. For. Res.
-28: 1686-1696; Kantola, A. and Mäkelä, A. (2004), Crown development in Norway spruce, Trees 18:
-408-421).
+not taken from the literature: they are chosen to match a real 16 m Norway spruce TLS scan
+reported to the project (DBH 22.6 cm, whorls from 1 m up, needles, the stem seen as a half arc
+from one scan position and holding well under half of each 7 cm slice's points).
 
 The needle density is scaled per tree so that the stem holds a drawn share (7-30 %) of the points
 of the 7 cm slice centred at 1.3 m, after visibility. Visibility is a single scan (stem and bark
@@ -42,6 +38,8 @@ BRANCHES_PER_WHORL = (4, 7)
 INTERNODAL_BRANCHES = (0, 3)
 #: Branch base diameters, metres (thickest low on the tree and on thick stems).
 BRANCH_DIAMETER_M = (0.005, 0.04)
+#: Stems this thick at 1.3 m (metres) and thicker carry the thickest branches.
+STOUT_DBH_M = 0.4
 #: Elevation of a branch's base above the horizontal, degrees.
 BRANCH_ELEVATION_DEG = (-10.0, 40.0)
 #: Droop: the axis falls ``sag * s**2`` at distance ``s`` along it; sag per metre.
@@ -162,11 +160,9 @@ def _on_stem(
     rng: np.random.Generator, axis: _StemAxis, z_m: FloatArray, **fields: FloatArray
 ) -> _Branches:
     """Branches starting on the stem surface at heights ``z_m``, pointing outwards (+-15 deg)."""
-    out = (
-        rng.uniform(0, 2 * np.pi, len(z_m))
-        if "azimuth_rad" not in fields
-        else fields.pop("azimuth_rad")
-    )
+    out = fields.pop("azimuth_rad", None)
+    if out is None:
+        out = rng.uniform(0, 2 * np.pi, len(z_m))
     start = np.c_[
         axis.centre(z_m) + axis.radius(z_m)[:, None] * np.c_[np.cos(out), np.sin(out)], z_m
     ]
@@ -201,7 +197,8 @@ def _live_branches(
     z, s = np.concatenate(heights), np.concatenate(scale)
     # 1 at the first whorl, 0 at the top: a conical crown, thick branches low on thick stems
     low = np.clip((top - z) / max(top - first_whorl_m, 1e-9), 0, 1) ** 0.8
-    stout = np.clip(2 * float(axis.radius(np.array([BREAST_HEIGHT_M]))[0]) / 0.4, 0.25, 1.0)
+    dbh_m = 2 * float(axis.radius(np.array([BREAST_HEIGHT_M]))[0])
+    stout = np.clip(dbh_m / STOUT_DBH_M, 0.25, 1.0)
     n = len(z)
     diameter = np.clip(
         BRANCH_DIAMETER_M[0]
@@ -245,7 +242,7 @@ def _twigs(rng: np.random.Generator, primary: _Branches) -> _Branches:
 
 
 def _stubs(rng: np.random.Generator, axis: _StemAxis, first_whorl_m: float) -> _Branches:
-    """Dead stubs (bare, barely drooping) between 0.1 m (or the stem's foot) and the first whorl."""
+    """Dead stubs (bare, straight) between 0.1 m (or the stem's foot) and the first whorl."""
     z_lo = max(0.1, float(axis.z_m[0]))
     n = int(rng.integers(3, 13)) if first_whorl_m - 0.05 > z_lo else 0
     return _on_stem(
@@ -435,6 +432,37 @@ def _in_breast_height_slice(xyz: FloatArray) -> np.ndarray:
     return np.abs(xyz[:, 2] - BREAST_HEIGHT_M) <= SECTION_THICKNESS_M / 2
 
 
+def _calibrated_needles(
+    rng: np.random.Generator,
+    view: _View,
+    live: _Branches,
+    visible: tuple[FloatArray, np.ndarray, FloatArray],
+    bark_points_per_m2: float,
+    decay_per_m: float,
+    target_share: float,
+) -> tuple[FloatArray, float, float]:
+    """The seen needles of the live branches, at the density (the same everywhere) that gives
+    the stem ``target_share`` of the breast-height slice (at most the nominal density); that
+    density, points per cubic metre; and the share reached.
+
+    ``visible`` holds the seen stem-cloud points, their labels and the seen bark. The needles of
+    the branches that may reach the slice are drawn first at the nominal density and thinned;
+    the others are drawn at the thinned density.
+    """
+    stem_xyz, stem_labels, bark = visible
+    near = live.near_height(BREAST_HEIGHT_M, SECTION_THICKNESS_M / 2)
+    nominal = NEEDLES_PER_M3_PER_BARK_DENSITY * bark_points_per_m2
+    close = view.needles(rng, live.take(near), nominal, decay_per_m)
+    at_bh = _in_breast_height_slice(stem_xyz)
+    n_stem = int(np.count_nonzero(at_bh & (stem_labels == LABEL_STEM)))
+    counts = (n_stem, int(_in_breast_height_slice(bark).sum()), int(at_bh.sum()) - n_stem)
+    thin, fraction = _calibrate_needles(rng, counts, _in_breast_height_slice(close), target_share)
+    far = view.needles(rng, live.take(~near), nominal * fraction, decay_per_m)
+    needles = np.concatenate([close[thin], far])
+    share = _stem_share(n_stem, sum(counts[1:]) + int(_in_breast_height_slice(needles).sum()))
+    return needles, nominal * fraction, share
+
+
 def with_conifer_crown(
     stem: SyntheticStem,
     *,
@@ -508,19 +536,10 @@ def with_conifer_crown(
     bark = bark[~axis.inside(bark) & view.bark(bark, normals)]
     keep_stem = view.stem(stem.xyz, stem.labels == LABEL_STEM)
     stem_xyz, stem_labels = stem.xyz[keep_stem], stem.labels[keep_stem]
-    # needles: first those that may reach the breast-height slice, to calibrate their density
-    near = live.near_height(BREAST_HEIGHT_M, SECTION_THICKNESS_M / 2)
-    nominal = NEEDLES_PER_M3_PER_BARK_DENSITY * density
-    close = view.needles(rng, live.take(near), nominal, decay)
-    at_bh = _in_breast_height_slice(stem_xyz)
-    n_stem = int(np.count_nonzero(at_bh & (stem_labels == LABEL_STEM)))
-    counts = (n_stem, int(_in_breast_height_slice(bark).sum()), int(at_bh.sum()) - n_stem)
     target = float(rng.uniform(*stem_share))
-    thin, fraction = _calibrate_needles(rng, counts, _in_breast_height_slice(close), target)
-    needles = np.concatenate(
-        [close[thin], view.needles(rng, live.take(~near), nominal * fraction, decay)]
+    needles, needles_per_m3, share = _calibrated_needles(
+        rng, view, live, (stem_xyz, stem_labels, bark), density, decay, target
     )
-    share = _stem_share(n_stem, sum(counts[1:]) + int(_in_breast_height_slice(needles).sum()))
     xyz = np.concatenate([stem_xyz, bark, needles])
     labels = np.concatenate(
         [
@@ -542,7 +561,7 @@ def with_conifer_crown(
         "n_twigs": len(twigs),
         "n_stubs": len(stubs),
         "bark_points_per_m2": density,
-        "needles_per_m3": nominal * fraction,
+        "needles_per_m3": needles_per_m3,
         "stem_share_target": target,
         "stem_share_breast_height": share,
         **view.record,
