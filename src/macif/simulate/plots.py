@@ -248,7 +248,7 @@ def simulate_plot(
         every stem up to its top inside a :func:`with_conifer_crown` crown (whorls from 0.3-1 m
         up, needles), a random half of the trees seen by a single scan, the others by several
         scans with occluded sectors; no ellipsoid crowns and none of the paper's branches
-        (about 3 million points for the default plot).
+        (about 3.6 million points for the default plot).
     origin_m : (float, float, float), default=(500000.0, 4500000.0, 600.0)
         File coordinates of the plot's south-west corner and the ground elevation at its centre,
         metres.
