@@ -55,6 +55,13 @@ CLI_LIMIT_S = 120.0
 MIN_BASELINE_BRANCH_ERROR_CM = 5.0
 #: A per-stem row is listed as failing when its DBH or centre error exceeds this, centimetres.
 STEM_FAILURE_CM = 1.0
+#: Conifer acceptance: MACiF's mean absolute DBH error (cm), failed stems of 18, and the cost of a
+#: conifer stem against the same stem without its crown (ratio of seconds per stem).
+MAX_MACIF_CONIFER_ABS_ERROR_CM = 1.0
+MAX_MACIF_CONIFER_FAILED = 1
+MAX_CONIFER_TIME_RATIO = 3.0
+#: The kinds evaluated a second time in the paper's setting (no stem isolation, every method).
+PAPER_SETTING_KINDS = ("original", "branches", "conifer")
 
 
 def machine() -> str:
@@ -136,7 +143,51 @@ def _check(ok: bool) -> str:
     return "**pass**" if ok else "**FAIL**"
 
 
-def findings(result: EvaluationResult, *, cli_seconds: float | None, cli_workers: int) -> list[str]:
+def _reported(result: EvaluationResult, dataset: str) -> str:
+    """What MACiF reports on a dataset: failures, error of the reported DBHs, gross errors."""
+    r = _row(result, dataset, "macif")
+    return (
+        f"MACiF reports {r['n_reported']} of {r['n']} ({r['n'] - r['n_reported']} failed), mean "
+        f"absolute error of those {r['abs_error_reported_cm']:.2f} cm, "
+        f"{r['n_gross_reported']} off by more than 5 cm ({r['n_gross_good']} of them graded good)"
+    )
+
+
+def conifer_checks(result: EvaluationResult) -> list[str]:
+    """The conifer acceptance lines: MACiF's error, failures and gross errors, and its cost."""
+    lines = []
+    for dataset in ("conifer", ONE_SIDED_CONIFER):
+        r = _row(result, dataset, "macif")
+        if not r:
+            continue
+        failed = r["n"] - r["n_reported"]
+        lines += [
+            f"- MACiF on {dataset} ({r['n']}), mean absolute DBH error of the reported "
+            f"{r['abs_error_reported_cm']:.2f} cm (limit {MAX_MACIF_CONIFER_ABS_ERROR_CM:g} cm): "
+            f"{_check(r['abs_error_reported_cm'] <= MAX_MACIF_CONIFER_ABS_ERROR_CM)}",
+            f"- MACiF on {dataset}, {failed} failed (at most {MAX_MACIF_CONIFER_FAILED}): "
+            f"{_check(failed <= MAX_MACIF_CONIFER_FAILED)}",
+            f"- MACiF on {dataset}, {r['n_gross_good']} errors over 5 cm graded good (none allowed), "
+            f"{r['n_gross_reported']} reported at all: {_check(r['n_gross_good'] == 0)}",
+        ]
+    rc, ro = _row(result, "conifer", "macif"), _row(result, "original", "macif")
+    if rc and ro:
+        ratio = rc["seconds_per_stem"] / ro["seconds_per_stem"]
+        lines.append(
+            f"- A conifer stem costs {ratio:.2f}x the same stem without its crown "
+            f"({rc['seconds_per_stem']:.2f} vs {ro['seconds_per_stem']:.2f} s per stem, MACiF; limit "
+            f"{MAX_CONIFER_TIME_RATIO:g}x): {_check(ratio <= MAX_CONIFER_TIME_RATIO)}"
+        )
+    return lines
+
+
+def findings(
+    result: EvaluationResult,
+    *,
+    paper: EvaluationResult | None,
+    cli_seconds: float | None,
+    cli_workers: int,
+) -> list[str]:
     """The headline findings and acceptance checks, as Markdown lines, from the measured numbers."""
     lines = []
     methods = result.params["methods"]
@@ -150,8 +201,16 @@ def findings(result: EvaluationResult, *, cli_seconds: float | None, cli_workers
         if dataset in result.datasets:
             lines.append(
                 f"- **{dataset.replace('_', ' ').capitalize()} ({result.params['n_stems'][dataset]}):** "
-                f"mean absolute DBH error {_abs_errors(result, dataset)}."
+                f"mean absolute DBH error (every prediction) {_abs_errors(result, dataset)}; "
+                f"{_reported(result, dataset)}."
             )
+    if paper is not None:
+        for dataset in ("branches", "conifer"):
+            if dataset in paper.datasets:
+                lines.append(
+                    f"- **{dataset.capitalize()}, the paper's setting (no stem isolation):** mean "
+                    f"absolute DBH error {_abs_errors(paper, dataset)}; {_reported(paper, dataset)}."
+                )
     mo, mb = _row(result, "original", "macif"), _row(result, "branches", "macif")
     if mo and mb:
         diff = abs(mb["abs_error_cm"] - mo["abs_error_cm"])
@@ -167,13 +226,15 @@ def findings(result: EvaluationResult, *, cli_seconds: float | None, cli_workers
             f"- MACiF branches vs original, difference of mean absolute error {diff:.3f} cm "
             f"(limit {MAX_MACIF_BRANCH_VS_CLEAN_CM:g} cm): {_check(diff <= MAX_MACIF_BRANCH_VS_CLEAN_CM)}",
         ]
-        others = [m for m in methods if m != "macif"]
-        best = min(_row(result, "branches", m)["abs_error_cm"] for m in others)
-        lines.append(
-            f"- Every baseline errs by many centimetres on branches (smallest mean absolute error "
-            f"{best:.2f} cm, at least {MIN_BASELINE_BRANCH_ERROR_CM:g} cm): "
-            f"{_check(best >= MIN_BASELINE_BRANCH_ERROR_CM)}"
-        )
+        if paper is not None and "branches" in paper.datasets:
+            others = [m for m in methods if m != "macif"]
+            best = min(_row(paper, "branches", m)["abs_error_cm"] for m in others)
+            lines.append(
+                f"- In the paper's setting (no stem isolation) every baseline errs by many "
+                f"centimetres on branches (smallest mean absolute error {best:.2f} cm, at least "
+                f"{MIN_BASELINE_BRANCH_ERROR_CM:g} cm): {_check(best >= MIN_BASELINE_BRANCH_ERROR_CM)}"
+            )
+        lines += conifer_checks(result)
     if cli_seconds is not None:
         lines.append(
             f"- `macif evaluate --simulate 18 --kinds original,branches --workers {cli_workers}` (all five methods) "
@@ -238,6 +299,7 @@ def write_readme(
     outdir: Path,
     *,
     argv: list[str],
+    paper: EvaluationResult | None,
     cli_seconds: float | None,
     cli_workers: int,
     seconds: float,
@@ -267,7 +329,7 @@ def write_readme(
             "",
             "## Headline findings",
             "",
-            *findings(result, cli_seconds=cli_seconds, cli_workers=cli_workers),
+            *findings(result, paper=paper, cli_seconds=cli_seconds, cli_workers=cli_workers),
             "",
             *failing_stems(result),
             "",
@@ -280,6 +342,16 @@ def write_readme(
             "`profile.csv` and `bands.csv` (diameter error along the stem), `evaluation.json` (parameters).",
             "- `abs_error.png` (mean absolute DBH error by method and dataset), `estimates.png` "
             "(estimate against reference per method), `profile_error.png` (error by height band).",
+            "- `paper_setting/`: the same files for "
+            + ", ".join(PAPER_SETTING_KINDS)
+            + " fitted as the MACiF paper does (`isolate=\"none\"`: no stem isolation before the "
+            "fits), which reproduces the paper's Tables 1-2 comparison.",
+            "",
+            "Every method runs with stem isolation (`isolate=\"auto\"`, the default of `fit_stem` and "
+            "`macif run`) unless said otherwise. The tables score every prediction regardless of its "
+            "quality, as the paper's tables do (`dbh_unchecked_m`: a DBH the evidence check rejected "
+            "counts with its value); `summary.csv` also gives what a user is shown "
+            "(`n_reported`, `abs_error_reported_cm`, `n_gross_reported`, `n_gross_good`).",
             "",
             "Synthetic datasets: `macif.simulate.paper_datasets` (pine-like stems; *branches* follows the "
             "paper's section 3.3; *conifer* puts them in whorled, needled crowns, "
@@ -333,6 +405,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     seconds = time.perf_counter() - start
     write_evaluation(result, args.outdir)
+    print("the paper's setting (no stem isolation) ...", file=sys.stderr)
+    paper = evaluate_datasets(
+        {k: datasets[k] for k in PAPER_SETTING_KINDS},
+        methods=DEFAULT_METHODS,
+        seed=args.seed,
+        isolate="none",
+        workers=args.workers,
+    )
+    write_evaluation(paper, args.outdir / "paper_setting")
     cli_seconds = None
     if not args.skip_cli_timing:
         print("timing macif evaluate --simulate 18 --kinds original,branches ...", file=sys.stderr)
@@ -341,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         result,
         args.outdir,
         argv=list(argv if argv is not None else sys.argv[1:]),
+        paper=paper,
         cli_seconds=cli_seconds,
         cli_workers=args.workers,
         seconds=seconds,

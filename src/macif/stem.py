@@ -343,8 +343,10 @@ def _interp_good(z: FloatArray, values: FloatArray, good: np.ndarray, at: FloatA
 #: Evidence a DBH needs (:func:`breast_height_estimate`): good sections within this distance of
 #: breast height, metres ...
 DBH_NEIGHBOUR_SPAN_M = 0.35
-#: ... at least this many of them, with radii within ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's ...
+#: ... at least this many of them, and this share of them, with radii within
+#: ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's ...
 DBH_MIN_NEIGHBOURS = 3
+DBH_MIN_AGREEING_SHARE = 0.5
 DBH_NEIGHBOUR_RADIUS_TOL = 0.15
 #: ... the circle's arc coverage (FSCT CCI, 0-1) at least this (bark on its rim) ...
 DBH_MIN_COVERAGE = 0.15
@@ -409,7 +411,8 @@ def breast_height_estimate(
         "measured" / "corrected": the breast-height section's circle is good; "interpolated":
         from good sections within ``DBH_INTERP_MAX_M``. Any of them becomes "failed" (with the
         reason) unless: at least ``DBH_MIN_NEIGHBOURS`` good sections within
-        ``DBH_NEIGHBOUR_SPAN_M`` have radii within ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's,
+        ``DBH_NEIGHBOUR_SPAN_M``, and ``DBH_MIN_AGREEING_SHARE`` of those, have radii within
+        ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's,
         the circle's arc coverage (the best of those neighbours' for an interpolated DBH) is at
         least ``DBH_MIN_COVERAGE``, and it overlaps the isolated stem by at least
         ``DBH_MIN_ISOLATION_IOU`` (IoU). The quality grade is "low_support" below the first of
@@ -438,10 +441,11 @@ def breast_height_estimate(
     span = good & (np.abs(z_m - z_m[bh]) <= DBH_NEIGHBOUR_SPAN_M)
     consistent = int(np.sum(np.abs(circles[span, 2] / r - 1) <= DBH_NEIGHBOUR_RADIUS_TOL))
     why = ""
-    if consistent < DBH_MIN_NEIGHBOURS:
+    if consistent < max(DBH_MIN_NEIGHBOURS, DBH_MIN_AGREEING_SHARE * int(span.sum())):
         why = (
-            f"only {consistent} good section(s) within {DBH_NEIGHBOUR_SPAN_M:g} m of breast height "
-            f"agree with its {200 * r:.1f} cm circle (need {DBH_MIN_NEIGHBOURS})"
+            f"only {consistent} of {int(span.sum())} good sections within {DBH_NEIGHBOUR_SPAN_M:g} m "
+            f"of breast height agree with its {200 * r:.1f} cm circle (need {DBH_MIN_NEIGHBOURS} "
+            f"and {DBH_MIN_AGREEING_SHARE:.0%})"
         )
     elif not coverage >= DBH_MIN_COVERAGE:
         why = f"the {200 * r:.1f} cm breast-height circle has almost no points on its rim (arc coverage {coverage:.2f})"
