@@ -91,8 +91,16 @@ MAX_SKIPPED_SLABS = 2
 #: Refit band around a Hough circle: this fraction of its radius, at least ``REFIT_BAND_MIN_M``.
 REFIT_BAND_RADII = 0.25
 REFIT_BAND_MIN_M = 0.015
-#: A slab circle is evidence of the stem only with at least this arc coverage (FSCT CCI, 0-1).
+#: A slab circle is evidence of the stem only with at least this arc coverage (FSCT CCI, 0-1) ...
 MIN_SLAB_COVERAGE = 0.3
+#: ... and a sharp rim: the density of points within ``RIM_BAND`` of it at least this many times
+#: the density just beside that band (bark is a thin surface; a haze of needles scores ~1, the
+#: TreeScope mobile-lidar slices 2.5-5.7, synthetic stems far more).
+MIN_RIM_CONTRAST = 2.0
+#: Half-width of that band: this fraction of the radius, at least ``RIM_BAND_MIN_M``; the band
+#: beside it reaches to three half-widths.
+RIM_BAND_RADII = 0.08
+RIM_BAND_MIN_M = 0.02
 #: Half-width of the annulus kept by :meth:`StemIsolation.keep`: this fraction of the radius ...
 KEEP_BAND_RADII = 0.35
 #: ... at least this, metres ...
@@ -278,6 +286,16 @@ def _best_chain(peaks: list[list[tuple[float, float, float, float]]]) -> list[tu
     return chain[::-1]
 
 
+def rim_contrast(xy: FloatArray, x_m: float, y_m: float, radius_m: float) -> float:
+    """Density of points in the thin band around a circle over the density beside it (see
+    :data:`MIN_RIM_CONTRAST`)."""
+    t = max(RIM_BAND_RADII * radius_m, RIM_BAND_MIN_M)
+    d = np.abs(np.hypot(xy[:, 0] - x_m, xy[:, 1] - y_m) - radius_m)
+    inside = int(np.count_nonzero(d <= t))
+    beside = int(np.count_nonzero((d > t) & (d <= 3 * t)))
+    return inside / (2 * t) / max(beside / (4 * t), 1 / (4 * t))
+
+
 def _refit(xy: FloatArray, circle: tuple[float, float, float]) -> tuple[float, float, float, float]:
     """Hyper refit of a Hough circle on its band's points; with its arc coverage."""
     cx, cy, r = circle
@@ -357,7 +375,8 @@ def isolate_stem(
     for s, p in _best_chain(peaks):
         in_slab = slab_of == s
         cx, cy, r, cov = _refit(pts[in_slab, :2], peaks[s][p][1:])
-        if cov >= MIN_SLAB_COVERAGE and r <= r_max_m:
+        sharp = rim_contrast(pts[in_slab, :2], cx, cy, r) >= MIN_RIM_CONTRAST
+        if cov >= MIN_SLAB_COVERAGE and sharp and r <= r_max_m:
             rows.append((float(pts[in_slab, 2].mean()) + origin[2], cx + origin[0], cy + origin[1], r, cov))
     if not rows:
         return _not_found(z_range, f"no stem-like circle at {lo:.2f}-{hi:.2f} m")
@@ -377,4 +396,11 @@ def _line_or_level(z: FloatArray, v: FloatArray) -> tuple[float, float]:
     return c0, c1
 
 
-__all__ = ["ISOLATE_CHOICES", "StemIsolation", "isolate_stem", "surface_normals"]
+__all__ = [
+    "ISOLATE_CHOICES",
+    "StemIsolation",
+    "isolate_stem",
+    "rim_contrast",
+    "surface_normals",
+    "voxel_centroids",
+]

@@ -31,7 +31,7 @@ from .errors import InvalidInputError
 from .fit import CircleFit, canonical_method, fit_circle
 from .fit.hyper_rlts import fit_circle_hyper_rlts
 from .fit.quality import section_quality
-from .isolation import ISOLATE_CHOICES, StemIsolation, isolate_stem
+from .isolation import ISOLATE_CHOICES, MIN_RIM_CONTRAST, StemIsolation, isolate_stem, rim_contrast
 from .robust import robust_line
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M, SECTION_THICKNESS_M, section_grid
 from .table import Table
@@ -58,7 +58,7 @@ _GOOD = ("reference", "accepted", "corrected", "fitted")
 
 SECTION_COLUMNS: tuple[str, ...] = (
     "z_m", "x_m", "y_m", "radius_m", "diameter_m", "n_points", "rmse_m", "iou_ref", "status",
-    "sector_occupancy_pct", "inner_points", "arc_coverage",
+    "sector_occupancy_pct", "inner_points", "arc_coverage", "rim_contrast",
     "initial_x_m", "initial_y_m", "initial_radius_m",
 )  # fmt: skip
 
@@ -384,6 +384,7 @@ def breast_height_estimate(
     arc_coverage: FloatArray,
     bh: int,
     *,
+    rim_contrast: FloatArray | None = None,
     isolation: StemIsolation | None = None,
     offset_m: FloatArray | None = None,
 ) -> BreastHeight:
@@ -402,6 +403,8 @@ def breast_height_estimate(
         Arc coverage (0-1) of each final circle over its section's points.
     bh : int
         Index of the breast-height section.
+    rim_contrast : ndarray of shape (n,), optional
+        :func:`macif.isolation.rim_contrast` of each final circle (bark is a sharp rim).
     isolation : StemIsolation, optional
         The isolated stem (in the output frame less ``offset_m``), when one was found.
 
@@ -414,7 +417,8 @@ def breast_height_estimate(
         ``DBH_NEIGHBOUR_SPAN_M``, and ``DBH_MIN_AGREEING_SHARE`` of those, have radii within
         ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's,
         the circle's arc coverage (the best of those neighbours' for an interpolated DBH) is at
-        least ``DBH_MIN_COVERAGE``, and it overlaps the isolated stem by at least
+        least ``DBH_MIN_COVERAGE``, the median rim contrast of those sections is at least
+        :data:`macif.isolation.MIN_RIM_CONTRAST` (a haze of needles has no sharp rim), and it overlaps the isolated stem by at least
         ``DBH_MIN_ISOLATION_IOU`` (IoU). The quality grade is "low_support" below the first of
         ``DBH_COVERAGE_GRADES``, "few_sections" with fewer than ``DBH_GOOD_NEIGHBOURS`` consistent
         neighbours, "one_sided" below the second grade, else "good".
@@ -449,6 +453,11 @@ def breast_height_estimate(
         )
     elif not coverage >= DBH_MIN_COVERAGE:
         why = f"the {200 * r:.1f} cm breast-height circle has almost no points on its rim (arc coverage {coverage:.2f})"
+    elif rim_contrast is not None and not np.nanmedian(rim_contrast[span]) >= MIN_RIM_CONTRAST:
+        why = (
+            f"the {200 * r:.1f} cm breast-height circle has no sharp rim of bark (rim contrast "
+            f"{np.nanmedian(rim_contrast[span]):.1f}, a stem has at least {MIN_RIM_CONTRAST:g})"
+        )
     elif isolation is not None:
         off = np.zeros(2) if offset_m is None else np.asarray(offset_m, dtype=np.float64)[:2]
         iou = isolation.agreement(x - off[0], y - off[1], r, float(z_m[bh]))
@@ -639,12 +648,13 @@ def fit_stem(
 
     n_points = np.array([len(xy) for xy in sections_xy], dtype=np.int64)
     quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
-               "arc_coverage": np.full(n_sec, np.nan)}  # fmt: skip
+               "arc_coverage": np.full(n_sec, np.nan), "rim_contrast": np.full(n_sec, np.nan)}  # fmt: skip
     rmse = np.full(n_sec, np.nan)
     for i, (xy, c) in enumerate(zip(sections_xy, final)):
         if np.isfinite(c).all() and len(xy):
             for k, v in section_quality(xy, *c).items():
                 quality[k][i] = v
+            quality["rim_contrast"][i] = rim_contrast(xy, *c)
             resid2 = np.sort((np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - c[2]) ** 2)
             rmse[i] = math.sqrt(resid2[: max(1, math.ceil(mparams.h_frac * len(xy)))].mean())
 
@@ -670,6 +680,7 @@ def fit_stem(
     else:
         dbh = breast_height_estimate(
             centers, np.c_[fx, fy, final[:, 2]], status, good, quality["arc_coverage"], grid.breast_height_index,
+            rim_contrast=quality["rim_contrast"],
             isolation=isolation if isolation is not None and isolation.found else None,
             offset_m=offset,
         )  # fmt: skip

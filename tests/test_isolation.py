@@ -1,0 +1,149 @@
+"""Stem isolation and the evidence behind a DBH (branchy conifers, slices, plot frames)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from macif import fit_stem
+from macif.isolation import isolate_stem, voxel_centroids
+from macif.simulate import simulate_stem, with_conifer_crown
+from macif.stem import breast_height_estimate
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return simulate_stem(rng=3, dbh_m=0.25, height_m=4.0, points_per_m2=3000)
+
+
+@pytest.fixture(scope="module", params=[True, False], ids=["one_sided", "multi_scan"])
+def conifer(request, clean):
+    return with_conifer_crown(clean, rng=4, one_sided=request.param)
+
+
+def test_isolation_finds_the_stem_inside_the_crown(conifer):
+    # the stem holds 7-30 % of the 1.3 m slice; the isolated circle is still the stem's
+    assert 0.07 <= conifer.params["stem_share_breast_height"] <= 0.3
+    iso = isolate_stem(np.asarray(conifer.xyz))
+    assert iso.found, iso.message
+    x, y, r = (float(v[0]) for v in iso.circle_at(np.array([1.3])))
+    assert math.hypot(x - conifer.x_m, y - conifer.y_m) < 0.01
+    assert abs(2 * r - conifer.dbh_m) < 0.1 * conifer.dbh_m
+    kept = iso.keep(np.asarray(conifer.xyz))
+    stem = conifer.labels == 0
+    assert kept[stem].mean() > 0.95  # the stem's own points survive
+    assert kept[~stem].mean() < 0.2  # most of the crown does not
+
+
+def test_fit_stem_measures_a_conifer_and_records_the_isolation(conifer):
+    xyz = np.array(conifer.xyz)
+    before = xyz.copy()
+    res = fit_stem(xyz, seed=0)
+    np.testing.assert_array_equal(xyz, before)  # never mutates the caller's array
+    assert abs(res.dbh_m - conifer.dbh_m) < 0.01
+    assert res.dbh_status == "measured"
+    assert res.dbh_quality in ("good", "one_sided")
+    summary = res.to_dict()["isolation"]
+    assert summary["used"] and summary["found"]
+    assert abs(2 * summary["radius_m"] - conifer.dbh_m) < 0.1 * conifer.dbh_m
+    assert res.params["isolate"] == "auto"
+
+
+def test_isolation_is_frame_independent(conifer):
+    # a cloud in a plot's frame (UTM-sized x/y) isolates the same stem, shifted
+    shift = np.array([500000.0, 4500000.0, 0.0])
+    local = isolate_stem(np.asarray(conifer.xyz))
+    utm = isolate_stem(np.asarray(conifer.xyz) + shift)
+    assert utm.found
+    a = np.array([v[0] for v in local.circle_at(np.array([1.3]))])
+    b = np.array([v[0] for v in utm.circle_at(np.array([1.3]))]) - shift
+    np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_isolation_of_a_slice_and_of_a_stem_without_crown(clean):
+    xyz = np.asarray(clean.xyz)
+    piece = xyz[np.abs(xyz[:, 2] - 1.3) <= 0.2]
+    for cloud in (xyz, piece):
+        iso = isolate_stem(cloud)
+        assert iso.found
+        r = float(iso.circle_at(np.array([1.3]))[2][0])
+        assert abs(2 * r - clean.dbh_m) < 0.02
+    assert fit_stem(piece, seed=0).dbh_status == "measured"
+
+
+def test_no_stem_is_not_invented():
+    rng = np.random.default_rng(0)
+    haze = rng.uniform([-1, -1, 0], [1, 1, 3], size=(20000, 3))  # needles without a stem
+    iso = isolate_stem(haze)
+    assert not iso.found and iso.message
+    assert iso.keep(haze).all()
+    res = fit_stem(haze, seed=0)
+    assert res.dbh_status == "failed" and math.isnan(res.dbh_m)
+    # a failed stem reports no profile it cannot know
+    assert math.isnan(res.taper_m_per_m) and math.isnan(res.volume_m3) and math.isnan(res.lean_deg)
+    assert res.dbh_quality == "none" and res.message
+
+
+def test_too_few_points_to_isolate():
+    iso = isolate_stem(np.random.default_rng(0).normal(size=(20, 3)))
+    assert not iso.found and "too few" in iso.message
+
+
+def test_voxel_centroids():
+    pts = np.array([[0.001, 0.001, 0.001], [0.003, 0.003, 0.003], [0.5, 0.5, 0.5]])
+    cen = voxel_centroids(pts, 0.015)
+    assert len(cen) == 2
+    np.testing.assert_allclose(sorted(cen[:, 0]), [0.002, 0.5])
+
+
+# ------------------------------------------------------------------ the DBH rule
+
+
+def _profile(radii, coverage=0.9):
+    z = 1.3 + 0.035 * np.arange(-10, 11)
+    circles = np.c_[np.zeros_like(z), np.zeros_like(z), np.asarray(radii, dtype=float)]
+    good = np.isfinite(circles[:, 2])
+    status = np.where(good, "accepted", "failed")
+    return z, circles, status, good, np.full(len(z), coverage), 10
+
+
+def test_dbh_rule_measures_a_consistent_profile():
+    dbh = breast_height_estimate(*_profile(np.full(21, 0.15)))
+    assert dbh.status == "measured" and dbh.quality == "good"
+    assert dbh.dbh_m == pytest.approx(0.30) and dbh.unchecked_dbh_m == pytest.approx(0.30)
+
+
+def test_dbh_rule_grades_one_sided_and_low_support():
+    assert breast_height_estimate(*_profile(np.full(21, 0.15), coverage=0.5)).quality == "one_sided"
+    assert breast_height_estimate(*_profile(np.full(21, 0.15), coverage=0.2)).quality == "low_support"
+    rejected = breast_height_estimate(*_profile(np.full(21, 0.15), coverage=0.05))
+    assert rejected.status == "failed" and "rim" in rejected.message
+
+
+def test_dbh_rule_rejects_a_circle_its_neighbours_do_not_support():
+    radii = np.full(21, np.nan)
+    radii[10] = 0.6  # a lone crown-sized circle at breast height
+    radii[[2, 3, 17, 18]] = 0.15
+    dbh = breast_height_estimate(*_profile(radii))
+    assert dbh.status == "failed" and math.isnan(dbh.dbh_m)
+    assert dbh.unchecked_dbh_m == pytest.approx(1.2)  # kept for comparisons of every prediction
+    assert "agree" in dbh.message
+
+
+def test_dbh_rule_rejects_disagreement_with_the_isolated_stem(clean):
+    iso = isolate_stem(np.asarray(clean.xyz))
+    z, circles, status, good, cov, bh = _profile(np.full(21, 0.3))  # twice the isolated radius
+    dbh = breast_height_estimate(z, circles, status, good, cov, bh, isolation=iso)
+    assert dbh.status == "failed" and "isolated stem" in dbh.message
+    z, circles, status, good, cov, bh = _profile(np.full(21, clean.dbh_m / 2))
+    circles[:, 0], circles[:, 1] = clean.x_m, clean.y_m
+    assert breast_height_estimate(z, circles, status, good, cov, bh, isolation=iso).status == "measured"
+
+
+def test_dbh_rule_interpolates_over_a_gap():
+    radii = np.full(21, 0.15)
+    radii[9:12] = np.nan
+    dbh = breast_height_estimate(*_profile(radii))
+    assert dbh.status == "interpolated" and dbh.dbh_m == pytest.approx(0.30)
