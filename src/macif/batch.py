@@ -1,8 +1,9 @@
 """A batch of plot files: each processed and written in turn, failures contained, resumable.
 
-An input whose ``run.json`` already exists (the last file a run writes) with the same
-configuration and tiling is not redone unless ``force`` is set, so a batch that was interrupted
-or had failures picks up where it stopped when run again.
+An input's folder gets an ``INCOMPLETE`` file before anything is written into it and loses it
+when ``run.json``, the last file, is in place. An input whose ``run.json`` exists (without
+``INCOMPLETE``) with the same configuration and tiling is not redone unless ``force`` is set, so a
+batch that was interrupted or had failures picks up where it stopped when run again.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -20,6 +21,22 @@ from .errors import MacifError
 from .pipeline import PlotConfig
 
 logger = logging.getLogger(__name__)
+
+#: File in an input's output folder while its outputs are being written (removed at the end).
+INCOMPLETE_MARKER = "INCOMPLETE"
+_INCOMPLETE_TEXT = (
+    "macif is writing this folder, or a run writing it was stopped: its files may be partial.\n"
+    "Run the same 'macif run' again to redo it; run.json appears when it is complete.\n"
+)
+
+
+class BatchInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a batch; ``outcome`` holds the inputs finished (or skipped) before it."""
+
+    def __init__(self, outcome: BatchOutcome, n_inputs: int) -> None:
+        super().__init__(f"interrupted; {len(outcome.inputs)} of {n_inputs} inputs done")
+        self.outcome = outcome
+        self.n_inputs = n_inputs
 
 
 @dataclass
@@ -63,7 +80,7 @@ def _completed(
     outdir: Path, config: PlotConfig, tiling: dict[str, float] | None
 ) -> dict[str, Any] | None:
     record_path = outdir / "run.json"
-    if not record_path.exists():
+    if not record_path.exists() or (outdir / INCOMPLETE_MARKER).exists():
         return None
     try:
         record = json.loads(record_path.read_text(encoding="utf-8"))
@@ -94,6 +111,12 @@ def run_batch(
     ``tile_size_m``, each input is processed in tiles (:func:`macif.tiles.process_tiled`, the
     tiles being the parallel work units); otherwise whole, with its trees as the work units.
     ``run.json`` records each stage's time and the peak memory.
+
+    Raises
+    ------
+    BatchInterrupted
+        On Ctrl-C (a KeyboardInterrupt), with the outcome of the inputs finished before it; the
+        input being written keeps its ``INCOMPLETE`` marker and is redone by the next run.
     """
     import time
 
@@ -110,6 +133,29 @@ def run_batch(
     )
     out = Path(outdir)
     outcome = BatchOutcome()
+    try:
+        _run_all(paths, out, outcome, config, tiling, workers, scheduler, figures, force, echo,
+                 progress_factory)  # fmt: skip
+    except KeyboardInterrupt:
+        raise BatchInterrupted(outcome, len(paths)) from None
+    return outcome
+
+
+def _run_all(
+    paths: Sequence[str | Path],
+    out: Path,
+    outcome: BatchOutcome,
+    config: PlotConfig,
+    tiling: dict[str, float] | None,
+    workers: int,
+    scheduler: Any,
+    figures: bool,
+    force: bool,
+    echo: Callable[[str], None] | None,
+    progress_factory: Callable[[str, int], Callable[[int, int], None]] | None,
+) -> None:
+    import time
+
     several = len(paths) > 1
     for raw in paths:
         path = Path(raw)
@@ -134,7 +180,8 @@ def run_batch(
                 message = f"{type(exc).__name__}: {message}"
             if str(path) not in message and path.name not in message:
                 message = f"{path}: {message}"
-            logger.error("%s", message, exc_info=logger.isEnabledFor(logging.DEBUG))
+            # the outcome carries the message (the CLI prints it once); the log has the details
+            logger.info("%s", message, exc_info=logger.isEnabledFor(logging.DEBUG))
             outcome.inputs.append(
                 InputOutcome(
                     path, target, "failed", seconds=time.perf_counter() - t0, error=message
@@ -157,7 +204,25 @@ def run_batch(
             echo(f"{path.name}: {result.n_trees} trees -> {target}")
     if several:
         merge_tree_tables(outcome.inputs, out / "trees.csv")
-    return outcome
+
+
+@contextlib.contextmanager
+def _writing(target: Path) -> Iterator[None]:
+    """Mark ``target`` incomplete (and drop an older ``run.json``) while its outputs are made;
+    the mark is removed when they all are written, ``run.json`` last, or when an input that
+    failed left nothing else in the folder."""
+    from ._atomic import atomic_write_text
+
+    marker = target / INCOMPLETE_MARKER
+    atomic_write_text(marker, _INCOMPLETE_TEXT)
+    (target / "run.json").unlink(missing_ok=True)
+    try:
+        yield
+    except Exception:
+        if [p.name for p in target.iterdir()] == [INCOMPLETE_MARKER]:
+            marker.unlink()
+        raise
+    marker.unlink()
 
 
 def _run_one(
@@ -176,16 +241,17 @@ def _run_one(
     if tiling is not None:
         from .tiles import process_tiled, write_tiled_outputs
 
-        tiled = process_tiled(
-            path,
-            **tiling,
-            config=config,
-            workers=workers,
-            scheduler=scheduler,
-            outdir=target,
-            progress=progress,
-        )
-        write_tiled_outputs(tiled, target)
+        with _writing(target):  # the tiles' tables are written into target as they come
+            tiled = process_tiled(
+                path,
+                **tiling,
+                config=config,
+                workers=workers,
+                scheduler=scheduler,
+                outdir=target,
+                progress=progress,
+            )
+            write_tiled_outputs(tiled, target)
         return tiled
     from .outputs import write_outputs
     from .pipeline import process_plot
@@ -203,7 +269,8 @@ def _run_one(
         if pool is not None and pool.worker_peak_memory_mb is not None:
             memory["worker_max"] = round(pool.worker_peak_memory_mb, 1)
         result = replace(result, extra={**result.extra, "peak_memory_mb": memory})
-        write_outputs(result, target, figures=figures, executor=pool)
+        with _writing(target):
+            write_outputs(result, target, figures=figures, executor=pool)
     return result
 
 

@@ -494,15 +494,10 @@ def evaluate_datasets(
     -------
     EvaluationResult
     """
-    from ._validation import check_choice
-    from .fit import canonical_method
     from .parallel import make_map
-    from .stem import STEM_METHODS
+    from .stem import stem_method
 
-    methods = tuple(
-        check_choice(m if m == "macif" else canonical_method(m), STEM_METHODS, "method")
-        for m in methods
-    )
+    methods = tuple(stem_method(m) for m in methods)
     if not methods:
         raise InvalidInputError("methods must name at least one method")
     tasks, keys = [], []

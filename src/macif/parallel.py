@@ -11,6 +11,8 @@ import contextlib
 import logging
 import multiprocessing
 import os
+import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -72,12 +74,23 @@ class ProcessMap:
             pool, self._pool = self._pool, None
             pool.shutdown()
 
+    def terminate(self) -> None:
+        """Stop the workers now, their work abandoned (after Ctrl-C or an error), whatever the
+        number of starts."""
+        self._starts = 0
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            _terminate(pool)
+
     def __enter__(self) -> ProcessMap:
         self.start()
         return self
 
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc_info: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.terminate()
 
     def submit(self, function: Callable[..., Any], *args: Any) -> Future[Any]:
         """Run ``function(*args)`` in a worker of the started pool."""
@@ -95,19 +108,25 @@ class ProcessMap:
                 if self.progress:
                     self.progress(i, len(tasks))
             return out
-        with self._new_pool() as pool:
-            return self._map(pool, function, tasks)
+        pool = self._new_pool()
+        try:
+            results = self._map(pool, function, tasks)
+        except BaseException:
+            _terminate(pool)
+            raise
+        pool.shutdown()
+        return results
 
     def _new_pool(self) -> ProcessPoolExecutor:
         # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
         # whose locks a forked child would inherit held, and deadlock on
         context = multiprocessing.get_context("spawn")
-        with _single_threaded_children():
+        with _single_threaded_children(), _sigint_ignored_by_children():
             pool = ProcessPoolExecutor(
                 max_workers=self.workers,
                 mp_context=context,
                 initializer=_start_worker,
-                initargs=(self.warm_up, context.Lock()),
+                initargs=(self.warm_up, context.Lock(), os.getpid()),
             )
             for _ in range(self.workers):  # a spawn pool starts one worker per pending task
                 pool.submit(os.getpid)
@@ -132,14 +151,72 @@ class ProcessMap:
         return results
 
 
-def _start_worker(warm_up: Callable[[], None] | None, turn: Any) -> None:
-    """A worker's initializer: run ``warm_up`` in a daemon thread, one worker at a time (holding
-    the lock ``turn``) to leave a core to the caller, so that a pool shut down early does not wait
-    for it; and let the worker skip the interpreter's teardown when it exits.
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """Shut ``pool`` down without waiting for its work: pending tasks cancelled, workers ended."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(5)
+
+
+@contextlib.contextmanager
+def _sigint_ignored_by_children() -> Iterator[None]:
+    """Spawn workers that ignore SIGINT from their first instruction (an ignored signal stays
+    ignored across ``exec``, and Python then installs no KeyboardInterrupt handler): a Ctrl-C,
+    which the terminal sends to the workers too, is the parent's to handle (it stops them).
+
+    SIGINT is blocked in this thread meanwhile and delivered when the handler is back, so this
+    process keeps its Ctrl-C (unless another thread of it takes the signal in those few ms).
+    Signal handlers can only change in the main thread: elsewhere the workers' initializer
+    ignores SIGINT, a moment later.
+    """
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+        signal, "pthread_sigmask"
+    ):
+        yield
+        return
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+#: ``prctl`` option that sends the caller a signal when its parent exits (linux/prctl.h).
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this worker when the process that spawned it dies, even by SIGKILL
+    (Linux; elsewhere the pool's own shutdown is all there is)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        logger.debug("prctl(PR_SET_PDEATHSIG) unavailable", exc_info=True)
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _start_worker(warm_up: Callable[[], None] | None, turn: Any, parent_pid: int) -> None:
+    """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
+    run ``warm_up`` in a daemon thread, one worker at a time (holding the lock ``turn``) to leave
+    a core to the caller, so that a pool shut down early does not wait for it; and let the worker
+    skip the interpreter's teardown when it exits.
 
     A worker exits when the pool shuts down, its results sent; tearing down numba and
     matplotlib module by module would hold the shutdown up for most of a second.
     """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent(parent_pid)
     atexit.register(os._exit, 0)
     if warm_up is not None:
         threading.Thread(target=_warm_up, args=(warm_up, turn), daemon=True).start()

@@ -91,6 +91,41 @@ class PlotConfig:
     class_threshold_m: float = 0.1
     max_height_m: float = 60.0
 
+    def __post_init__(self) -> None:
+        """Check and normalise every setting (method name, numbers as floats): one-line errors."""
+        from ._validation import check_positive
+        from .stem import stem_method
+
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
+        values: dict[str, Any] = {"method": stem_method(self.method), "seed": int(seed)}
+        for name in ("breast_height_m", "stem_radius_m", "cloth_resolution_m",
+                     "class_threshold_m", "max_height_m"):  # fmt: skip
+            values[name] = check_positive(_number(getattr(self, name), name), name)
+        for name in ("height_field", "tree_id_field"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, str) and value):
+                raise InvalidInputError(f"{name} must be an attribute name, got {value!r}")
+        stripe = self.stripe_m
+        if isinstance(stripe, str | bytes) or not hasattr(stripe, "__len__") or len(stripe) != 2:
+            raise InvalidInputError(
+                f"stripe_m must be two heights [low, high] in metres, got {stripe!r}"
+            )
+        low, high = (_number(v, "stripe_m") for v in stripe)
+        if not (np.isfinite(low) and np.isfinite(high) and 0 <= low < high):
+            raise InvalidInputError(
+                f"stripe_m must be two finite heights with 0 <= low < high, got {list(stripe)}"
+            )
+        if not low <= values["breast_height_m"] <= high:
+            raise InvalidInputError(
+                f"stripe_m {[low, high]} must contain the breast height "
+                f"{values['breast_height_m']:g} m; widen it or change breast_height_m"
+            )
+        values["stripe_m"] = (low, high)
+        for name, value in values.items():
+            object.__setattr__(self, name, value)
+
     def ground_options(self) -> dict[str, float]:
         """The settings of the ground filter (:func:`macif.segmentation.ground_dtm`)."""
         return {
@@ -106,17 +141,18 @@ class PlotConfig:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> PlotConfig:
-        """Build from a mapping (a parsed config file); unknown keys are an error."""
+        """Build from a mapping (a parsed config file); unknown keys and wrong types are errors."""
+        if not isinstance(values, Mapping):
+            raise InvalidInputError(
+                f"settings must be a table of key = value pairs, got {type(values).__name__}"
+            )
         known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(values) - known)
+        unknown = sorted(map(str, set(values) - known))
         if unknown:
             raise InvalidInputError(
                 f"unknown configuration key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(known))}"
             )
-        data = dict(values)
-        if "stripe_m" in data:
-            data["stripe_m"] = tuple(float(v) for v in data["stripe_m"])
-        return cls(**data)
+        return cls(**values)
 
 
 @dataclass(frozen=True)
@@ -187,6 +223,13 @@ class PlotResult:
             "failures": [asdict(f) for f in self.failures],
             **dict(self.extra),
         }
+
+
+def _number(value: Any, name: str) -> float:
+    """``value`` as a float when it is a real number (not a string or a boolean), else an error."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InvalidInputError(f"{name} must be a number (metres), got {value!r}")
+    return float(value)
 
 
 def tree_seed(seed: int, tree_id: int) -> int:

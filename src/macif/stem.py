@@ -39,6 +39,27 @@ logger = logging.getLogger(__name__)
 
 #: Methods of :func:`fit_stem`: MACiF and the paper's baselines.
 STEM_METHODS: tuple[str, ...] = ("macif", "lsq", "rht", "3dfin", "hyper_rlts")
+
+
+def stem_method(method: str) -> str:
+    """The canonical name of a :data:`STEM_METHODS` method, whatever its case or alias.
+
+    >>> stem_method("MACiF"), stem_method("hyper-rlts")
+    ('macif', 'hyper_rlts')
+    """
+    name = method.strip().lower() if isinstance(method, str) else None
+    if name is not None and name != "macif":
+        try:
+            name = canonical_method(name)
+        except InvalidInputError:
+            name = None
+    if name not in STEM_METHODS:
+        raise InvalidInputError(
+            f"unknown method {method!r}; choose one of {', '.join(STEM_METHODS)}"
+        )
+    return name
+
+
 #: An interpolated DBH uses good sections at most this far from breast height, metres.
 DBH_INTERP_MAX_M = 0.5
 
@@ -386,8 +407,7 @@ def fit_stem(
     >>> round(res.dbh_m, 3), res.dbh_status
     (0.3, 'measured')
     """
-    method = "macif" if method == "macif" else canonical_method(method)
-    check_choice(method, STEM_METHODS, "method")
+    method = stem_method(method)
     check_choice(align, ("auto", "none", "pca"), "align")
     breast_height = float(breast_height)
     if not math.isfinite(breast_height):
@@ -552,4 +572,6 @@ def fit_stem(
     )  # fmt: skip
 
 
-__all__ = ["SECTION_COLUMNS", "STEM_METHODS", "StemAxis", "StemResult", "estimate_axis", "fit_stem"]
+__all__ = [
+    "SECTION_COLUMNS", "STEM_METHODS", "StemAxis", "StemResult", "estimate_axis", "fit_stem", "stem_method",
+]  # fmt: skip

@@ -7,6 +7,7 @@ Each subcommand lives in its own module of this package and is loaded only when 
 from __future__ import annotations
 
 import importlib
+import signal
 from typing import Any
 
 import click
@@ -39,6 +40,23 @@ class _LazyGroup(click.Group):
         with formatter.section("Commands"):
             formatter.write_dl(rows)
 
+    def invoke(self, ctx: click.Context) -> Any:
+        from ._common import Interrupted
+
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:  # before click turns it into "Aborted!"
+            raise Interrupted(str(exc) or "interrupted") from None
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        from ._common import report_usage_errors_and_interrupts
+
+        return report_usage_errors_and_interrupts(
+            lambda: super(_LazyGroup, self).main(*args, standalone_mode=False, **kwargs)
+        )
+
 
 @click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="macif")
@@ -48,4 +66,8 @@ def cli() -> None:
 
 def main(argv: list[str] | None = None) -> Any:
     """Entry point of the ``macif`` console script."""
-    return cli.main(args=argv, prog_name="macif")
+    try:
+        return cli.main(args=argv, prog_name="macif")
+    finally:  # the command has ended, its outputs complete: a Ctrl-C during teardown changes
+        # nothing, and would only print a traceback from an exit handler
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

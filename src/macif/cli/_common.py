@@ -1,21 +1,31 @@
-"""Options and error handling shared by the subcommands."""
+"""Options and error handling shared by the subcommands: each option shared by several commands
+is defined here once.
+
+Option names mean one thing in every command: ``-o/--outdir`` is a folder to write into
+(``run``, ``stem``, ``demo``, ``evaluate``), ``-o/--output`` is one file to write (``simulate``).
+"""
 
 from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import click
 
-from ..errors import MacifError
+from ..errors import InvalidInputError, MacifError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 #: Exit code of a run that failed on bad input or that had failed inputs.
 EXIT_FAILURE = 2
+#: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
+EXIT_INTERRUPTED = 130
 
 
 def verbosity_options(func: F) -> F:
@@ -48,6 +58,141 @@ def friendly_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+class Interrupted(click.ClickException):
+    """Ctrl-C stopped a command: one line (what was done, when the command says) and exit 130."""
+
+    exit_code = EXIT_INTERRUPTED
+
+    def show(self, file: Any = None) -> None:
+        click.echo(f"macif: {self.message}", err=True)
+
+
+def report_usage_errors_and_interrupts(run: Callable[[], Any]) -> Any:
+    """Run the command line ``run`` (click, not standalone): a usage error is one line and exit 2,
+    Ctrl-C is one line and exit 130, no traceback."""
+    try:
+        value = run()
+    except click.UsageError as exc:
+        click.echo(f"macif: error: {exc.format_message()}", err=True)
+        sys.exit(EXIT_FAILURE)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.Abort:  # Ctrl-C before a command ran (click has ended the line)
+        Interrupted("interrupted").show()
+        sys.exit(EXIT_INTERRUPTED)
+    sys.exit(value if isinstance(value, int) else 0)
+
+
 def seed_option(func: F) -> F:
     """``--seed``: the random seed, recorded in every output."""
     return click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")(func)
+
+
+def breast_height_option(func: F) -> F:
+    """``--breast-height``: height of the DBH section."""
+    return click.option(
+        "--breast-height",
+        type=click.FloatRange(min=0, min_open=True),
+        default=1.3,
+        show_default=True,
+        help="Height of the DBH section, metres.",
+    )(func)
+
+
+class StemMethod(click.ParamType):
+    """A :data:`macif.stem.STEM_METHODS` name, in any case or alias (``MACiF``, ``hyper-rlts``)."""
+
+    name = "method"
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str:
+        from ..stem import STEM_METHODS  # here: "macif --help" need not load the library
+
+        return f"[{'|'.join(STEM_METHODS)}]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
+        from ..stem import stem_method
+
+        try:
+            return stem_method(value)
+        except InvalidInputError as exc:
+            self.fail(str(exc), param, ctx)
+
+
+def method_option(func: F) -> F:
+    """``--method``: the section method (validated and normalised before any work)."""
+    return click.option(
+        "--method",
+        type=StemMethod(),
+        default="macif",
+        show_default=True,
+        help="MACiF, or a baseline of the paper that fits every section and corrects nothing "
+        "(any case; hyper-rlts = hyper_rlts).",
+    )(func)
+
+
+def workers_option(func: F) -> F:
+    """``--workers``: local worker processes, one per CPU core unless given."""
+    return click.option(
+        "--workers",
+        type=click.IntRange(min=1),
+        default=None,
+        callback=lambda _ctx, _param, value: value or os.cpu_count() or 1,
+        help="Local worker processes (default: one per CPU core; results do not depend on it).",
+    )(func)
+
+
+def check_writable_folder(path: str | Path, *, named: str | Path | None = None) -> None:
+    """Raise ``click.BadParameter`` unless the folder ``path`` exists and is writable or can be
+    created: checked before any work, so a run never fails at its end for want of a place.
+    The message names ``named`` (the file to go there), default ``path``."""
+    existing = Path(path)
+    target = existing if named is None else named
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise click.BadParameter(
+            f"cannot write to {target}: {existing} is a file, not a folder; choose another path"
+        )
+    try:  # the permission bits do not tell everything (read-only mounts, root, ACLs): try
+        os.rmdir(tempfile.mkdtemp(prefix=".macif-check-", dir=existing))
+    except OSError as exc:
+        raise click.BadParameter(
+            f"cannot write to {target}: {existing} is not writable ({exc.strerror}); "
+            "choose another path"
+        ) from None
+
+
+def outdir_option(help_: str, *, required: bool = False) -> Callable[[F], F]:
+    """``-o/--outdir``: a folder to write into, checked to be writable before any work."""
+
+    def check(_ctx: click.Context, _param: click.Parameter, value: str | None) -> str | None:
+        if value is not None:
+            check_writable_folder(value)
+        return value
+
+    return click.option(
+        "-o",
+        "--outdir",
+        required=required,
+        default=None,
+        type=click.Path(file_okay=False),
+        callback=check,
+        help=help_,
+    )
+
+
+def _check_output_file(_ctx: click.Context, _param: click.Parameter, value: Path) -> Path:
+    check_writable_folder(value.parent, named=value)
+    return value
+
+
+#: ``-o/--output``: one file to write, its folder checked to be writable before any work.
+output_option = click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    callback=_check_output_file,
+    help="Cloud to write (.laz, .las, .ply, ...); the truth goes to <name>_truth.csv beside it.",
+)

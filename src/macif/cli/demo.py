@@ -8,20 +8,14 @@ import sys
 import click
 import numpy as np
 
-from ._common import friendly_errors, seed_option, verbosity_options
+from ._common import friendly_errors, outdir_option, seed_option, verbosity_options
 
 #: The embedded example: a small TLS-like plot, generated on the fly (nothing is downloaded).
 DEMO_PLOT = {"size_m": (20.0, 20.0), "n_trees": 10, "preset": "tls"}
 
 
 @click.command("demo")
-@click.option(
-    "-o",
-    "--outdir",
-    default=None,
-    type=click.Path(file_okay=False),
-    help="Also write every output (tables, GIS, LAZ, figures, report) here.",
-)
+@outdir_option("Also write every output (tables, GIS, LAZ, figures, report) here.")
 @seed_option
 @verbosity_options
 @friendly_errors

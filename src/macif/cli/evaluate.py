@@ -8,7 +8,14 @@ from typing import Any
 
 import click
 
-from ._common import friendly_errors, seed_option, verbosity_options
+from ._common import (
+    breast_height_option,
+    friendly_errors,
+    outdir_option,
+    seed_option,
+    verbosity_options,
+    workers_option,
+)
 
 
 def _split(value: str) -> tuple[str, ...]:
@@ -39,27 +46,14 @@ def _split(value: str) -> tuple[str, ...]:
 )
 @click.option(
     "--methods",
-    default="lsq,rht,3dfin,hyper_rlts,macif",
-    show_default=True,
-    help="Comma-separated section methods.",
+    default=None,
+    help="Comma-separated section methods (any case; default: every method, MACiF last).",
 )
 @click.option("--name", default="field", show_default=True, help="Dataset name of the FILES.")
 @seed_option
-@click.option("--breast-height", type=float, default=1.3, show_default=True, help="Metres.")
-@click.option(
-    "--workers",
-    type=click.IntRange(min=1),
-    default=1,
-    show_default=True,
-    help="Local worker processes (results do not depend on it).",
-)
-@click.option(
-    "-o",
-    "--outdir",
-    default=None,
-    type=click.Path(file_okay=False),
-    help="Write tables (Markdown, CSV) and figures here.",
-)
+@breast_height_option
+@workers_option
+@outdir_option("Write tables (Markdown, CSV) and figures here.")
 @click.option("--no-figures", is_flag=True, help="Skip the figures.")
 @verbosity_options
 @friendly_errors
@@ -68,7 +62,7 @@ def evaluate(
     reference: str | None,
     n_simulate: int | None,
     kinds: str,
-    methods: str,
+    methods: str | None,
     name: str,
     seed: int,
     breast_height: float,
@@ -94,7 +88,7 @@ def evaluate(
         from ..simulate import paper_datasets
 
         datasets.update(paper_datasets(n_stems=n_simulate, seed=seed, kinds=_split(kinds)))
-    method_names = _split(methods)
+    method_names = _split(methods) if methods else ev.DEFAULT_METHODS
     total = sum(map(len, datasets.values())) * len(method_names)
     start = time.perf_counter()
     with click.progressbar(length=total, label="fits", file=sys.stderr) as bar:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -10,22 +9,50 @@ from typing import Any
 
 import click
 
-from ._common import EXIT_FAILURE, friendly_errors, seed_option, verbosity_options
+from ._common import (
+    EXIT_FAILURE,
+    breast_height_option,
+    friendly_errors,
+    method_option,
+    outdir_option,
+    seed_option,
+    verbosity_options,
+    workers_option,
+)
 
 #: Suffixes ``macif run`` picks up when given a folder.
 CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".xyz", ".txt", ".csv", ".npy")
+#: Files a folder of clouds may hold that are not clouds: the truth tables ``macif simulate``
+#: writes beside its clouds and ``macif run``'s own outputs (when OUTDIR is the input folder).
+SIDE_FILE_PATTERNS = ("*_truth.csv", "trees.csv", "sections.csv", "*_trees.laz", "*_circles.laz")
+#: Largest config file read, bytes (a settings file is a few hundred).
+MAX_CONFIG_BYTES = 1 << 20
+#: PlotConfig field -> the option of ``macif run`` that sets it.
+_OPTION_OF_SETTING = {
+    "method": "method",
+    "seed": "seed",
+    "breast_height_m": "breast_height",
+    "stripe_m": "stripe_m",
+    "height_field": "z0_field",
+    "tree_id_field": "tree_id_field",
+}
 
 
-def expand_inputs(inputs: tuple[str, ...]) -> list[Path]:
-    """Files as given, and the point-cloud files inside any folder given (sorted)."""
+def expand_inputs(inputs: tuple[str, ...]) -> tuple[list[Path], list[Path]]:
+    """Files as given, and the point-cloud files inside any folder given (sorted); and the side
+    files (:data:`SIDE_FILE_PATTERNS`) skipped in those folders."""
     paths: list[Path] = []
+    skipped: list[Path] = []
     for item in inputs:
         p = Path(item)
-        if p.is_dir():
-            paths.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in CLOUD_SUFFIXES))
-        else:
+        if not p.is_dir():
             paths.append(p)
-    return paths
+            continue
+        for q in sorted(p.iterdir()):
+            if q.is_file() and q.suffix.lower() in CLOUD_SUFFIXES:
+                side = any(q.match(pattern) for pattern in SIDE_FILE_PATTERNS)
+                (skipped if side else paths).append(q)
+    return paths, skipped
 
 
 def _progress_bar(name: str, _total: int) -> Callable[[int, int], None]:
@@ -44,7 +71,8 @@ def _progress_bar(name: str, _total: int) -> Callable[[int, int], None]:
 
 
 def load_config(path: str | None) -> dict[str, Any]:
-    """Settings from a TOML file (top-level keys or a ``[macif]`` table)."""
+    """Settings from a TOML file (top-level keys or a ``[macif]`` table), read to at most
+    :data:`MAX_CONFIG_BYTES`."""
     if path is None:
         return {}
     try:
@@ -54,33 +82,42 @@ def load_config(path: str | None) -> dict[str, Any]:
     from ..errors import InvalidInputError
 
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise InvalidInputError(
+                f"config file {path} is larger than {MAX_CONFIG_BYTES >> 20} MiB: not a settings "
+                "file (see docs/example-config.toml)"
+            )
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise InvalidInputError(f"config file {path}: {exc}") from None
-    return dict(data.get("macif", data))
+    settings = data.get("macif", data)
+    if not isinstance(settings, dict):
+        raise InvalidInputError(
+            f"config file {path}: [macif] must be a table of settings, got {settings!r}"
+        )
+    return settings
 
 
 @click.command("run")
-@click.argument("inputs", nargs=-1, required=True)
-@click.option(
-    "-o", "--outdir", required=True, type=click.Path(file_okay=False), help="Output folder."
-)
-@click.option(
-    "--method",
-    default="macif",
-    show_default=True,
-    help="Section method: macif, lsq, rht, 3dfin, hyper_rlts.",
-)
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@outdir_option("Output folder (created if missing).", required=True)
+@method_option
 @seed_option
-@click.option("--breast-height", type=float, default=None, help="Breast height (m), default 1.3.")
+@breast_height_option
+@click.option(
+    "--stripe",
+    "stripe_m",
+    type=(float, float),
+    default=None,
+    metavar="LOW HIGH",
+    help="Height band above ground searched for stems, metres (config key stripe_m; default "
+    "0.7 2.7); it must contain the breast height.",
+)
 @click.option("--z0-field", default=None, help="Use this attribute as height above ground.")
 @click.option("--tree-id-field", default=None, help="Use this attribute as tree ids.")
-@click.option(
-    "--workers",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Local worker processes (default: one per CPU core).",
-)
+@workers_option
 @click.option("--scheduler", default=None, help="Address of a Dask distributed scheduler.")
 @click.option(
     "--tile-size",
@@ -99,21 +136,25 @@ def load_config(path: str | None) -> dict[str, Any]:
     "config_file",
     default=None,
     type=click.Path(dir_okay=False),
-    help="TOML file with settings (see PlotConfig).",
+    help="TOML file of settings (any PlotConfig field; example: docs/example-config.toml). "
+    "Options given on the command line win over it.",
 )
 @click.option("--no-figures", is_flag=True, help="Skip figures and the HTML report.")
 @click.option("--force", is_flag=True, help="Redo inputs whose outputs are already complete.")
 @verbosity_options
 @friendly_errors
+@click.pass_context
 def run(
+    ctx: click.Context,
     inputs: tuple[str, ...],
     outdir: str,
     method: str,
     seed: int,
-    breast_height: float | None,
+    breast_height: float,
+    stripe_m: tuple[float, float] | None,
     z0_field: str | None,
     tree_id_field: str | None,
-    workers: int | None,
+    workers: int,
     scheduler: str | None,
     tile_size: float | None,
     buffer: float | None,
@@ -124,33 +165,37 @@ def run(
     """Process plot clouds INPUTS (files or folders) into OUTDIR.
 
     With one input the outputs go straight into OUTDIR; with several, into OUTDIR/<input name>/
-    plus merged OUTDIR/trees.csv. With --tile-size, each input is cut into buffered tiles that
-    the workers process in turn (memory follows the tile, not the file); per-tile tables go to
-    OUTDIR/tiles/. The exit code is 0 only if every input succeeded.
+    plus merged OUTDIR/trees.csv. A folder's point-cloud files are taken; the *_truth.csv that
+    'macif simulate' writes and macif's own outputs are skipped. With --tile-size, each input is
+    cut into buffered tiles that the workers process in turn (memory follows the tile, not the
+    file); per-tile tables go to OUTDIR/tiles/. An input's folder holds an INCOMPLETE file until
+    its run.json, written last, is in place; a rerun redoes such inputs and skips complete ones.
+    The exit code is 0 only if every input succeeded (130 after Ctrl-C).
     """
     from ..batch import run_batch
     from ..pipeline import PlotConfig
 
-    settings = load_config(config_file)
-    if z0_field:
-        settings["height_field"] = z0_field
-    if tree_id_field:
-        settings["tree_id_field"] = tree_id_field
-    settings["method"] = method
-    settings["seed"] = seed
-    if breast_height is not None:
-        settings["breast_height_m"] = breast_height
-    config = PlotConfig.from_mapping(settings)
-    paths = expand_inputs(inputs)
-    if not paths:
-        raise click.UsageError("no point-cloud files found in the inputs given")
     if buffer is not None and tile_size is None:
         raise click.BadParameter("--buffer needs --tile-size", param_hint="--buffer")
+    settings = load_config(config_file)
+    # a config file's setting stands unless its option is given on the command line
+    for key, param in _OPTION_OF_SETTING.items():
+        if ctx.get_parameter_source(param) is not click.core.ParameterSource.DEFAULT:
+            settings[key] = ctx.params[param]
+    config = PlotConfig.from_mapping(settings)
+    paths, skipped = expand_inputs(inputs)
+    if skipped:
+        click.echo(
+            f"skipping {len(skipped)} file(s) that are not clouds: "
+            + ", ".join(p.name for p in skipped)
+        )
+    if not paths:
+        raise click.UsageError("no point-cloud files found in the inputs given")
     outcome = run_batch(
         paths,
         outdir,
         config=config,
-        workers=workers or os.cpu_count() or 1,
+        workers=workers,
         scheduler=scheduler,
         figures=not no_figures,
         force=force,

@@ -6,15 +6,7 @@ from pathlib import Path
 
 import click
 
-from ._common import friendly_errors, seed_option, verbosity_options
-
-_OUTPUT = click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    required=True,
-    help="Cloud to write (.laz, .las, .ply, ...); the truth goes to <name>_truth.csv beside it.",
-)
+from ._common import friendly_errors, output_option, seed_option, verbosity_options
 
 
 @click.group()
@@ -23,7 +15,7 @@ def simulate() -> None:
 
 
 @simulate.command()
-@_OUTPUT
+@output_option
 @seed_option
 @click.option("--branches", is_flag=True, help="Add the MACiF paper's simulated branches.")
 @click.option(
@@ -51,7 +43,7 @@ def stem(output: Path, seed: int, branches: bool, dbh: float, height: float) -> 
 
 
 @simulate.command()
-@_OUTPUT
+@output_option
 @seed_option
 @click.option(
     "--preset",

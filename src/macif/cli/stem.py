@@ -9,9 +9,14 @@ from pathlib import Path
 
 import click
 
-from ._common import friendly_errors, seed_option, verbosity_options
-
-_METHOD_CHOICES = ("macif", "lsq", "rht", "3dfin", "hyper_rlts", "hyper-rlts")
+from ._common import (
+    breast_height_option,
+    friendly_errors,
+    method_option,
+    outdir_option,
+    seed_option,
+    verbosity_options,
+)
 
 
 def _cm(value_m: float) -> str:
@@ -49,40 +54,38 @@ def _summary(result: object, name: str) -> str:
 
 @click.command(name="stem")
 @click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--method", type=click.Choice(_METHOD_CHOICES), default="macif", show_default=True,
-              help="MACiF, or a baseline that fits every section and corrects nothing.")
+@method_option
 @seed_option
-@click.option("--breast-height", type=float, default=1.3, show_default=True,
-              help="Height of the DBH section, metres.")
+@breast_height_option
 @click.option("--json", "as_json", is_flag=True, help="Print only the JSON result.")
-@click.option("-o", "--output", "outdir", type=click.Path(file_okay=False, path_type=Path),
-              help="Write sections.csv, stem.json and stem.png here.")
+@outdir_option("Write sections.csv, stem.json and stem.png here.")
 @verbosity_options
 @friendly_errors
 def stem(file: Path, method: str, seed: int, breast_height: float, as_json: bool,
-         outdir: Path | None) -> None:
+         outdir: str | None) -> None:
     """Measure one stem in FILE (z = height above ground): DBH and the stem profile."""
     from .. import fit_stem, read_cloud
 
     cloud = read_cloud(file)
     result = fit_stem(cloud, method, seed=seed, breast_height=breast_height)
     payload = json.dumps(result.to_dict(), allow_nan=False)
-    if outdir is not None:
+    folder = None if outdir is None else Path(outdir)
+    if folder is not None:
         from .._atomic import atomic_write_text
         from ..figures import plot_stem
 
         # write everything beside the target first, then move into place: nothing half-written
-        outdir.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=outdir, prefix=".stem.") as tmp:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder, prefix=".stem.") as tmp:
             staged = Path(tmp)
             result.sections.to_csv(staged / "sections.csv")
             atomic_write_text(staged / "stem.json", payload + "\n")
             plot_stem(cloud, result, path=staged / "stem.png")
             for name in ("sections.csv", "stem.json", "stem.png"):
-                (staged / name).replace(outdir / name)
+                (staged / name).replace(folder / name)
     if as_json:
         click.echo(payload)
     else:
         click.echo(_summary(result, file.name))
-        if outdir is not None:
-            click.echo(f"  wrote {outdir / 'sections.csv'}, {outdir / 'stem.json'}, {outdir / 'stem.png'}")
+        if folder is not None:
+            click.echo(f"  wrote {folder / 'sections.csv'}, {folder / 'stem.json'}, {folder / 'stem.png'}")
