@@ -184,3 +184,45 @@ def test_cli_run_no_ground_and_geographic_inputs_fail_clearly(tmp_path):
     assert "noground.laz: no ground found" in res.output and "height above ground" in res.output
     assert "geo.laz: coordinates are in a geographic CRS" in res.output
     assert "Traceback" not in res.output
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"method": "foo"},
+        {"method": 3},
+        {"seed": -1},
+        {"seed": 1.5},
+        {"seed": True},
+        {"breast_height_m": "abc"},
+        {"breast_height_m": float("nan")},
+        {"breast_height_m": 0.0},
+        {"stripe_m": 2.0},
+        {"stripe_m": "0.7,2.7"},
+        {"stripe_m": (0.7, 2.7, 3.0)},
+        {"stripe_m": (2.7, 0.7)},
+        {"stripe_m": (0.7, float("inf"))},
+        {"stripe_m": (1.5, 2.7)},  # without the breast height
+        {"stem_radius_m": -1.0},
+        {"cloth_resolution_m": "0.5"},
+        {"class_threshold_m": 0},
+        {"max_height_m": None},
+        {"height_field": 3},
+        {"tree_id_field": ""},
+    ],
+)
+def test_plot_config_is_checked_with_one_line(settings):
+    with pytest.raises(macif.MacifError) as raised:
+        PlotConfig(**settings)
+    assert isinstance(raised.value, InvalidInputError) and "\n" not in str(raised.value)
+    with pytest.raises(InvalidInputError):
+        PlotConfig.from_mapping(settings)
+
+
+def test_plot_config_normalises_its_settings():
+    config = PlotConfig(method="MACiF", seed=np.int64(4), breast_height_m=1, stripe_m=[1, 2])
+    assert (config.method, config.seed, config.breast_height_m, config.stripe_m) == ("macif", 4, 1.0, (1.0, 2.0))
+    assert type(config.seed) is int and PlotConfig(method="hyper-rlts").method == "hyper_rlts"
+    assert PlotConfig.from_mapping(config.to_dict()) == config
+    with pytest.raises(InvalidInputError, match="table of key = value"):
+        PlotConfig.from_mapping(["method"])  # type: ignore[arg-type]

@@ -118,7 +118,6 @@ def run_batch(
         On Ctrl-C (a KeyboardInterrupt), with the outcome of the inputs finished before it; the
         input being written keeps its ``INCOMPLETE`` marker and is redone by the next run.
     """
-    import time
 
     from .tiles import DEFAULT_BUFFER_M
 

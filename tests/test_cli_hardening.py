@@ -1,0 +1,237 @@
+"""The command line before any work: methods, config files, output places, option names, inputs."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import stat
+from pathlib import Path
+
+import click
+import pytest
+from click.testing import CliRunner
+
+import macif.batch
+from macif.batch import BatchOutcome
+from macif.cli import cli
+from macif.stem import STEM_METHODS
+
+
+def _lines(result) -> list[str]:
+    return [line for line in result.output.splitlines() if line.strip()]
+
+
+@pytest.fixture
+def batch_calls(monkeypatch):
+    """``macif run`` with the batch replaced by a recorder: what the command would process."""
+    calls = []
+
+    def record(paths, outdir, **kwargs):
+        calls.append({"paths": list(paths), "outdir": outdir, **kwargs})
+        return BatchOutcome()
+
+    monkeypatch.setattr(macif.batch, "run_batch", record)
+    return calls
+
+
+@pytest.fixture
+def plot_folder(small_plot, tmp_path):
+    folder = tmp_path / "plots"
+    folder.mkdir()
+    shutil.copy(small_plot, folder / "p.laz")
+    (folder / "p_truth.csv").write_text("tree_id,x_m,y_m,dbh_m\n1,0,0,0.3\n")  # simulate's
+    return folder
+
+
+@pytest.mark.parametrize("method", ["foo", "macif2", ""])
+def test_unknown_method_is_one_line_before_any_work(plot_folder, tmp_path, batch_calls, method):
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--method", method])
+    assert res.exit_code == 2
+    assert _lines(res) == [
+        f"macif: error: Invalid value for '--method': unknown method {method!r}; "
+        f"choose one of {', '.join(STEM_METHODS)}"
+    ]
+    assert batch_calls == [] and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("given", "name"), [("MACiF", "macif"), ("hyper-rlts", "hyper_rlts"), ("LSQ", "lsq")])
+def test_method_names_are_normalised(plot_folder, tmp_path, batch_calls, given, name):
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--method", given])
+    assert res.exit_code == 0, res.output
+    assert batch_calls[0]["config"].method == name
+
+
+def test_stem_lists_each_method_once_and_takes_both_spellings(tmp_path):
+    help_text = CliRunner().invoke(cli, ["stem", "--help"]).output
+    assert f"[{'|'.join(STEM_METHODS)}]" in help_text and "hyper-rlts]" not in help_text
+    bad = CliRunner().invoke(cli, ["stem", str(tmp_path / "none.npy"), "--method", "HYPER-RLTS"])
+    assert "'--method'" not in bad.output  # the method passed; the missing file is the error
+    assert bad.exit_code == 2 and "file not found" in bad.output
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("stripe_m = 2.0\n", "stripe_m must be two heights"),
+        ("macif = 3\n", "[macif] must be a table"),
+        ('macif = ["a", "b"]\n', "[macif] must be a table"),
+        ('breast_height_m = "abc"\n', "breast_height_m must be a number"),
+        ("seed = -1\n", "seed must be a non-negative integer"),
+        ("stripe = [0.5, 3.0]\n", "unknown configuration key(s) stripe"),
+        ("method = 'nope'\n", "unknown method 'nope'"),
+        ("not toml at all [\n", "config file"),
+        ("/dev/zero", "larger than 1 MiB"),
+    ],
+)
+def test_bad_config_is_one_line(plot_folder, tmp_path, batch_calls, text, expected):
+    path = tmp_path / "c.toml"
+    if text == "/dev/zero":
+        if not os.path.exists("/dev/zero"):
+            pytest.skip("no /dev/zero")
+        path = "/dev/zero"
+    else:
+        path.write_text(text)
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--config", str(path)])
+    assert res.exit_code == 2
+    lines = _lines(res)
+    assert len(lines) == 1 and lines[0].startswith("macif: error:") and expected in lines[0], lines
+    assert batch_calls == []
+
+
+def test_config_file_values_win_unless_the_option_is_given(plot_folder, tmp_path, batch_calls):
+    config = tmp_path / "c.toml"
+    config.write_text('[macif]\nmethod = "lsq"\nseed = 7\nbreast_height_m = 1.4\nstripe_m = [0.5, 3]\n')
+    base = ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--config", str(config)]
+    assert CliRunner().invoke(cli, base).exit_code == 0
+    assert CliRunner().invoke(cli, [*base, "--seed", "0", "--method", "rht", "--stripe", "1", "2"]).exit_code == 0
+    from_file, from_options = (call["config"] for call in batch_calls)
+    assert (from_file.method, from_file.seed, from_file.breast_height_m, from_file.stripe_m) == (
+        "lsq", 7, 1.4, (0.5, 3.0)
+    )
+    assert (from_options.method, from_options.seed, from_options.stripe_m) == ("rht", 0, (1.0, 2.0))
+    assert from_options.breast_height_m == 1.4
+
+
+def test_the_example_config_is_every_setting():
+    from macif.cli.run import load_config
+    from macif.pipeline import PlotConfig
+
+    example = Path(__file__).resolve().parents[1] / "docs" / "example-config.toml"
+    settings = load_config(str(example))
+    commented = re.findall(r"^# (\w+) = ", example.read_text(), flags=re.MULTILINE)  # no TOML null
+    assert sorted([*settings, *commented]) == sorted(PlotConfig.__dataclass_fields__)
+    assert PlotConfig.from_mapping(settings) == PlotConfig()
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["simulate", "plot", "-o", "{file}/x.laz"],
+        ["run", "{folder}", "-o", "{file}/out"],
+        ["stem", "{folder}/p.laz", "-o", "{file}"],
+        ["demo", "-o", "{file}/sub/out"],
+    ],
+)
+def test_an_output_under_a_file_is_refused_before_any_work(plot_folder, tmp_path, batch_calls, args):
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    args = [a.format(file=a_file, folder=plot_folder) for a in args]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2
+    lines = _lines(res)
+    assert len(lines) == 1 and str(a_file) in lines[0], lines
+    assert "is a file, not a folder" in lines[0] or "Directory" in lines[0]
+    assert batch_calls == []
+
+
+def test_a_read_only_output_is_refused_before_any_work(plot_folder, tmp_path, batch_calls, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(stat.S_IRUSR | stat.S_IXUSR)
+    if os.access(locked, os.W_OK):  # root writes anyway: stand in for a read-only mount
+        import macif.cli._common as common
+
+        def refuse(**_kwargs):
+            raise PermissionError(13, "Permission denied")
+
+        monkeypatch.setattr(common.tempfile, "mkdtemp", refuse)
+    try:
+        res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(locked / "out")])
+    finally:
+        locked.chmod(stat.S_IRWXU)
+    assert res.exit_code == 2
+    assert _lines(res) == [
+        f"macif: error: Invalid value for '-o' / '--outdir': cannot write to {locked / 'out'}: "
+        f"{locked} is not writable (Permission denied); choose another path"
+    ]
+    assert batch_calls == []
+
+
+def test_a_folder_run_skips_side_files_with_a_note(plot_folder, tmp_path, batch_calls):
+    (plot_folder / "trees.csv").write_text("tree_id\n")  # an earlier run's output in the folder
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    assert [p.name for p in batch_calls[0]["paths"]] == ["p.laz"]
+    assert "skipping 2 file(s) that are not clouds: p_truth.csv, trees.csv" in res.output
+
+
+def test_a_missing_input_is_said_once(tmp_path, batch_calls):
+    missing = tmp_path / "nope.laz"
+    res = CliRunner().invoke(cli, ["run", str(missing), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    assert len(_lines(res)) == 1 and str(missing) in res.output
+    assert batch_calls == []
+
+
+def test_a_failed_input_is_reported_once(tmp_path):
+    bad = tmp_path / "bad.laz"
+    bad.write_bytes(b"not a laz file")
+    res = CliRunner().invoke(cli, ["run", str(bad), "-o", str(tmp_path / "o"), "--workers", "1"])
+    assert res.exit_code == 2
+    assert sum(str(bad) in line for line in res.output.splitlines()) == 1, res.output
+
+
+def _commands():
+    for name in cli.list_commands(None):
+        command = cli.get_command(None, name)
+        if isinstance(command, click.Group):
+            yield from (sub for sub in command.commands.values())
+        else:
+            yield command
+
+
+def test_option_names_mean_one_thing_in_every_command():
+    seen: dict[str, set[str]] = {}
+    for command in _commands():
+        for param in command.params:
+            if isinstance(param, click.Option) and "-o" in param.opts:
+                is_folder = not param.type.file_okay
+                assert param.opts == ["-o", "--outdir" if is_folder else "--output"], command.name
+            if isinstance(param, click.Option) and param.name in ("workers", "seed", "breast_height", "method"):
+                seen.setdefault(param.name, set()).add(f"{param.default}|{param.help}")
+    assert all(len(variants) == 1 for variants in seen.values()), seen
+    assert "one per CPU core" in next(iter(seen["workers"]))
+
+
+def test_stripe_option_sets_the_detection_band(plot_folder, tmp_path, batch_calls):
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--stripe", "0.5", "3"])
+    assert res.exit_code == 0, res.output
+    assert batch_calls[0]["config"].stripe_m == (0.5, 3.0)
+    bad = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--stripe", "1.5", "3"])
+    assert bad.exit_code == 2 and "must contain the breast height 1.3 m" in bad.output
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    from macif import _atomic
+
+    previous = os.umask(0o027)
+    _atomic._umask.cache_clear()
+    try:
+        _atomic.atomic_write_text(tmp_path / "a.txt", "x")
+    finally:
+        os.umask(previous)
+        _atomic._umask.cache_clear()
+    _atomic.atomic_write_text(tmp_path / "b.txt", "x")
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o640
+    assert stat.S_IMODE((tmp_path / "b.txt").stat().st_mode) == 0o666 & ~previous

@@ -1,0 +1,151 @@
+"""Stopped runs: Ctrl-C gives one line and exit 130 with no process left, workers die with their
+parent even on SIGKILL, and an input stopped while being written is marked and redone."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import macif
+import macif.outputs
+from macif.batch import INCOMPLETE_MARKER, BatchInterrupted, run_batch
+from macif.pipeline import PlotConfig
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+
+#: Runs ``macif`` (argv[2:]) with the plot's processing replaced by two 60 s tasks in the
+#: workers; writes the workers' pids to argv[1] once they are busy.
+_BUSY_WORKERS = """
+import json, pathlib, sys, time
+import macif.pipeline
+started = pathlib.Path(sys.argv[1])
+def busy(path, *, tree_map, **kwargs):
+    futures = [tree_map.submit(time.sleep, 60) for _ in range(2)]
+    time.sleep(0.5)
+    started.write_text(json.dumps([p.pid for p in tree_map._pool._processes.values()]))
+    [f.result() for f in futures]
+macif.pipeline.process_plot = busy
+from macif.cli import main
+main(sys.argv[2:])
+"""
+
+#: Starts two workers (and the resource tracker), writes their pids to argv[1], then waits.
+_POOL_THEN_WAIT = """
+import json, pathlib, sys, time
+from multiprocessing import resource_tracker
+from macif.parallel import ProcessMap
+pool = ProcessMap(2)
+pool.start()
+pids = [p.pid for p in pool._pool._processes.values()] + [resource_tracker._resource_tracker._pid]
+pathlib.Path(sys.argv[1]).write_text(json.dumps(pids))
+time.sleep(60)
+"""
+
+
+def _python(script: str, *args: str) -> subprocess.Popen[str]:
+    src = str(Path(macif.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    return subprocess.Popen(
+        [sys.executable, "-c", script, *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
+    )
+
+
+def _wait_for(path: Path, process: subprocess.Popen[str], timeout_s: float = 60.0) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        if process.poll() is not None or time.monotonic() > deadline:
+            process.kill()
+            pytest.fail(f"never started: {process.communicate()}")
+        time.sleep(0.05)
+    return json.loads(path.read_text())
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _gone(pids: list[int], timeout_s: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while any(map(_alive, pids)):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
+
+
+@linux_only
+def test_ctrl_c_is_one_line_exit_130_and_stops_the_workers(small_plot, tmp_path):
+    started = tmp_path / "started"
+    process = _python(
+        _BUSY_WORKERS, str(started), "run", str(small_plot), "-o", str(tmp_path / "o"), "--workers", "2"
+    )
+    workers = _wait_for(started, process)
+    os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole group
+    try:
+        _, err = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 130
+    assert err.splitlines() == ["macif: interrupted; 0 of 1 inputs done"]
+    assert _gone(workers), "workers left running"
+
+
+@linux_only
+def test_workers_and_the_resource_tracker_die_with_a_killed_parent(tmp_path):
+    started = tmp_path / "started"
+    process = _python(_POOL_THEN_WAIT, str(started))
+    pids = _wait_for(started, process)
+    assert len(pids) == 3 and all(map(_alive, pids))
+    process.kill()  # SIGKILL: no cleanup of its own
+    process.communicate(timeout=30)
+    assert _gone(pids), [pid for pid in pids if _alive(pid)]
+
+
+def test_an_input_stopped_while_written_is_marked_and_redone(small_plot, tmp_path, monkeypatch):
+    inputs = [tmp_path / "a.laz", tmp_path / "b.laz"]
+    for path in inputs:
+        shutil.copy(small_plot, path)
+    out = tmp_path / "out"
+    config = PlotConfig(method="lsq")
+    run_batch(inputs[1:], out / "b", config=config, figures=False)  # b complete, from before
+    real = macif.outputs.write_tree_cloud
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(macif.outputs, "write_tree_cloud", ctrl_c)
+    with pytest.raises(BatchInterrupted) as stopped:
+        run_batch(inputs, out, config=config, figures=False)
+    assert str(stopped.value) == "interrupted; 0 of 2 inputs done"
+    assert (out / "a" / "trees.csv").exists() and not (out / "a" / "run.json").exists()
+    assert (out / "a" / INCOMPLETE_MARKER).exists()
+
+    monkeypatch.setattr(macif.outputs, "write_tree_cloud", real)
+    with pytest.raises(BatchInterrupted):  # b redone with --force, stopped: its old record goes
+        monkeypatch.setattr(macif.outputs, "write_tree_cloud", ctrl_c)
+        run_batch(inputs[1:], out / "b", config=config, figures=False, force=True)
+    monkeypatch.setattr(macif.outputs, "write_tree_cloud", real)
+    assert not (out / "b" / "run.json").exists()
+
+    again = run_batch(inputs, out, config=config, figures=False)
+    assert [i.status for i in again.inputs] == ["done", "done"]
+    for name in ("a", "b"):
+        assert (out / name / "run.json").exists() and not (out / name / INCOMPLETE_MARKER).exists()
+    assert [i.status for i in run_batch(inputs, out, config=config).inputs] == ["skipped"] * 2
