@@ -192,7 +192,9 @@ _PR_SET_PDEATHSIG = 1
 
 def _die_with_parent(parent_pid: int) -> None:
     """Have the kernel kill this worker when the process that spawned it dies, even by SIGKILL
-    (Linux; elsewhere the pool's own shutdown is all there is)."""
+    (Linux; elsewhere the pool's own shutdown is all there is). Strictly, when the spawning
+    *thread* ends: macif starts its pools from the thread that keeps them. The resource tracker
+    then sees its last writers gone and exits too."""
     if not sys.platform.startswith("linux"):
         return
     import ctypes
