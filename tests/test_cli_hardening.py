@@ -235,3 +235,10 @@ def test_outputs_follow_the_umask(tmp_path):
     _atomic.atomic_write_text(tmp_path / "b.txt", "x")
     assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o640
     assert stat.S_IMODE((tmp_path / "b.txt").stat().st_mode) == 0o666 & ~previous
+
+
+def test_usage_errors_are_one_line_and_no_command_shows_the_help():
+    wrong = CliRunner().invoke(cli, ["run", "--no-such-option"])
+    assert wrong.exit_code == 2 and _lines(wrong) == ["macif: error: No such option '--no-such-option'."]
+    bare = CliRunner().invoke(cli, [])
+    assert bare.output.startswith("Usage: ") and "Commands:" in bare.output

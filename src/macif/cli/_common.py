@@ -72,6 +72,9 @@ def report_usage_errors_and_interrupts(run: Callable[[], Any]) -> Any:
     Ctrl-C is one line and exit 130, no traceback."""
     try:
         value = run()
+    except click.exceptions.NoArgsIsHelpError as exc:  # "macif" alone: the help
+        exc.show()
+        sys.exit(exc.exit_code)
     except click.UsageError as exc:
         click.echo(f"macif: error: {exc.format_message()}", err=True)
         sys.exit(EXIT_FAILURE)
