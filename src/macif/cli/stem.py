@@ -10,10 +10,15 @@ from typing import Any
 
 import click
 
-from ._common import friendly_errors, isolate_option, seed_option, verbosity_options
-
-_METHOD_CHOICES = ("macif", "lsq", "rht", "3dfin", "hyper_rlts", "hyper-rlts")
-
+from ._common import (
+    breast_height_option,
+    friendly_errors,
+    isolate_option,
+    method_option,
+    outdir_option,
+    seed_option,
+    verbosity_options,
+)
 
 #: A cloud whose lowest point is outside this range (metres) has elevations, not heights, as z.
 HEIGHT_Z_MIN_RANGE_M = (-1.0, 2.0)
@@ -86,22 +91,19 @@ def _summary(result: object, name: str) -> str:
 
 @click.command(name="stem")
 @click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--method", type=click.Choice(_METHOD_CHOICES), default="macif", show_default=True,
-              help="MACiF, or a baseline that fits every section and corrects nothing.")
+@method_option
 @isolate_option
 @seed_option
-@click.option("--breast-height", type=float, default=1.3, show_default=True,
-              help="Height of the DBH section, metres.")
+@breast_height_option
 @click.option("--z0-field", default=None,
               help="Attribute holding height above ground (default: a known height field, "
               "else z; a z that looks like elevation is measured from the lowest points).")
 @click.option("--json", "as_json", is_flag=True, help="Print only the JSON result.")
-@click.option("-o", "--output", "outdir", type=click.Path(file_okay=False, path_type=Path),
-              help="Write sections.csv, stem.json and stem.png here.")
+@outdir_option("Write sections.csv, stem.json and stem.png here.")
 @verbosity_options
 @friendly_errors
 def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
-         z0_field: str | None, as_json: bool, outdir: Path | None) -> None:
+         z0_field: str | None, as_json: bool, outdir: str | None) -> None:
     """Measure one stem in FILE: DBH and the stem profile.
 
     Heights above ground come from --z0-field, a known height field (Z0, HeightAboveGround,
@@ -112,23 +114,24 @@ def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
     cloud, heights = _with_heights(read_cloud(file), z0_field)
     result = fit_stem(cloud, method, seed=seed, breast_height=breast_height, isolate=isolate)  # type: ignore[arg-type]
     payload = json.dumps({**result.to_dict(), "heights_from": heights}, allow_nan=False)
-    if outdir is not None:
+    folder = None if outdir is None else Path(outdir)
+    if folder is not None:
         from .._atomic import atomic_write_text
         from ..figures import plot_stem
 
         # write everything beside the target first, then move into place: nothing half-written
-        outdir.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=outdir, prefix=".stem.") as tmp:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder, prefix=".stem.") as tmp:
             staged = Path(tmp)
             result.sections.to_csv(staged / "sections.csv")
             atomic_write_text(staged / "stem.json", payload + "\n")
             plot_stem(cloud, result, path=staged / "stem.png")
             for name in ("sections.csv", "stem.json", "stem.png"):
-                (staged / name).replace(outdir / name)
+                (staged / name).replace(folder / name)
     if as_json:
         click.echo(payload)
     else:
         click.echo(_summary(result, file.name))
         click.echo(f"  heights from: {heights}")
-        if outdir is not None:
-            click.echo(f"  wrote {outdir / 'sections.csv'}, {outdir / 'stem.json'}, {outdir / 'stem.png'}")
+        if folder is not None:
+            click.echo(f"  wrote {folder / 'sections.csv'}, {folder / 'stem.json'}, {folder / 'stem.png'}")
