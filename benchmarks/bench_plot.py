@@ -2,8 +2,9 @@
 
 Run: ``python benchmarks/bench_plot.py [--skip-3dfin] [--seed N] [--workers N]``.
 
-Builds two seeded plots of 25 trees with :func:`macif.simulate.simulate_plot` (presets ``tls``
-and ``uav``), caches them as LAZ + truth CSV outside the repository, runs
+Builds three seeded plots of 25 trees with :func:`macif.simulate.simulate_plot` (presets
+``tls``, ``uav`` and ``conifer``: whorled, needled crowns from the ground up), caches them as
+LAZ + truth CSV outside the repository, runs
 ``macif run PLOT.laz -o OUT --workers N`` on each exactly as a user would (plus ``--workers 1`` on
 the TLS plot), then 3DFin 0.6.0 (``3DFin cli PLOT OUT 3DFinconfig.ini --normalize
 --export_txt``, its shipped defaults) on the same files in the same run. Trees are matched to the
@@ -34,7 +35,7 @@ from macif.simulate import simulate_plot, write_plot
 
 HERE = Path(__file__).resolve().parent
 #: DBH tolerance of the acceptance checks per preset, metres.
-DBH_TOL_M = {"tls": 0.02, "uav": 0.03}
+DBH_TOL_M = {"tls": 0.02, "uav": 0.03, "conifer": 0.02}
 STATUSES = ("measured", "corrected", "interpolated", "failed")
 MATCH_M = 0.5
 
@@ -50,10 +51,11 @@ def build_plot(preset: str, seed: int, cache: Path) -> tuple[Path, Path, int]:
     cache.mkdir(parents=True, exist_ok=True)
     import hashlib
 
-    from macif.simulate import plots as simulator
+    from macif import simulate as simulator
 
     # the cache is keyed on the simulator's source, so a changed simulator is never served stale
-    tag = hashlib.sha1(Path(simulator.__file__).read_bytes()).hexdigest()[:8]
+    source = b"".join(p.read_bytes() for p in sorted(Path(simulator.__file__).parent.glob("*.py")))
+    tag = hashlib.sha1(source).hexdigest()[:8]
     laz = cache / f"plot_{preset}_seed{seed}_{tag}.laz"
     truth = laz.with_name(f"{laz.stem}_truth.csv")
     if not (laz.exists() and truth.exists()):
@@ -288,7 +290,9 @@ def main() -> None:
     parser.add_argument("--skip-3dfin", action="store_true", help="do not run 3DFin")
     parser.add_argument("--seed", type=int, default=0, help="plot seed (default 0)")
     parser.add_argument("--workers", type=int, default=2, help="macif run --workers (default 2)")
-    parser.add_argument("--presets", default="tls,uav", help="comma list of tls, uav")
+    parser.add_argument(
+        "--presets", default="tls,uav,conifer", help="comma list of tls, uav, conifer"
+    )
     parser.add_argument("--peer", default=THREEDFIN_EXE, help="3DFin executable")
     parser.add_argument(
         "--cache",
@@ -468,13 +472,14 @@ def acceptance(runs: list[dict], workers: int) -> list[dict]:
     def add(name: str, ok: bool | None, value: str) -> None:
         checks.append({"name": name, "pass": bool(ok), "value": value})
 
-    tls, uav = get("tls", "macif", workers), get("uav", "macif", workers)
-    for run, preset in ((tls, "tls"), (uav, "uav")):
+    tls = get("tls", "macif", workers)
+    for preset in DBH_TOL_M:
+        run = get(preset, "macif", workers)
         if run is None:
             continue
         m = run.get("metrics")
-        need_found = 24 if preset == "tls" else 22
-        need_share = 0.9 if preset == "tls" else 0.8
+        need_found = 22 if preset == "uav" else 24
+        need_share = 0.8 if preset == "uav" else 0.9
         tol = DBH_TOL_M[preset] * 100
         if m is None:
             add(f"{preset}: macif run succeeds", False, run.get("error", ""))
@@ -484,9 +489,11 @@ def acceptance(runs: list[dict], workers: int) -> list[dict]:
             m["found"] >= need_found,
             f"{m['found']} of 25",
         )
+        # on the conifer plot the share is of all 25 trees (a missed tree counts as wrong)
+        share = "truth" if preset == "conifer" else "found"
         add(
-            f"{preset}: DBH within {tol:.0f} cm for >= {need_share:.0%} of the trees found",
-            m["dbh_within_share_of_found"] >= need_share,
+            f"{preset}: DBH within {tol:.0f} cm for >= {need_share:.0%} of the trees {share}",
+            m[f"dbh_within_share_of_{share}"] >= need_share,
             f"{m['dbh_within']} of {m['found']} found "
             f"({100 * m['dbh_within_share_of_found']:.0f} %; {100 * m['dbh_within_share_of_truth']:.0f} % of 25)",
         )

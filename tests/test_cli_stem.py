@@ -56,3 +56,47 @@ def test_bad_input_one_line_no_outputs(tmp_path, kind):
     assert len(lines) == 1 and lines[0].startswith("macif: error:")
     assert "Traceback" not in out.output
     assert not outdir.exists() or not any(outdir.iterdir())
+
+
+def test_elevation_z_is_measured_from_the_lowest_points(stem_file, tmp_path):
+    # a segmented tree from a plot: z is elevation; macif says how it took the heights
+    path, st = stem_file
+    high = tmp_path / "tree.npy"
+    np.save(high, np.asarray(st.xyz) + np.array([0.0, 0.0, 612.0]))
+    out = CliRunner().invoke(cli, ["stem", str(high), "--json"])
+    assert out.exit_code == 0, out.output
+    data = json.loads(out.output)
+    assert data["heights_from"].startswith("lowest points")
+    assert abs(data["dbh_m"] - st.dbh_m) < 0.01
+    summary = CliRunner().invoke(cli, ["stem", str(high)])
+    assert "heights from: lowest points" in summary.output
+    # z already height above ground: used as it is
+    plain = json.loads(CliRunner().invoke(cli, ["stem", str(path), "--json"]).output)
+    assert plain["heights_from"] == "z"
+
+
+def test_z0_field_names_the_height(tmp_path):
+    st = simulate.simulate_stem(rng=6, height_m=2.5, dbh_m=0.3, points_per_m2=2500)
+    cloud = io.PointCloud(
+        np.asarray(st.xyz) + np.array([0.0, 0.0, 50.0]), attributes={"hgt": np.asarray(st.xyz)[:, 2]}
+    )
+    path = tmp_path / "tree.ply"
+    io.write_cloud(cloud, path)
+    out = CliRunner().invoke(cli, ["stem", str(path), "--json", "--z0-field", "hgt"])
+    assert out.exit_code == 0, out.output
+    data = json.loads(out.output)
+    assert data["heights_from"] == "field hgt" and abs(data["dbh_m"] - st.dbh_m) < 0.01
+    bad = CliRunner().invoke(cli, ["stem", str(path), "--z0-field", "nope"])
+    assert bad.exit_code == 2 and "nope" in bad.output and len(bad.output.strip().splitlines()) == 1
+
+
+def test_failed_stem_prints_no_profile_it_cannot_know(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "haze.npy"
+    np.save(path, rng.uniform([-1, -1, 0], [1, 1, 3], size=(20000, 3)))
+    out = CliRunner().invoke(cli, ["stem", str(path)])
+    assert out.exit_code == 0, out.output
+    assert "failed" in out.output and "taper, volume n/a" in out.output and "lean n/a" in out.output
+    data = json.loads(CliRunner().invoke(cli, ["stem", str(path), "--json"]).output)
+    assert data["dbh_m"] is None and data["dbh_quality"] == "none"
+    assert data["taper_m_per_m"] is None and data["volume_m3"] is None

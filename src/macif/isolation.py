@@ -199,8 +199,9 @@ def surface_normals(points: FloatArray, k: int = NORMAL_NEIGHBOURS) -> tuple[Flo
     """Unit normals (n, 3) and surface variation (n,) of every point from its ``k`` neighbours."""
     k = min(k, len(points))
     _, idx = cKDTree(points).query(points, k=k)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb) / k
+    nb = points[idx]  # (n, k, 3)
+    mean = nb.mean(axis=1)
+    cov = np.einsum("nki,nkj->nij", nb, nb) / k - mean[:, :, None] * mean[:, None, :]
     values, vectors = np.linalg.eigh(cov)
     variation = values[:, 0] / np.maximum(values.sum(axis=1), 1e-30)
     return vectors[:, :, 0], variation
