@@ -62,10 +62,10 @@ SEARCH_BELOW_M, SEARCH_ABOVE_M = 1.0, 2.7
 #: Thickness of the voting slabs, metres.
 SLAB_M = 0.4
 #: Side of the voxels whose centroids carry the normals and the votes, metres (evens out density
-#: and averages noise: a 1.5 cm MLS shell gives usable normals at this scale).
-VOXEL_M = 0.015
+#: and averages noise: a 1-2 cm mobile-lidar shell gives usable normals at this scale).
+VOXEL_M = 0.02
 #: Neighbours (voxel centroids) of the normal estimation.
-NORMAL_NEIGHBOURS = 24
+NORMAL_NEIGHBOURS = 16
 #: A point votes only when ``|n_z|`` is below this (the bark of a stem leaning < 15 degrees).
 MAX_NORMAL_Z = 0.3
 #: ... and its neighbourhood's surface variation is below this (0 for a plane, 1/3 for a cloud).
@@ -102,7 +102,7 @@ MIN_RIM_CONTRAST = 2.0
 RIM_BAND_RADII = 0.08
 RIM_BAND_MIN_M = 0.02
 #: Half-width of the annulus kept by :meth:`StemIsolation.keep`: this fraction of the radius ...
-KEEP_BAND_RADII = 0.35
+KEEP_BAND_RADII = 0.5
 #: ... at least this, metres ...
 KEEP_BAND_MIN_M = 0.03
 #: ... widened by this much per metre of height away from the searched heights.

@@ -366,7 +366,7 @@ def _interp_good(z: FloatArray, values: FloatArray, good: np.ndarray, at: FloatA
 DBH_NEIGHBOUR_SPAN_M = 0.35
 #: ... at least this many of them, and this share of them, with radii within
 #: ``DBH_NEIGHBOUR_RADIUS_TOL`` of the DBH's ...
-DBH_MIN_NEIGHBOURS = 3
+DBH_MIN_NEIGHBOURS = 2
 DBH_MIN_AGREEING_SHARE = 0.5
 DBH_NEIGHBOUR_RADIUS_TOL = 0.15
 #: ... the circle's arc coverage (FSCT CCI, 0-1) at least this (bark on its rim) ...
