@@ -5,12 +5,18 @@ Each check returns a *new* float64 array, so no function of macif ever mutates a
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 import numpy as np
 
-from ._typing import FloatArray
+from ._typing import FloatArray, RNGLike
 from .errors import InvalidInputError
+
+#: Largest coordinate magnitude the fits accept, metres: a million times the Earth's radius. The
+#: fits raise coordinates to the 4th power and multiply such moments together; below this bound
+#: that stays far inside float64 (1e12**16 = 1e192 < 1.8e308), above it a fit can overflow.
+MAX_COORDINATE_M = 1e12
 
 
 def check_points(points: Any, *, n_columns: int, name: str = "points") -> FloatArray:
@@ -38,9 +44,52 @@ def check_points(points: Any, *, n_columns: int, name: str = "points") -> FloatA
     return array
 
 
+def check_bounded(points: FloatArray, *, name: str = "points",
+                  limit_m: float = MAX_COORDINATE_M) -> FloatArray:
+    """Refuse finite coordinates whose magnitude exceeds ``limit_m`` (the arithmetic of a fit
+    overflows there); ``points`` is returned as is.
+
+    Parameters
+    ----------
+    points : ndarray
+        Finite coordinates, metres (e.g. from :func:`check_points`).
+    name : str, default="points"
+        What the message calls them.
+    limit_m : float, default=MAX_COORDINATE_M
+        Largest accepted absolute coordinate, metres. Since every coordinate is within it, the
+        extent (max - min) is within ``2 * limit_m``.
+
+    Returns
+    -------
+    ndarray
+        ``points`` itself.
+
+    Raises
+    ------
+    InvalidInputError
+        A coordinate's magnitude exceeds ``limit_m``.
+
+    Examples
+    --------
+    >>> check_bounded(np.array([[1e200, 0.0]]), name="xy")
+    Traceback (most recent call last):
+    ...
+    macif.errors.InvalidInputError: xy holds coordinates up to 1e+200 m, beyond the 1e+12 m \
+the fits handle without overflow; subtract a local origin (e.g. the minimum) first
+    """
+    peak = float(np.abs(points).max()) if points.size else 0.0
+    if peak > limit_m:
+        raise InvalidInputError(
+            f"{name} holds coordinates up to {peak:.3g} m, beyond the {limit_m:.3g} m the fits "
+            "handle without overflow; subtract a local origin (e.g. the minimum) first"
+        )
+    return points
+
+
 def check_xy(xy: Any, *, name: str = "xy") -> FloatArray:
-    """Planar points, shape ``(n, 2)``, metres: a float64 copy."""
-    return check_points(xy, n_columns=2, name=name)
+    """Planar points, shape ``(n, 2)``, metres, finite and within :data:`MAX_COORDINATE_M`: a
+    float64 copy."""
+    return check_bounded(check_points(xy, n_columns=2, name=name), name=name)
 
 
 def check_xyz(xyz: Any, *, name: str = "xyz") -> FloatArray:
@@ -63,3 +112,38 @@ def check_choice(value: str, choices: tuple[str, ...] | list[str], name: str) ->
             f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}"
         )
     return value
+
+
+def check_rng(seed: RNGLike, *, name: str = "seed") -> np.random.Generator:
+    """A :class:`numpy.random.Generator` from a generator, a non-negative integer seed or None.
+
+    Parameters
+    ----------
+    seed : {numpy.random.Generator, int, None}
+        A generator is returned as is; an int (>= 0) seeds a new one; None draws fresh entropy.
+    name : str, default="seed"
+        What the message calls it.
+
+    Returns
+    -------
+    numpy.random.Generator
+
+    Raises
+    ------
+    InvalidInputError
+        A negative integer, a bool or any other type.
+
+    Examples
+    --------
+    >>> check_rng(-1)
+    Traceback (most recent call last):
+    ...
+    macif.errors.InvalidInputError: seed must be an integer >= 0, a numpy Generator or None, got -1
+    """
+    if seed is None or isinstance(seed, np.random.Generator):
+        return np.random.default_rng(seed)
+    if isinstance(seed, numbers.Integral) and not isinstance(seed, (bool, np.bool_)) and seed >= 0:
+        return np.random.default_rng(int(seed))
+    raise InvalidInputError(
+        f"{name} must be an integer >= 0, a numpy Generator or None, got {seed!r}"
+    )

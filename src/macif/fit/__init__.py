@@ -23,6 +23,7 @@ from typing import Any
 import numpy.typing as npt
 
 from .._typing import RNGLike
+from .._validation import check_rng
 from ..errors import InvalidInputError
 from ._result import CircleFit
 
@@ -69,7 +70,8 @@ def fit_circle(xy: npt.ArrayLike, method: str = "hyper_rlts", *, seed: RNGLike =
     method : str, default="hyper_rlts"
         One of :data:`METHODS` (``"hyper-rlts"`` is accepted too).
     seed : {numpy.random.Generator, int, None}, default=None
-        Random source of the randomised methods (``hyper_rlts``, ``rht``); ignored by the others.
+        Random source of the randomised methods (``hyper_rlts``, ``rht``); ignored by the others,
+        but checked by all (an int must be >= 0).
     **options
         Passed to the method's function (see its docstring).
 
@@ -77,6 +79,12 @@ def fit_circle(xy: npt.ArrayLike, method: str = "hyper_rlts", *, seed: RNGLike =
     -------
     CircleFit
         Never raises on numerical failure: ``success=False`` with a message instead.
+
+    Raises
+    ------
+    InvalidInputError
+        Unknown method; points not of shape (n, 2), not finite or beyond
+        :data:`~macif._validation.MAX_COORDINATE_M`; a negative or non-integer seed.
 
     Examples
     --------
@@ -87,12 +95,13 @@ def fit_circle(xy: npt.ArrayLike, method: str = "hyper_rlts", *, seed: RNGLike =
     0.15
     """
     name = canonical_method(method)
+    rng = check_rng(seed)
     module, function, randomised = _METHODS[name]
     fitter = getattr(import_module(f"{__name__}.{module}"), function)
     if module == "algebraic":
         options.setdefault("variant", name)
     if randomised:
-        options["rng"] = seed
+        options["rng"] = rng
     return fitter(xy, **options)  # type: ignore[no-any-return]
 
 

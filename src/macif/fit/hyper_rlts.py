@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .._typing import FloatArray, RNGLike
-from .._validation import check_choice, check_xy
+from .._validation import check_choice, check_rng, check_xy
 from ..errors import InvalidInputError
 from ..geometry import _circumcircle
 from ._result import CircleFit
@@ -167,7 +167,7 @@ def hyper_rlts_runs(
     n = len(pts)
     if n < 3:
         return [CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")] * n_runs
-    rng = np.random.default_rng(rng)
+    rng = check_rng(rng, name="rng")
     n_iter = n_iterations() if n_iter is None else int(n_iter)
     # centred on the centroid; contiguous columns for the kernels (an axis-0 mean of the (n, 2)
     # array costs more than the whole rest of this set-up)

@@ -33,7 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .._typing import FloatArray, IntArray, RNGLike
-from .._validation import check_choice, check_xy
+from .._validation import check_choice, check_rng, check_xy
 from ..errors import InvalidInputError
 from ..geometry import circumcircle
 from ._result import CircleFit, geometric_residuals
@@ -181,7 +181,7 @@ def fit_circle_rht(
     n = len(pts)
     if n < 3:
         return CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")
-    rng = np.random.default_rng(rng)
+    rng = check_rng(rng, name="rng")
     origin = pts.mean(axis=0)
     local = pts - origin
     if variant == "3dforest":

@@ -22,6 +22,7 @@ from ..cloud import PointCloud
 from ..errors import InvalidInputError, MacifError
 from ._common import (
     Bounds,
+    check_finite,
     check_not_empty,
     in_window,
     local_offset,
@@ -29,6 +30,7 @@ from ._common import (
     output_columns,
 )
 from ._crs import crs_from_vlrs, epsg_code, geokey_vlr
+from ._lasfile import check_las_structure, corrupt_las
 
 logger = logging.getLogger(__name__)
 
@@ -42,12 +44,17 @@ DEFAULT_SCALE_M = 0.001
 _XYZ_LAYERS = laspy.DecompressionSelection.base().decompress_z()
 _CRS_VLR_TYPES = (WktCoordinateSystemVlr, GeoKeyDirectoryVlr, GeoDoubleParamsVlr, GeoAsciiParamsVlr)
 _INT32 = np.iinfo(np.int32)
+#: What laspy raises on a broken file its header check let through (OverflowError: a creation
+#: date past year 9999; ZeroDivisionError, KeyError: extra-bytes descriptors).
 _LAS_ERRORS: tuple[type[BaseException], ...] = (
     laspy.errors.LaspyException,
     ValueError,
     OSError,
     EOFError,
     IndexError,
+    KeyError,
+    OverflowError,
+    ZeroDivisionError,
 )
 try:
     import lazrs
@@ -57,19 +64,17 @@ except ImportError:  # pragma: no cover - lazrs is a core dependency
     pass
 
 
-def _corrupt(path: Path, exc: BaseException | str) -> InvalidInputError:
-    return InvalidInputError(f"{path}: corrupt or truncated LAS/LAZ ({exc}); re-export it")
-
-
 @contextmanager
 def _reading(path: Path) -> Iterator[None]:
-    """Turn the errors of a broken file into :func:`_corrupt`'s message."""
+    """Check the file's structure, then turn the errors of a broken file into :func:`_corrupt`'s
+    message."""
     try:
+        check_las_structure(path)
         yield
     except MacifError:
         raise
     except _LAS_ERRORS as exc:
-        raise _corrupt(path, exc) from None
+        raise corrupt_las(path, exc) from None
 
 
 def _all_vlrs(header: laspy.LasHeader) -> list[Any]:
@@ -108,7 +113,7 @@ def _chunks(
         n_read += len(chunk)
         yield chunk
     if n_read != reader.header.point_count:
-        raise _corrupt(path, f"{n_read} of {reader.header.point_count} points readable")
+        raise corrupt_las(path, f"{n_read} of {reader.header.point_count} points readable")
 
 
 def read_las_xyz_slice(path: Path, *, start: int, count: int) -> np.ndarray:
@@ -125,8 +130,10 @@ def read_las_xyz_slice(path: Path, *, start: int, count: int) -> np.ndarray:
             0, header=reader.header
         )
         if len(points) != count:
-            raise _corrupt(path, f"{start + len(points)} of {n_points} points readable")
-        return _local_xyz(points, reader.header)
+            raise corrupt_las(path, f"{start + len(points)} of {n_points} points readable")
+        xyz = _local_xyz(points, reader.header)
+        check_finite(xyz, path)
+        return xyz
 
 
 def read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
@@ -146,6 +153,7 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
 
         def take(chunk: laspy.ScaleAwarePointRecord) -> None:
             xyz = _local_xyz(chunk, header)
+            check_finite(xyz, path)
             mask = None if win is None else in_window(xyz, offset, win)
             xyz_parts.append(xyz if mask is None else xyz[mask])
             for name in names:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import struct
+import warnings
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -12,44 +15,68 @@ from ._common import split_columns
 
 _TYPE_CODES = {"F": "f", "I": "i", "U": "u"}
 _MAX_HEADER_BYTES = 1 << 16
+#: Most bytes LZF restores per compressed byte: a 264-byte back reference is coded in 3 bytes.
+_LZF_MAX_RATIO = 88
 
 
 def _bad(path: Path, problem: str) -> InvalidInputError:
     return InvalidInputError(f"{path}: {problem}; re-export it (e.g. pcl::io::savePCDFileBinary)")
 
 
-def _parse_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
-    """Header fields (upper-case keys) and the offset where the data start."""
+def _parse_header(path: Path, f: BinaryIO) -> dict[str, list[str]]:
+    """Header fields (upper-case keys), leaving ``f`` at the first data byte; reads at most
+    :data:`_MAX_HEADER_BYTES`."""
     fields: dict[str, list[str]] = {}
-    pos = 0
-    while pos < min(len(raw), _MAX_HEADER_BYTES):
-        end = raw.find(b"\n", pos)
-        end = len(raw) if end < 0 else end
-        words = raw[pos:end].decode("ascii", errors="replace").split()
-        pos = end + 1
+    while f.tell() < _MAX_HEADER_BYTES:
+        raw = f.readline(_MAX_HEADER_BYTES)
+        if not raw:
+            break
+        words = raw.decode("ascii", errors="replace").split()
         if not words or words[0].startswith("#"):
             continue
         fields[words[0].upper()] = words[1:]
         if words[0].upper() == "DATA":
-            return fields, pos
+            return fields
     raise _bad(path, "garbage or truncated PCD header (no DATA line)")
 
 
 def _dtype(path: Path, header: dict[str, list[str]]) -> np.dtype:
+    """The record of one point; x, y and z must be single numbers, names unique."""
     names = header.get("FIELDS", [])
     sizes = header.get("SIZE", [])
     types = header.get("TYPE", [])
     counts = header.get("COUNT", ["1"] * len(names))
     if not names or not len(names) == len(sizes) == len(types) == len(counts):
         raise _bad(path, "PCD header FIELDS/SIZE/TYPE/COUNT disagree")
+    names = [f"{name}__{i}" if name == "_" else name for i, name in enumerate(names)]
     try:
-        return np.dtype([
-            (f"{name}__{i}" if name == "_" else name, f"<{_TYPE_CODES[t.upper()]}{int(s)}",
-             (int(c),) if int(c) > 1 else ())
-            for i, (name, s, t, c) in enumerate(zip(names, sizes, types, counts))
-        ])
+        counts_int = [int(c) for c in counts]
+        fields = [(name, f"<{_TYPE_CODES[t.upper()]}{int(s)}", (c,) if c > 1 else ())
+                  for name, s, t, c in zip(names, sizes, types, counts_int)]
+        dtype = np.dtype(fields) if len(set(names)) == len(names) else None
     except (KeyError, ValueError, TypeError):
         raise _bad(path, f"unknown PCD field types {types} of sizes {sizes}") from None
+    if dtype is None or min(counts_int) < 1:
+        raise _bad(path, f"PCD FIELDS {names} with COUNT {counts} (names must be unique, "
+                         "counts >= 1)")
+    if not {"x", "y", "z"} <= set(names):
+        raise _bad(path, f"PCD has no x, y, z fields (found {names})")
+    if any(dtype[c].shape or dtype[c].kind not in "iuf" for c in "xyz"):
+        raise _bad(path, "PCD x, y, z must be numbers with COUNT 1, "
+                         f"got {[str(dtype[c]) for c in 'xyz']}")
+    return dtype
+
+
+def _n_points(path: Path, header: dict[str, list[str]]) -> int:
+    """POINTS (or WIDTH x HEIGHT), >= 0."""
+    try:
+        n_points = int(header["POINTS"][0]) if "POINTS" in header else (
+            int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0]))
+    except (KeyError, IndexError, ValueError):
+        raise _bad(path, "PCD header has no valid POINTS or WIDTH") from None
+    if n_points < 0:
+        raise _bad(path, f"PCD header declares {n_points} points")
+    return n_points
 
 
 def lzf_decompress(data: bytes, size: int) -> bytes:
@@ -75,54 +102,42 @@ def lzf_decompress(data: bytes, size: int) -> bytes:
         i += 1
         if ref < 0:
             raise ValueError("back reference before the start")
-        for k in range(length + 2):  # byte by byte: the reference may overlap the output
-            out.append(out[ref + k])
+        length += 2
+        piece = out[ref : ref + length]  # an overlapping reference repeats its bytes
+        out += (piece * -(-length // len(piece)))[:length]
+        if len(out) > size:
+            raise ValueError(f"more than the {size} bytes expected")
     if len(out) != size:
         raise ValueError(f"{len(out)} bytes decompressed, {size} expected")
     return bytes(out)
 
 
 def read_pcd(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """File coordinates ``(n, 3)`` and the other fields of ``path``."""
-    raw = path.read_bytes()
-    header, start = _parse_header(path, raw)
-    dtype = _dtype(path, header)
-    try:
-        n_points = int(header["POINTS"][0]) if "POINTS" in header else (
-            int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0]))
-    except (KeyError, IndexError, ValueError):
-        raise _bad(path, "PCD header has no valid POINTS or WIDTH") from None
-    kind = header["DATA"][0].lower() if header["DATA"] else ""
-    if kind == "ascii":
-        rows = raw[start:].decode("ascii", errors="replace").splitlines()
-        rows = [r for r in rows if r.strip()][:n_points]
-        if len(rows) < n_points:
-            raise _bad(path, f"truncated PCD: {len(rows)} of {n_points} points")
-        try:
-            table = np.loadtxt(rows, ndmin=2)
-        except ValueError as exc:
-            raise _bad(path, f"unreadable PCD ascii data ({exc})") from None
-        if table.shape[1] != sum(int(np.prod(dtype[n].shape)) for n in dtype.names):
-            raise _bad(path, f"PCD ascii rows have {table.shape[1]} values, header declares more")
-        data = np.empty(n_points, dtype=dtype)
-        col = 0
-        for name in dtype.names:
-            width = int(np.prod(dtype[name].shape))
-            data[name] = table[:, col : col + width].reshape((n_points, *dtype[name].shape))
-            col += width
-    elif kind == "binary":
-        if len(raw) - start < n_points * dtype.itemsize:
-            raise _bad(path, f"truncated PCD: {n_points} points declared, "
-                             f"{(len(raw) - start) // dtype.itemsize} present")
-        data = np.frombuffer(raw, dtype=dtype, count=n_points, offset=start)
-    elif kind == "binary_compressed":
-        data = _read_compressed(path, raw[start:], dtype, n_points)
-    else:
-        raise UnsupportedFormatError(
-            f"{path}: PCD DATA {kind!r} is not supported (ascii, binary, binary_compressed)"
-        )
-    if not {"x", "y", "z"} <= set(dtype.names):
-        raise _bad(path, f"PCD has no x, y, z fields (found {list(dtype.names)})")
+    """File coordinates ``(n, 3)`` and the other fields of ``path``.
+
+    Memory follows the point data: the header's counts are checked against the file's size
+    before anything is allocated, and ascii rows are parsed as a stream.
+    """
+    file_size = path.stat().st_size
+    with path.open("rb") as f:
+        header = _parse_header(path, f)
+        dtype = _dtype(path, header)
+        n_points = _n_points(path, header)
+        kind = header["DATA"][0].lower() if header["DATA"] else ""
+        n_bytes = file_size - f.tell()
+        if kind == "ascii":
+            data = _read_ascii(path, f, dtype, n_points, n_bytes)
+        elif kind == "binary":
+            if n_points * dtype.itemsize > n_bytes:
+                raise _bad(path, f"truncated PCD: {n_points} points declared, "
+                                 f"{n_bytes // dtype.itemsize} present")
+            data = np.fromfile(f, dtype=dtype, count=n_points)
+        elif kind == "binary_compressed":
+            data = _read_compressed(path, f, dtype, n_points, n_bytes)
+        else:
+            raise UnsupportedFormatError(
+                f"{path}: PCD DATA {kind!r} is not supported (ascii, binary, binary_compressed)"
+            )
     xyz = np.column_stack([data[c].astype(np.float64) for c in "xyz"])
     attributes: dict[str, np.ndarray] = {}
     for name in dtype.names:
@@ -131,15 +146,54 @@ def read_pcd(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return xyz, attributes
 
 
-def _read_compressed(path: Path, payload: bytes, dtype: np.dtype, n_points: int) -> np.ndarray:
+def _read_ascii(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
+                n_bytes: int) -> np.ndarray:
+    """The rows of ascii PCD data, parsed as a stream (``#`` lines are comments)."""
+    width = sum(int(np.prod(dtype[n].shape)) for n in dtype.names)
+    if 2 * n_points * width > n_bytes:  # a value and its separator take >= 2 bytes
+        raise _bad(path, f"truncated PCD: {n_points} points of {width} values declared in "
+                         f"{n_bytes} bytes")
+    data = np.empty(n_points, dtype=dtype)
+    if n_points == 0:
+        return data
+    text = io.TextIOWrapper(f, encoding="ascii", errors="replace")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(text, max_rows=n_points, ndmin=2, comments="#")
+    except ValueError as exc:
+        raise _bad(path, f"unreadable PCD ascii data ({exc})") from None
+    finally:
+        text.detach()  # ``f`` stays open: its ``with`` closes it
+    if len(table) < n_points:
+        raise _bad(path, f"truncated PCD: {len(table)} of {n_points} points")
+    if table.shape[1] != width:
+        raise _bad(path, f"PCD ascii rows have {table.shape[1]} values, the header {width}")
+    col = 0
+    with np.errstate(invalid="ignore", over="ignore"):  # the declared types, as a binary file
+        for name in dtype.names:
+            n_values = int(np.prod(dtype[name].shape))
+            data[name] = table[:, col : col + n_values].reshape((n_points, *dtype[name].shape))
+            col += n_values
+    return data
+
+
+def _read_compressed(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
+                     n_bytes: int) -> np.ndarray:
     """Decode PCL's binary_compressed data: LZF of the fields stored one after another."""
     try:
-        compressed, size = struct.unpack("<II", payload[:8])
-        plain = lzf_decompress(payload[8 : 8 + compressed], size)
-    except (struct.error, ValueError, IndexError) as exc:
-        raise _bad(path, f"corrupt or truncated PCD binary_compressed data ({exc})") from None
-    if size != n_points * dtype.itemsize:
-        raise _bad(path, f"PCD binary_compressed holds {size} bytes for {n_points} points")
+        compressed, size = struct.unpack("<II", f.read(8))
+    except struct.error as exc:
+        raise _bad(path, f"truncated PCD binary_compressed data ({exc})") from None
+    if size != n_points * dtype.itemsize or compressed > n_bytes - 8 or (
+        size > _LZF_MAX_RATIO * compressed
+    ):
+        raise _bad(path, f"PCD binary_compressed claims {size} bytes from {compressed} "
+                         f"compressed ({n_bytes - 8} present) for {n_points} points")
+    try:
+        plain = lzf_decompress(f.read(compressed), size)
+    except (ValueError, IndexError) as exc:
+        raise _bad(path, f"corrupt PCD binary_compressed data ({exc})") from None
     data = np.empty(n_points, dtype=dtype)
     pos = 0
     for name in dtype.names:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import io
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -23,23 +25,29 @@ _TYPES = {
 _NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
           "f4": "float", "f8": "double"}
 _ORDER = {"ascii": "=", "binary_little_endian": "<", "binary_big_endian": ">"}
+#: Longest PLY header read, bytes (comments included).
+_MAX_HEADER_BYTES = 1 << 20
+_Element = tuple[str, int, list[tuple[str, str | None]]]
 
 
 def _bad(path: Path, problem: str) -> InvalidInputError:
     return InvalidInputError(f"{path}: {problem}; re-export it as PLY with a vertex element")
 
 
-def _parse_header(path: Path, raw: bytes) -> tuple[str, list[tuple[str, int, list[Any]]], int]:
-    """``(format, [(element, count, [(property, type or None for lists)])], data start)``."""
-    if not raw.startswith(b"ply"):
+def _parse_header(path: Path, f: BinaryIO) -> tuple[str, list[_Element]]:
+    """``(format, [(element, count, [(property, type or None for lists)])])``, leaving ``f`` at
+    the first data byte; reads at most :data:`_MAX_HEADER_BYTES`."""
+    if f.readline(8).rstrip(b"\r\n") != b"ply":
         raise _bad(path, "not a PLY file (no 'ply' magic line)")
-    end = raw.find(b"end_header")
-    if end < 0:
-        raise _bad(path, "garbage or truncated PLY header (no end_header)")
-    start = raw.index(b"\n", end) + 1 if b"\n" in raw[end:] else len(raw)
     fmt, elements = None, []
-    for line in raw[:end].decode("ascii", errors="replace").splitlines()[1:]:
+    while True:
+        raw = f.readline(_MAX_HEADER_BYTES)
+        if not raw or f.tell() > _MAX_HEADER_BYTES:
+            raise _bad(path, "garbage or truncated PLY header (no end_header)")
+        line = raw.decode("ascii", errors="replace").strip()
         words = line.split()
+        if line == "end_header":
+            break
         if not words or words[0] in ("comment", "obj_info"):
             continue
         try:
@@ -57,49 +65,48 @@ def _parse_header(path: Path, raw: bytes) -> tuple[str, list[tuple[str, int, lis
             raise _bad(path, f"garbage PLY header line {line[:40]!r}") from None
     if fmt not in _ORDER:
         raise _bad(path, f"unknown PLY format {fmt!r}")
-    return fmt, elements, start
+    for name, count, props in elements:
+        names = [p for p, _ in props]
+        if count < 0 or len(set(names)) < len(names):
+            raise _bad(path, f"PLY element {name!r} has count {count} and properties {names} "
+                             "(counts must be >= 0, property names unique)")
+    return fmt, elements
 
 
 def read_ply(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """File coordinates ``(n, 3)`` and the other vertex properties of ``path``."""
-    raw = path.read_bytes()
-    fmt, elements, start = _parse_header(path, raw)
-    names = [e[0] for e in elements]
-    if "vertex" not in names:
-        raise _bad(path, "no vertex element")
-    index = names.index("vertex")
-    n_points, props = elements[index][1], elements[index][2]
-    if any(t is None for _, t in props) or (
-        fmt != "ascii" and any(t is None for e in elements[:index] for _, t in e[2])
-    ):
-        raise UnsupportedFormatError(
-            f"{path}: list properties before or in the vertex element are not supported; "
-            "re-export the PLY with plain vertex properties first"
-        )
-    order = _ORDER[fmt]
-    dtype = np.dtype([(name, order + t) for name, t in props])
-    if fmt == "ascii":
-        lines = raw[start:].decode("ascii", errors="replace").splitlines()
-        skip = sum(e[1] for e in elements[:index])
-        rows = lines[skip : skip + n_points]
-        if len(rows) < n_points:
-            raise _bad(path, f"truncated PLY: {len(rows)} of {n_points} vertices")
-        try:
-            table = np.loadtxt(rows, ndmin=2, usecols=range(len(props)))
-        except ValueError as exc:
-            raise _bad(path, f"unreadable PLY vertex data ({exc})") from None
-        data = np.empty(n_points, dtype=dtype)
-        for i, (name, _) in enumerate(props):
-            data[name] = table[:, i] if n_points else []
-    else:
-        skip = sum(e[1] * np.dtype([(p, order + t) for p, t in e[2]]).itemsize
-                   for e in elements[:index])
-        if len(raw) - start - skip < n_points * dtype.itemsize:
-            raise _bad(path, f"truncated PLY: {n_points} vertices declared, data too short")
-        data = np.frombuffer(raw, dtype=dtype, count=n_points, offset=start + skip)
-    lower = {name.lower(): name for name, _ in props}
-    if not all(c in lower for c in "xyz"):
-        raise _bad(path, f"vertex element has no x, y, z properties (found {list(lower)})")
+    """File coordinates ``(n, 3)`` and the other vertex properties of ``path``.
+
+    Memory follows the vertex data: the header's counts are checked against the file's size
+    before anything is allocated, and ascii rows are parsed as a stream.
+    """
+    file_size = path.stat().st_size
+    with path.open("rb") as f:
+        fmt, elements = _parse_header(path, f)
+        names = [e[0] for e in elements]
+        if "vertex" not in names:
+            raise _bad(path, "no vertex element")
+        index = names.index("vertex")
+        n_points, props = elements[index][1], elements[index][2]
+        if any(t is None for _, t in props) or (
+            fmt != "ascii" and any(t is None for e in elements[:index] for _, t in e[2])
+        ):
+            raise UnsupportedFormatError(
+                f"{path}: list properties before or in the vertex element are not supported; "
+                "re-export the PLY with plain vertex properties first"
+            )
+        lower = {name.lower(): name for name, _ in props}
+        if not all(c in lower for c in "xyz"):
+            raise _bad(path, f"vertex element has no x, y, z properties (found {list(lower)})")
+        order = _ORDER[fmt]
+        dtype = np.dtype([(name, order + t) for name, t in props])
+        n_bytes = file_size - f.tell()
+        if fmt == "ascii":
+            data = _ascii_vertices(path, f, sum(e[1] for e in elements[:index]), dtype,
+                                   n_points, n_bytes)
+        else:
+            skip = sum(e[1] * np.dtype([(p, order + t) for p, t in e[2]]).itemsize
+                       for e in elements[:index])
+            data = _binary_vertices(path, f, skip, dtype, n_points, n_bytes)
     xyz = np.column_stack([data[lower[c]].astype(np.float64) for c in "xyz"])
     coords = {lower[c] for c in "xyz"}
     attributes = {
@@ -107,6 +114,44 @@ def read_ply(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         for name, _ in props if name not in coords
     }
     return xyz, attributes
+
+
+def _ascii_vertices(path: Path, f: BinaryIO, skip: int, dtype: np.dtype, n_points: int,
+                    n_bytes: int) -> np.ndarray:
+    """The vertex rows of an ascii PLY, parsed as a stream after ``skip`` rows of other
+    elements; ``n_bytes`` are left in ``f``."""
+    # a row holds >= 1 value, a value and its separator take >= 2 bytes
+    if 2 * (skip + n_points * len(dtype.names)) > n_bytes:
+        raise _bad(path, f"truncated PLY: {n_points} vertices declared in {n_bytes} bytes")
+    data = np.empty(n_points, dtype=dtype)
+    if n_points == 0:
+        return data
+    text = io.TextIOWrapper(f, encoding="ascii", errors="replace")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(text, skiprows=skip, max_rows=n_points, ndmin=2, comments=None,
+                               usecols=range(len(dtype.names)))
+    except ValueError as exc:
+        raise _bad(path, f"unreadable PLY vertex data ({exc})") from None
+    finally:
+        text.detach()  # ``f`` stays open: its ``with`` closes it
+    if len(table) < n_points:
+        raise _bad(path, f"truncated PLY: {len(table)} of {n_points} vertices")
+    with np.errstate(invalid="ignore", over="ignore"):  # the declared types, as a binary file
+        for i, name in enumerate(dtype.names):
+            data[name] = table[:, i]
+    return data
+
+
+def _binary_vertices(path: Path, f: BinaryIO, skip: int, dtype: np.dtype, n_points: int,
+                     n_bytes: int) -> np.ndarray:
+    """The vertex records of a binary PLY, after ``skip`` bytes of other elements; ``n_bytes``
+    are left in ``f``."""
+    if skip + n_points * dtype.itemsize > n_bytes:
+        raise _bad(path, f"truncated PLY: {n_points} vertices declared, data too short")
+    f.seek(skip, io.SEEK_CUR)
+    return np.fromfile(f, dtype=dtype, count=n_points)
 
 
 def _ply_code(values: np.ndarray) -> str:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
+import math
+import tokenize
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -11,10 +14,16 @@ import numpy as np
 
 from .._atomic import atomic_path
 from ..cloud import PointCloud
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, UnsupportedFormatError
 from ._common import output_columns, split_columns
 
 _INT_EXACT = 2.0**53
+#: Bytes of text parsed at a time, and the longest line accepted.
+_BLOCK_BYTES = 1 << 24
+_MAX_LINE_BYTES = 1 << 20
+#: What ``numpy.lib.format`` raises on a garbled .npy header.
+_NPY_HEADER_ERRORS = (ValueError, SyntaxError, tokenize.TokenError, TypeError, OverflowError,
+                      RecursionError)
 
 
 def _is_number(token: str) -> bool:
@@ -43,18 +52,63 @@ def _xyz_and_rest(
     return xyz, attributes
 
 
+def _too_long(path: Path) -> InvalidInputError:
+    return InvalidInputError(
+        f"{path}: a line longer than {_MAX_LINE_BYTES} bytes; not a text point file (one point "
+        "per line)"
+    )
+
+
 def _first_line(path: Path) -> tuple[str, int]:
     """The first line that is data or a header, and its number (``("", 0)`` if none).
 
     A ``#`` line is a comment unless it names x, y and z (then it is the header).
     """
-    with path.open(encoding="utf-8", errors="replace") as f:
-        for number, line in enumerate(f, start=1):
-            text = line.strip()
+    with path.open("rb") as f:
+        for number, raw in enumerate(iter(lambda: f.readline(_MAX_LINE_BYTES + 1), b""), 1):
+            if len(raw) > _MAX_LINE_BYTES:
+                raise _too_long(path)
+            text = raw.decode("utf-8", errors="replace").strip()
             words = {t.lower() for t in text.lstrip("/#").replace(",", " ").replace(";", " ").split()}
             if text and (not text.startswith("#") or {"x", "y", "z"} <= words):
                 return text, number
     return "", 0
+
+
+def _text_blocks(path: Path) -> Iterator[str]:
+    """The file's text in pieces of about :data:`_BLOCK_BYTES`, each ending at a line break, so
+    memory follows the parsed numbers, not the file."""
+    rest = b""
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(_BLOCK_BYTES), b""):
+            if b"\0" in block:
+                raise InvalidInputError(f"{path}: holds NUL bytes; not a text point file")
+            data = rest + block
+            cut = data.rfind(b"\n") + 1
+            rest = data[cut:]
+            if len(rest) > _MAX_LINE_BYTES:
+                raise _too_long(path)
+            if cut:
+                yield data[:cut].decode("utf-8", errors="replace")
+    if rest:
+        yield rest.decode("utf-8", errors="replace")
+
+
+def _load_table(path: Path, delimiter: str | None, skip: int) -> np.ndarray:
+    """The numbers of the file after ``skip`` lines, parsed block by block (``#`` comments)."""
+    tables = []
+    for piece in _text_blocks(path):
+        n_lines = piece.count("\n") + (not piece.endswith("\n"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(io.StringIO(piece), delimiter=delimiter, comments="#", ndmin=2,
+                               skiprows=min(skip, n_lines))
+        skip -= min(skip, n_lines)
+        if table.size:
+            tables.append(table)
+    if len({t.shape[1] for t in tables}) > 1:
+        raise ValueError(f"rows of {sorted({t.shape[1] for t in tables})} columns")
+    return np.concatenate(tables) if tables else np.empty((0, 0))
 
 
 def _too_few(path: Path, n_columns: int) -> InvalidInputError:
@@ -76,10 +130,7 @@ def read_text(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     tokens = [t.strip() for t in first.lstrip("/#").split(delimiter)] if first else []
     names = None if all(_is_number(t) for t in tokens) else tokens
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2,
-                               skiprows=n_skip if names else 0, encoding="utf-8")
+        table = _load_table(path, delimiter, n_skip if names else 0)
     except ValueError as exc:
         raise InvalidInputError(
             f"{path}: unreadable text point data ({exc}); use one header line and numbers"
@@ -119,13 +170,60 @@ def write_text(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | No
                    comments="", encoding="utf-8")
 
 
+def _npy_array(path: Path) -> np.ndarray:
+    """The array of a .npy file, its header checked against the file's size before reading."""
+    file_size = path.stat().st_size
+    with path.open("rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0), (3, 0)):
+                raise ValueError(f"unknown format version {version}")
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, fortran_order, dtype = read_header(f)
+        except _NPY_HEADER_ERRORS as exc:
+            raise InvalidInputError(
+                f"{path}: corrupt or unreadable .npy header ({exc}); re-save it"
+            ) from None
+        if dtype.subdtype is not None:  # a sub-array dtype adds axes to the array
+            dtype, sub_shape = dtype.subdtype
+            shape = (*shape, *sub_shape)
+        count = math.prod(shape)
+        if (dtype.hasobject or not dtype.itemsize or min(shape, default=0) < 0
+                or count * dtype.itemsize > file_size - f.tell()):
+            raise InvalidInputError(
+                f"{path}: .npy header declares shape {shape} of {dtype} "
+                f"({count * dtype.itemsize} bytes, {file_size - f.tell()} present; objects and "
+                "empty records are refused); re-save it with numbers"
+            )
+        data = np.fromfile(f, dtype=dtype, count=count)
+    return data.reshape(shape, order="F" if fortran_order else "C")
+
+
+def _check_npy_fields(path: Path, dtype: np.dtype) -> None:
+    """Structured fields must be numbers; x, y and z single numbers."""
+    for name in dtype.names:
+        field = dtype[name]
+        scalar = field.kind in "biuf" and not field.names and not field.shape
+        if not (scalar or (field.subdtype is not None and field.base.kind in "biuf"
+                           and not field.base.names)) or (
+            name.lower() in ("x", "y", "z") and not scalar
+        ):
+            raise UnsupportedFormatError(
+                f"{path}: field {name!r} of dtype {field} is not a number (x, y, z: one number "
+                "per point, others numbers or arrays of numbers); re-save it without it"
+            )
+
+
 def read_npy(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """File coordinates and attributes of an ``(n, >=3)`` array or a structured array."""
-    try:
-        array = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise InvalidInputError(f"{path}: corrupt or unreadable .npy ({exc}); re-save it") from None
+    """File coordinates and attributes of an ``(n, >=3)`` array or a 1-D structured array."""
+    array = _npy_array(path)
     if array.dtype.names:
+        if array.ndim != 1:
+            raise InvalidInputError(
+                f"{path}: structured array of shape {array.shape}; expected one record per point"
+            )
+        _check_npy_fields(path, array.dtype)
         names = list(array.dtype.names)
         return _xyz_and_rest(path, names, [array[n] for n in names])
     if array.ndim != 2 or array.shape[1] < 3:

@@ -1,0 +1,201 @@
+"""Structure checks of a LAS/LAZ file, from its bytes, before laspy or lazrs see it.
+
+laspy trusts the header's counts and offsets (a VLR count of 2**32 - 1 loops past the end of
+the file; a point-data offset of 2**32 - 1 reads 4 GB), and lazrs allocates the chunk table a
+corrupt LAZ file declares (up to 68 GB, an allocation failure that aborts the process). So every
+count, offset and size that decides a read or an allocation is checked here against the file's
+size first; what passes leaves laspy and lazrs reading at most the file's own bytes.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from ..errors import InvalidInputError, UnsupportedFormatError
+
+#: Size of a point record without extra bytes, bytes, by point format 0-10 (ASPRS LAS 1.4 R15).
+_RECORD_SIZES = (20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67)
+#: Smallest public header of LAS 1.0-1.4, bytes, by minor version.
+_HEADER_SIZES = (227, 227, 227, 235, 375)
+_VLR_HEADER = struct.Struct("<H16sHH32s")  # reserved, user id, record id, length, description
+_EVLR_HEADER = struct.Struct("<H16sHQ32s")
+_LASZIP_VLR = struct.Struct("<HHBBHIIqqH")  # the fixed part of the "laszip encoder" VLR
+_LASZIP_ITEM = struct.Struct("<HHH")  # item type, size, version
+_EXTRA_BYTES_RECORD = 192
+#: LAZ compressors lazrs decompresses: point-wise chunked (2) and layered chunked (3).
+_CHUNKED_COMPRESSORS = (2, 3)
+_VARIABLE_CHUNK_SIZE = 0xFFFFFFFF
+
+
+@dataclass(frozen=True)
+class _Header:
+    """The fields of a LAS public header that decide what a reader reads."""
+
+    minor: int
+    header_size: int
+    point_offset: int
+    n_vlrs: int
+    point_format: int
+    record_length: int
+    point_count: int
+    scales: tuple[float, float, float]
+    offsets: tuple[float, float, float]
+    bounds: tuple[float, ...]
+    evlr_start: int
+    n_evlrs: int
+
+
+def corrupt_las(path: Path, problem: object) -> InvalidInputError:
+    """The error of a broken LAS/LAZ file: the file, the ``problem``, the fix."""
+    return InvalidInputError(f"{path}: corrupt or truncated LAS/LAZ ({problem}); re-export it")
+
+
+def _read_exact(f: BinaryIO, offset: int, size: int, path: Path, what: str) -> bytes:
+    f.seek(offset)
+    data = f.read(size)
+    if len(data) != size:
+        raise corrupt_las(path, f"{what} at byte {offset} lies beyond the file's end")
+    return data
+
+
+def _parse_header(f: BinaryIO, path: Path) -> _Header:
+    raw = _read_exact(f, 0, 227, path, "the public header")
+    if raw[:4] != b"LASF":
+        raise UnsupportedFormatError(f"{path}: not a LAS/LAZ file (no LASF signature); "
+                                     "check the file or its extension")
+    major, minor = raw[24], raw[25]
+    if major != 1 or minor > 4:
+        raise UnsupportedFormatError(f"{path}: LAS version {major}.{minor} is not supported "
+                                     "(1.0-1.4); convert it (e.g. las2las -set_version 1.4)")
+    header_size, point_offset, n_vlrs, point_format, record_length, legacy_count = (
+        struct.unpack_from("<HIIBHI", raw, 94))
+    doubles = struct.unpack_from("<12d", raw, 131)
+    evlr_start = n_evlrs = 0
+    point_count = legacy_count
+    if minor >= 4:
+        evlr_start, n_evlrs, point_count = struct.unpack(
+            "<QIQ", _read_exact(f, 235, 20, path, "the LAS 1.4 header fields"))
+    return _Header(minor, header_size, point_offset, n_vlrs, point_format, record_length,
+                   point_count, doubles[0:3], doubles[3:6], doubles[6:12], evlr_start, n_evlrs)
+
+
+def _check_header(h: _Header, path: Path, file_size: int) -> None:
+    if not _HEADER_SIZES[h.minor] <= h.header_size <= h.point_offset <= file_size:
+        raise corrupt_las(path, f"header size {h.header_size} and point-data offset "
+                             f"{h.point_offset} do not fit a {file_size}-byte LAS 1.{h.minor} file")
+    if not all(math.isfinite(v) for v in (*h.scales, *h.offsets, *h.bounds)):
+        raise corrupt_las(path, "the header's scales, offsets or bounds are not finite numbers")
+    if any(s == 0 for s in h.scales):
+        raise corrupt_las(path, f"coordinate scale {list(h.scales)} holds 0 (every point would "
+                             "fall on one spot)")
+    point_format = h.point_format & 0x3F
+    if point_format >= len(_RECORD_SIZES):
+        raise UnsupportedFormatError(f"{path}: LAS point format {point_format} is not "
+                                     "supported (0-10); convert it with las2las")
+    if h.record_length < _RECORD_SIZES[point_format]:
+        raise corrupt_las(path, f"point record length {h.record_length} is below the "
+                             f"{_RECORD_SIZES[point_format]} bytes of point format {point_format}")
+
+
+def _vlrs(f: BinaryIO, h: _Header, path: Path, file_size: int) -> dict[tuple[str, int], bytes]:
+    """The VLRs' payloads by (user id, record id), each checked to end before the points, then
+    the EVLRs' extents."""
+    found: dict[tuple[str, int], bytes] = {}
+    pos = h.header_size
+    for i in range(h.n_vlrs):  # each VLR takes >= 54 bytes: the loop ends at the point data
+        if pos + _VLR_HEADER.size > h.point_offset:
+            raise corrupt_las(path, f"the header declares {h.n_vlrs} VLRs, VLR {i + 1} starts "
+                                 "past the point data")
+        _, user, record, length, _ = _VLR_HEADER.unpack(
+            _read_exact(f, pos, _VLR_HEADER.size, path, "a VLR"))
+        pos += _VLR_HEADER.size
+        if pos + length > h.point_offset:
+            raise corrupt_las(path, f"VLR {i + 1} ({length} bytes) runs past the point data")
+        found[(user.split(b"\0")[0].decode("ascii", "replace"), record)] = _read_exact(
+            f, pos, length, path, "a VLR")
+        pos += length
+    pos = h.evlr_start
+    for i in range(h.n_evlrs):  # each EVLR takes >= 60 bytes: the loop ends at the file's end
+        length = _EVLR_HEADER.unpack(_read_exact(f, pos, _EVLR_HEADER.size, path, "an EVLR"))[3]
+        pos += _EVLR_HEADER.size + length
+        if pos > file_size:
+            raise corrupt_las(path, f"EVLR {i + 1} of {h.n_evlrs} runs past the file's end")
+    return found
+
+
+def _check_extra_bytes(payload: bytes, path: Path) -> None:
+    """Extra-bytes descriptors laspy divides by (an undocumented type of size 0) or cannot fit."""
+    if len(payload) % _EXTRA_BYTES_RECORD:
+        raise corrupt_las(path, f"extra-bytes VLR of {len(payload)} bytes, not a multiple of 192")
+    for start in range(0, len(payload), _EXTRA_BYTES_RECORD):
+        data_type, options = payload[start + 2], payload[start + 3]
+        if data_type > 30 or (data_type == 0 and options == 0):
+            raise corrupt_las(path, f"extra dimension {start // _EXTRA_BYTES_RECORD + 1} has "
+                                 f"data type {data_type} with size {options}")
+
+
+def _check_laz(f: BinaryIO, payload: bytes | None, h: _Header, path: Path,
+               file_size: int) -> None:
+    """The LASzip VLR and the chunk table's offset and entry count, as lazrs will read them."""
+    if payload is None or len(payload) < _LASZIP_VLR.size:
+        raise corrupt_las(path, "compressed points without a valid LASzip VLR")
+    compressor, _, _, _, _, _, chunk_size, _, _, n_items = _LASZIP_VLR.unpack_from(payload)
+    if len(payload) != _LASZIP_VLR.size + n_items * _LASZIP_ITEM.size or n_items == 0:
+        raise corrupt_las(path, f"LASzip VLR of {len(payload)} bytes for {n_items} items")
+    if compressor not in _CHUNKED_COMPRESSORS or chunk_size == 0:
+        raise corrupt_las(path, f"LASzip compressor {compressor} with chunk size {chunk_size}")
+    item_bytes = sum(_LASZIP_ITEM.unpack_from(payload, _LASZIP_VLR.size + i * 6)[1]
+                     for i in range(n_items))
+    if item_bytes != h.record_length:
+        raise corrupt_las(path, f"LASzip items of {item_bytes} bytes for {h.record_length}-byte "
+                             "point records")
+    if h.point_count == 0:
+        return
+    table = struct.unpack("<q", _read_exact(f, h.point_offset, 8, path, "the chunk table offset"))[0]
+    if table == -1:  # written by a streaming LASzip: the offset is the file's last 8 bytes
+        table = struct.unpack("<q", _read_exact(f, file_size - 8, 8, path, "the chunk table"))[0]
+    if not h.point_offset + 8 <= table <= file_size - 8:
+        raise corrupt_las(path, f"chunk table offset {table} lies outside the file's "
+                             f"{file_size} bytes")
+    _, n_chunks = struct.unpack("<II", _read_exact(f, table, 8, path, "the chunk table"))
+    # lazrs allocates 16 bytes per chunk entry; every chunk takes >= 1 byte of point data.
+    if not 1 <= n_chunks <= table - h.point_offset - 8:
+        raise corrupt_las(path, f"chunk table claims {n_chunks} chunks in "
+                             f"{table - h.point_offset - 8} bytes of point data")
+    if chunk_size != _VARIABLE_CHUNK_SIZE and n_chunks * chunk_size < h.point_count:
+        raise corrupt_las(path, f"{n_chunks} chunks of {chunk_size} points cannot hold the "
+                             f"{h.point_count} points the header declares")
+
+
+def check_las_structure(path: Path) -> None:
+    """Refuse a LAS/LAZ file whose header, VLRs, EVLRs or LAZ chunk table do not fit its size.
+
+    Parameters
+    ----------
+    path : Path
+        A .las or .laz file.
+
+    Raises
+    ------
+    InvalidInputError
+        A count, offset or size points past the file's end, a scale is 0 or a header number is
+        not finite: ``"corrupt or truncated LAS/LAZ file ...; re-export it"``.
+    UnsupportedFormatError
+        Not a LAS file, or a LAS version or point format laspy does not read.
+    """
+    file_size = path.stat().st_size
+    with path.open("rb") as f:
+        h = _parse_header(f, path)
+        _check_header(h, path, file_size)
+        vlrs = _vlrs(f, h, path, file_size)
+        if ("LASF_Spec", 4) in vlrs:
+            _check_extra_bytes(vlrs[("LASF_Spec", 4)], path)
+        if h.point_format & 0xC0 == 0x80:  # bit 7 without bit 6, as laspy: compressed points
+            _check_laz(f, vlrs.get(("laszip encoded", 22204)), h, path, file_size)
+        elif h.point_count * h.record_length > file_size - h.point_offset:
+            raise corrupt_las(path, f"{h.point_count} points of {h.record_length} bytes declared, "
+                                 f"{(file_size - h.point_offset) // h.record_length} present")
