@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import logging
-from collections.abc import Mapping
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -20,6 +22,10 @@ logger = logging.getLogger(__name__)
 LOCAL_ORIGIN_LIMIT_M = 1e4
 
 Bounds = tuple[float, float, float, float]
+
+#: Bytes of text parsed at a time, and the longest line accepted, by the text parsers.
+TEXT_BLOCK_BYTES = 1 << 24
+MAX_LINE_BYTES = 1 << 20
 
 
 def local_offset(xmin: float, ymin: float, xmax: float, ymax: float) -> FloatArray:
@@ -77,6 +83,92 @@ def check_finite(xyz: np.ndarray, path: Path) -> None:
             f"{path}: {int(bad.sum())} of {len(xyz)} points have NaN or infinite coordinates; "
             "drop them (e.g. pcl::removeNaNFromPointCloud, or filter the rows) and re-export"
         )
+
+
+def line_too_long(path: Path) -> InvalidInputError:
+    """The error of a line longer than :data:`MAX_LINE_BYTES`."""
+    return InvalidInputError(
+        f"{path}: a line longer than {MAX_LINE_BYTES} bytes; not text point data (one point per "
+        "line)"
+    )
+
+
+def _text_blocks(f: BinaryIO, path: Path) -> Iterator[str]:
+    """The text from ``f``'s position on, in pieces of about :data:`TEXT_BLOCK_BYTES` that end
+    at a line break; NUL bytes and lines beyond :data:`MAX_LINE_BYTES` are refused."""
+    rest = b""
+    for block in iter(lambda: f.read(TEXT_BLOCK_BYTES), b""):
+        if b"\0" in block:
+            raise InvalidInputError(f"{path}: NUL bytes where text is expected; not text point "
+                                    "data (check the file and its format)")
+        data = rest + block
+        cut = data.rfind(b"\n") + 1
+        rest = data[cut:]
+        if len(rest) > MAX_LINE_BYTES:
+            raise line_too_long(path)
+        if cut:
+            yield data[:cut].decode("utf-8", errors="replace")
+    if rest:
+        yield rest.decode("utf-8", errors="replace")
+
+
+def load_text_table(
+    f: BinaryIO,
+    path: Path,
+    *,
+    delimiter: str | None = None,
+    skip: int = 0,
+    max_rows: int | None = None,
+    usecols: Sequence[int] | None = None,
+    comments: str | None = "#",
+) -> np.ndarray:
+    """Numbers of the text from ``f``'s position on, as a float64 table, parsed block by block.
+
+    Memory follows the rows parsed, not the file: reading stops after ``max_rows`` rows.
+
+    Parameters
+    ----------
+    f : binary file
+        Read from its current position.
+    path : Path
+        Named in the errors.
+    delimiter, comments, usecols
+        As :func:`numpy.loadtxt`.
+    skip : int, default=0
+        Lines skipped first (blank and comment lines included).
+    max_rows : int, optional
+        Rows of numbers kept (blank and comment lines not counted); all when None.
+
+    Returns
+    -------
+    ndarray of shape (n_rows, n_columns)
+        ``(0, 0)`` without a row.
+
+    Raises
+    ------
+    ValueError
+        A row that is not numbers, or rows of different widths (from :func:`numpy.loadtxt`).
+    InvalidInputError
+        NUL bytes, or a line longer than :data:`MAX_LINE_BYTES`.
+    """
+    tables: list[np.ndarray] = []
+    left = max_rows
+    for piece in _text_blocks(f, path):
+        n_lines = piece.count("\n") + (not piece.endswith("\n"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(io.StringIO(piece), delimiter=delimiter, comments=comments,
+                               ndmin=2, skiprows=min(skip, n_lines), max_rows=left,
+                               usecols=usecols)
+        skip -= min(skip, n_lines)
+        if table.size:
+            tables.append(table)
+            left = None if left is None else left - len(table)
+        if left == 0:
+            break
+    if len({t.shape[1] for t in tables}) > 1:
+        raise ValueError(f"rows of {sorted({t.shape[1] for t in tables})} columns")
+    return np.concatenate(tables) if tables else np.empty((0, 0))
 
 
 def split_columns(name: str, values: np.ndarray) -> dict[str, np.ndarray]:

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import io
 import struct
-import warnings
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import split_columns
+from ._common import load_text_table, split_columns
 
 _TYPE_CODES = {"F": "f", "I": "i", "U": "u"}
 _MAX_HEADER_BYTES = 1 << 16
@@ -156,15 +154,10 @@ def _read_ascii(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
     data = np.empty(n_points, dtype=dtype)
     if n_points == 0:
         return data
-    text = io.TextIOWrapper(f, encoding="ascii", errors="replace")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(text, max_rows=n_points, ndmin=2, comments="#")
+        table = load_text_table(f, path, max_rows=n_points)
     except ValueError as exc:
         raise _bad(path, f"unreadable PCD ascii data ({exc})") from None
-    finally:
-        text.detach()  # ``f`` stays open: its ``with`` closes it
     if len(table) < n_points:
         raise _bad(path, f"truncated PCD: {len(table)} of {n_points} points")
     if table.shape[1] != width:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -14,7 +13,7 @@ from .._atomic import atomic_path
 from .._version import __version__
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import output_columns
+from ._common import load_text_table, output_columns
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -126,16 +125,11 @@ def _ascii_vertices(path: Path, f: BinaryIO, skip: int, dtype: np.dtype, n_point
     data = np.empty(n_points, dtype=dtype)
     if n_points == 0:
         return data
-    text = io.TextIOWrapper(f, encoding="ascii", errors="replace")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(text, skiprows=skip, max_rows=n_points, ndmin=2, comments=None,
-                               usecols=range(len(dtype.names)))
+        table = load_text_table(f, path, skip=skip, max_rows=n_points, comments=None,
+                                usecols=range(len(dtype.names)))
     except ValueError as exc:
         raise _bad(path, f"unreadable PLY vertex data ({exc})") from None
-    finally:
-        text.detach()  # ``f`` stays open: its ``with`` closes it
     if len(table) < n_points:
         raise _bad(path, f"truncated PLY: {len(table)} of {n_points} vertices")
     with np.errstate(invalid="ignore", over="ignore"):  # the declared types, as a binary file

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import io
 import math
 import tokenize
-import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -15,12 +13,9 @@ import numpy as np
 from .._atomic import atomic_path
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import output_columns, split_columns
+from ._common import MAX_LINE_BYTES, line_too_long, load_text_table, output_columns, split_columns
 
 _INT_EXACT = 2.0**53
-#: Bytes of text parsed at a time, and the longest line accepted.
-_BLOCK_BYTES = 1 << 24
-_MAX_LINE_BYTES = 1 << 20
 #: What ``numpy.lib.format`` raises on a garbled .npy header.
 _NPY_HEADER_ERRORS = (ValueError, SyntaxError, tokenize.TokenError, TypeError, OverflowError,
                       RecursionError)
@@ -52,63 +47,20 @@ def _xyz_and_rest(
     return xyz, attributes
 
 
-def _too_long(path: Path) -> InvalidInputError:
-    return InvalidInputError(
-        f"{path}: a line longer than {_MAX_LINE_BYTES} bytes; not a text point file (one point "
-        "per line)"
-    )
-
-
 def _first_line(path: Path) -> tuple[str, int]:
     """The first line that is data or a header, and its number (``("", 0)`` if none).
 
     A ``#`` line is a comment unless it names x, y and z (then it is the header).
     """
     with path.open("rb") as f:
-        for number, raw in enumerate(iter(lambda: f.readline(_MAX_LINE_BYTES + 1), b""), 1):
-            if len(raw) > _MAX_LINE_BYTES:
-                raise _too_long(path)
+        for number, raw in enumerate(iter(lambda: f.readline(MAX_LINE_BYTES + 1), b""), 1):
+            if len(raw) > MAX_LINE_BYTES:
+                raise line_too_long(path)
             text = raw.decode("utf-8", errors="replace").strip()
             words = {t.lower() for t in text.lstrip("/#").replace(",", " ").replace(";", " ").split()}
             if text and (not text.startswith("#") or {"x", "y", "z"} <= words):
                 return text, number
     return "", 0
-
-
-def _text_blocks(path: Path) -> Iterator[str]:
-    """The file's text in pieces of about :data:`_BLOCK_BYTES`, each ending at a line break, so
-    memory follows the parsed numbers, not the file."""
-    rest = b""
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(_BLOCK_BYTES), b""):
-            if b"\0" in block:
-                raise InvalidInputError(f"{path}: holds NUL bytes; not a text point file")
-            data = rest + block
-            cut = data.rfind(b"\n") + 1
-            rest = data[cut:]
-            if len(rest) > _MAX_LINE_BYTES:
-                raise _too_long(path)
-            if cut:
-                yield data[:cut].decode("utf-8", errors="replace")
-    if rest:
-        yield rest.decode("utf-8", errors="replace")
-
-
-def _load_table(path: Path, delimiter: str | None, skip: int) -> np.ndarray:
-    """The numbers of the file after ``skip`` lines, parsed block by block (``#`` comments)."""
-    tables = []
-    for piece in _text_blocks(path):
-        n_lines = piece.count("\n") + (not piece.endswith("\n"))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(io.StringIO(piece), delimiter=delimiter, comments="#", ndmin=2,
-                               skiprows=min(skip, n_lines))
-        skip -= min(skip, n_lines)
-        if table.size:
-            tables.append(table)
-    if len({t.shape[1] for t in tables}) > 1:
-        raise ValueError(f"rows of {sorted({t.shape[1] for t in tables})} columns")
-    return np.concatenate(tables) if tables else np.empty((0, 0))
 
 
 def _too_few(path: Path, n_columns: int) -> InvalidInputError:
@@ -130,7 +82,8 @@ def read_text(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     tokens = [t.strip() for t in first.lstrip("/#").split(delimiter)] if first else []
     names = None if all(_is_number(t) for t in tokens) else tokens
     try:
-        table = _load_table(path, delimiter, n_skip if names else 0)
+        with path.open("rb") as f:
+            table = load_text_table(f, path, delimiter=delimiter, skip=n_skip if names else 0)
     except ValueError as exc:
         raise InvalidInputError(
             f"{path}: unreadable text point data ({exc}); use one header line and numbers"
