@@ -12,6 +12,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from .._typing import FloatArray
+from .._validation import MAX_COORDINATE_M
 from ..cloud import PointCloud
 from ..errors import InvalidInputError
 
@@ -76,13 +77,33 @@ def check_not_empty(n_points: int, path: Path) -> None:
 
 
 def check_finite(xyz: np.ndarray, path: Path) -> None:
-    """Refuse NaN or infinite coordinates, saying how many points and what to do."""
+    """Refuse NaN or infinite coordinates, saying how many points and what to do, and
+    coordinates beyond :data:`~macif._validation.MAX_COORDINATE_M` (where shifting them to the
+    local origin, or a fit, overflows)."""
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         raise InvalidInputError(
             f"{path}: {int(bad.sum())} of {len(xyz)} points have NaN or infinite coordinates; "
             "drop them (e.g. pcl::removeNaNFromPointCloud, or filter the rows) and re-export"
         )
+    peak = float(np.abs(xyz).max()) if xyz.size else 0.0
+    if peak > MAX_COORDINATE_M:
+        raise InvalidInputError(
+            f"{path}: coordinates up to {peak:.3g} m, beyond the {MAX_COORDINATE_M:.3g} m macif "
+            "accepts; check the file's units, scale and offsets"
+        )
+
+
+def stack_xyz(columns: Sequence[np.ndarray]) -> FloatArray:
+    """The x, y, z columns as one float64 ``(n, 3)`` array; a signalling NaN (a float32 bit
+    pattern that warns when widened) becomes a NaN, which :func:`check_finite` refuses."""
+    with np.errstate(invalid="ignore"):
+        return np.column_stack([np.asarray(c, dtype=np.float64) for c in columns])
+
+
+def one_line(exc: BaseException | str) -> str:
+    """``exc``'s text on one line (whitespace runs collapsed), for an error message."""
+    return " ".join(str(exc).split())
 
 
 def line_too_long(path: Path) -> InvalidInputError:

@@ -98,9 +98,9 @@ def _local_xyz(chunk: laspy.ScaleAwarePointRecord, header: laspy.LasHeader) -> n
     local offset), metres."""
     shift = np.asarray(header.offsets, dtype=np.float64) - _header_offset(header)
     scales = np.asarray(header.scales, dtype=np.float64)
-    return np.column_stack(
-        [np.asarray(chunk[d], dtype=np.float64) * scales[i] + shift[i] for i, d in enumerate("XYZ")]
-    )
+    with np.errstate(over="ignore", invalid="ignore"):  # extreme scales: check_finite refuses
+        return np.column_stack([np.asarray(chunk[d], dtype=np.float64) * scales[i] + shift[i]
+                                for i, d in enumerate("XYZ")])
 
 
 def _chunks(

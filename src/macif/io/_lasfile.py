@@ -15,7 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import lazrs
+
+from .._validation import MAX_COORDINATE_M
 from ..errors import InvalidInputError, UnsupportedFormatError
+from ._common import one_line
 
 #: Size of a point record without extra bytes, bytes, by point format 0-10 (ASPRS LAS 1.4 R15).
 _RECORD_SIZES = (20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67)
@@ -29,6 +33,9 @@ _EXTRA_BYTES_RECORD = 192
 #: LAZ compressors lazrs decompresses: point-wise chunked (2) and layered chunked (3).
 _CHUNKED_COMPRESSORS = (2, 3)
 _VARIABLE_CHUNK_SIZE = 0xFFFFFFFF
+#: Largest decompressed LAZ chunk accepted, bytes: lazrs allocates a whole chunk's points at once.
+#: LASzip writes 50 000 points a chunk (3.4 MB at 67 bytes a point); this allows 75x that.
+MAX_CHUNK_BYTES = 1 << 28
 
 
 @dataclass(frozen=True)
@@ -51,7 +58,9 @@ class _Header:
 
 def corrupt_las(path: Path, problem: object) -> InvalidInputError:
     """The error of a broken LAS/LAZ file: the file, the ``problem``, the fix."""
-    return InvalidInputError(f"{path}: corrupt or truncated LAS/LAZ ({problem}); re-export it")
+    return InvalidInputError(
+        f"{path}: corrupt or truncated LAS/LAZ ({one_line(problem)}); re-export it"
+    )
 
 
 def _read_exact(f: BinaryIO, offset: int, size: int, path: Path, what: str) -> bytes:
@@ -87,8 +96,11 @@ def _check_header(h: _Header, path: Path, file_size: int) -> None:
     if not _HEADER_SIZES[h.minor] <= h.header_size <= h.point_offset <= file_size:
         raise corrupt_las(path, f"header size {h.header_size} and point-data offset "
                              f"{h.point_offset} do not fit a {file_size}-byte LAS 1.{h.minor} file")
-    if not all(math.isfinite(v) for v in (*h.scales, *h.offsets, *h.bounds)):
-        raise corrupt_las(path, "the header's scales, offsets or bounds are not finite numbers")
+    if not all(math.isfinite(v) for v in (*h.scales, *h.offsets, *h.bounds)) or max(
+        abs(v) for v in h.bounds
+    ) > MAX_COORDINATE_M:
+        raise corrupt_las(path, "the header's scales, offsets or bounds are not finite, or the "
+                                f"bounds exceed {MAX_COORDINATE_M:.3g} m")
     if any(s == 0 for s in h.scales):
         raise corrupt_las(path, f"coordinate scale {list(h.scales)} holds 0 (every point would "
                              "fall on one spot)")
@@ -169,6 +181,21 @@ def _check_laz(f: BinaryIO, payload: bytes | None, h: _Header, path: Path,
     if chunk_size != _VARIABLE_CHUNK_SIZE and n_chunks * chunk_size < h.point_count:
         raise corrupt_las(path, f"{n_chunks} chunks of {chunk_size} points cannot hold the "
                              f"{h.point_count} points the header declares")
+    # The entries are arithmetic coded: lazrs decodes them (its allocation is now bounded by
+    # the count checked above); its decompressors then allocate each chunk's byte count.
+    f.seek(h.point_offset)
+    try:
+        entries = lazrs.read_chunk_table(f, lazrs.LazVlr(payload))
+    except (lazrs.LazrsError, OSError, ValueError) as exc:
+        raise corrupt_las(path, f"unreadable chunk table ({one_line(exc)})") from None
+    n_bytes = sum(size for _, size in entries)
+    if n_bytes > table - h.point_offset - 8 or min(size for _, size in entries) < 1:
+        raise corrupt_las(path, f"chunk table claims {n_bytes} bytes of chunks, "
+                             f"{table - h.point_offset - 8} lie before it")
+    largest = chunk_size if chunk_size != _VARIABLE_CHUNK_SIZE else max(n for n, _ in entries)
+    if largest * h.record_length > MAX_CHUNK_BYTES:
+        raise corrupt_las(path, f"a chunk of {largest} points of {h.record_length} bytes, "
+                             f"beyond the {MAX_CHUNK_BYTES} bytes accepted")
 
 
 def check_las_structure(path: Path) -> None:

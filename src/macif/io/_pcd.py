@@ -9,7 +9,7 @@ from typing import BinaryIO
 import numpy as np
 
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import load_text_table, split_columns
+from ._common import load_text_table, one_line, split_columns, stack_xyz
 
 _TYPE_CODES = {"F": "f", "I": "i", "U": "u"}
 _MAX_HEADER_BYTES = 1 << 16
@@ -136,7 +136,7 @@ def read_pcd(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             raise UnsupportedFormatError(
                 f"{path}: PCD DATA {kind!r} is not supported (ascii, binary, binary_compressed)"
             )
-    xyz = np.column_stack([data[c].astype(np.float64) for c in "xyz"])
+    xyz = stack_xyz([data[c] for c in "xyz"])
     attributes: dict[str, np.ndarray] = {}
     for name in dtype.names:
         if name not in "xyz" and not name.startswith("_"):
@@ -157,7 +157,7 @@ def _read_ascii(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
     try:
         table = load_text_table(f, path, max_rows=n_points)
     except ValueError as exc:
-        raise _bad(path, f"unreadable PCD ascii data ({exc})") from None
+        raise _bad(path, f"unreadable PCD ascii data ({one_line(exc)})") from None
     if len(table) < n_points:
         raise _bad(path, f"truncated PCD: {len(table)} of {n_points} points")
     if table.shape[1] != width:
@@ -177,7 +177,7 @@ def _read_compressed(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
     try:
         compressed, size = struct.unpack("<II", f.read(8))
     except struct.error as exc:
-        raise _bad(path, f"truncated PCD binary_compressed data ({exc})") from None
+        raise _bad(path, f"truncated PCD binary_compressed data ({one_line(exc)})") from None
     if size != n_points * dtype.itemsize or compressed > n_bytes - 8 or (
         size > _LZF_MAX_RATIO * compressed
     ):
@@ -186,7 +186,7 @@ def _read_compressed(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
     try:
         plain = lzf_decompress(f.read(compressed), size)
     except (ValueError, IndexError) as exc:
-        raise _bad(path, f"corrupt PCD binary_compressed data ({exc})") from None
+        raise _bad(path, f"corrupt PCD binary_compressed data ({one_line(exc)})") from None
     data = np.empty(n_points, dtype=dtype)
     pos = 0
     for name in dtype.names:

@@ -13,7 +13,7 @@ from .._atomic import atomic_path
 from .._version import __version__
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import load_text_table, output_columns
+from ._common import load_text_table, one_line, output_columns, stack_xyz
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -106,7 +106,7 @@ def read_ply(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             skip = sum(e[1] * np.dtype([(p, order + t) for p, t in e[2]]).itemsize
                        for e in elements[:index])
             data = _binary_vertices(path, f, skip, dtype, n_points, n_bytes)
-    xyz = np.column_stack([data[lower[c]].astype(np.float64) for c in "xyz"])
+    xyz = stack_xyz([data[lower[c]] for c in "xyz"])
     coords = {lower[c] for c in "xyz"}
     attributes = {
         name: data[name].astype(data.dtype[name].newbyteorder("="))
@@ -129,7 +129,7 @@ def _ascii_vertices(path: Path, f: BinaryIO, skip: int, dtype: np.dtype, n_point
         table = load_text_table(f, path, skip=skip, max_rows=n_points, comments=None,
                                 usecols=range(len(dtype.names)))
     except ValueError as exc:
-        raise _bad(path, f"unreadable PLY vertex data ({exc})") from None
+        raise _bad(path, f"unreadable PLY vertex data ({one_line(exc)})") from None
     if len(table) < n_points:
         raise _bad(path, f"truncated PLY: {len(table)} of {n_points} vertices")
     with np.errstate(invalid="ignore", over="ignore"):  # the declared types, as a binary file

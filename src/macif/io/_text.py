@@ -13,7 +13,15 @@ import numpy as np
 from .._atomic import atomic_path
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import MAX_LINE_BYTES, line_too_long, load_text_table, output_columns, split_columns
+from ._common import (
+    MAX_LINE_BYTES,
+    line_too_long,
+    load_text_table,
+    one_line,
+    output_columns,
+    split_columns,
+    stack_xyz,
+)
 
 _INT_EXACT = 2.0**53
 #: What ``numpy.lib.format`` raises on a garbled .npy header.
@@ -39,7 +47,7 @@ def _xyz_and_rest(
             f"{path}: no x, y, z columns among {names}; name them x, y, z (or drop the header)"
         )
     picked = [lower[c] for c in "xyz"]
-    xyz = np.column_stack([np.asarray(columns[i], dtype=np.float64) for i in picked])
+    xyz = stack_xyz([columns[i] for i in picked])
     attributes: dict[str, np.ndarray] = {}
     for i, name in enumerate(names):
         if i not in picked:
@@ -86,7 +94,8 @@ def read_text(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             table = load_text_table(f, path, delimiter=delimiter, skip=n_skip if names else 0)
     except ValueError as exc:
         raise InvalidInputError(
-            f"{path}: unreadable text point data ({exc}); use one header line and numbers"
+            f"{path}: unreadable text point data ({one_line(exc)}); use one header line and "
+            "numbers"
         ) from None
     if table.size == 0:
         return np.empty((0, 3)), {}
@@ -136,7 +145,7 @@ def _npy_array(path: Path) -> np.ndarray:
             shape, fortran_order, dtype = read_header(f)
         except _NPY_HEADER_ERRORS as exc:
             raise InvalidInputError(
-                f"{path}: corrupt or unreadable .npy header ({exc}); re-save it"
+                f"{path}: corrupt or unreadable .npy header ({one_line(exc)}); re-save it"
             ) from None
         if dtype.subdtype is not None:  # a sub-array dtype adds axes to the array
             dtype, sub_shape = dtype.subdtype
