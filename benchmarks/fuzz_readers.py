@@ -356,7 +356,8 @@ def _set_keyword(marker: bytes, keywords: tuple[bytes, ...], values: tuple[str, 
     def setter(data: bytes, rng: random.Random) -> bytes:
         lines, body = _split_header(data, marker)
         key = rng.choice(keywords)
-        hits = [i for i, ln in enumerate(lines) if ln.split()[:1] == [key] and len(ln.split()) > 1]
+        hits = [i for i, ln in enumerate(lines)
+                if ln.split()[:1] == [key] and len(ln.split()) > 1]
         if not hits:
             return data
         i = rng.choice(hits)
@@ -577,6 +578,7 @@ def handmade_cases(bases: dict[str, bytes]) -> dict[str, tuple[str, bytes, int]]
                                   "DATA binary_compressed\n").encode()
                          + struct.pack("<II", 8, 1_200_000_000) + bytes([0, 1, 0xE0, 0xFF, 0]), 0),
         "xyz_sparse_4GiB": (".xyz", b"1 2 3\n4 5 6\n", SPARSE_BYTES),
+        "xyz_long_line": (".xyz", b"1 2 3 " * 200_000, 0),
         "csv_sparse_4GiB": (".csv", b"x,y,z\n", SPARSE_BYTES),
         "ply_ascii_sparse_4GiB": (".ply", b"ply\nformat ascii 1.0\nelement vertex 100000000\n"
                                   + _XYZ_PROPS.encode() + b"end_header\n", SPARSE_BYTES),
@@ -671,6 +673,7 @@ def _run_batch(ids: list[int], args: argparse.Namespace, corpus: Path,
                results: dict[int, tuple[str, str]]) -> None:
     """Read ``ids`` in child processes; a child that dies or hangs is replaced."""
     pending = list(ids)
+    stalls = 0
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
                PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[1] / "src"),
                                            os.environ.get("PYTHONPATH", "")]))
@@ -693,8 +696,12 @@ def _run_batch(ids: list[int], args: argparse.Namespace, corpus: Path,
                 if not sel.select(timeout=max(0.0, deadline - time.monotonic())):
                     proc.kill()
                     proc.wait()
-                    if current is None:
-                        raise RuntimeError("a fuzz child hung before reading")
+                    if current is None:  # stuck between reads (a loaded machine): restart
+                        stalls += 1
+                        if stalls > 2:
+                            raise RuntimeError("fuzz children stall outside a read: "
+                                               + log.read_text()[-2000:])
+                        break
                     results[current] = ("hang", f"no answer in {args.timeout} s")
                     pending.remove(current)
                     break
@@ -718,6 +725,7 @@ def _run_batch(ids: list[int], args: argparse.Namespace, corpus: Path,
                     pending.remove(int(i_text))
                     current = None
             sel.close()
+            proc.stdout.close()
 
 
 def _batches(n: int, size: int) -> Iterator[list[int]]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 import logging
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -136,6 +136,7 @@ def _text_blocks(f: BinaryIO, path: Path) -> Iterator[str]:
 def load_text_table(
     f: BinaryIO,
     path: Path,
+    unreadable: Callable[[str], InvalidInputError],
     *,
     delimiter: str | None = None,
     skip: int = 0,
@@ -153,6 +154,8 @@ def load_text_table(
         Read from its current position.
     path : Path
         Named in the errors.
+    unreadable : callable
+        The error of rows that are not numbers, from the problem's text.
     delimiter, comments, usecols
         As :func:`numpy.loadtxt`.
     skip : int, default=0
@@ -167,20 +170,22 @@ def load_text_table(
 
     Raises
     ------
-    ValueError
-        A row that is not numbers, or rows of different widths (from :func:`numpy.loadtxt`).
     InvalidInputError
-        NUL bytes, or a line longer than :data:`MAX_LINE_BYTES`.
+        ``unreadable(problem)`` for a row that is not numbers or rows of different widths; NUL
+        bytes, or a line longer than :data:`MAX_LINE_BYTES`.
     """
     tables: list[np.ndarray] = []
     left = max_rows
     for piece in _text_blocks(f, path):
         n_lines = piece.count("\n") + (not piece.endswith("\n"))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(io.StringIO(piece), delimiter=delimiter, comments=comments,
-                               ndmin=2, skiprows=min(skip, n_lines), max_rows=left,
-                               usecols=usecols)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+                table = np.loadtxt(io.StringIO(piece), delimiter=delimiter, comments=comments,
+                                   ndmin=2, skiprows=min(skip, n_lines), max_rows=left,
+                                   usecols=usecols)
+        except ValueError as exc:
+            raise unreadable(one_line(exc)) from None
         skip -= min(skip, n_lines)
         if table.size:
             tables.append(table)
@@ -188,7 +193,7 @@ def load_text_table(
         if left == 0:
             break
     if len({t.shape[1] for t in tables}) > 1:
-        raise ValueError(f"rows of {sorted({t.shape[1] for t in tables})} columns")
+        raise unreadable(f"rows of {sorted({t.shape[1] for t in tables})} columns")
     return np.concatenate(tables) if tables else np.empty((0, 0))
 
 

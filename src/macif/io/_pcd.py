@@ -154,10 +154,9 @@ def _read_ascii(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
     data = np.empty(n_points, dtype=dtype)
     if n_points == 0:
         return data
-    try:
-        table = load_text_table(f, path, max_rows=n_points)
-    except ValueError as exc:
-        raise _bad(path, f"unreadable PCD ascii data ({one_line(exc)})") from None
+    table = load_text_table(
+        f, path, lambda problem: _bad(path, f"unreadable PCD ascii data ({problem})"),
+        max_rows=n_points)
     if len(table) < n_points:
         raise _bad(path, f"truncated PCD: {len(table)} of {n_points} points")
     if table.shape[1] != width:

@@ -13,7 +13,7 @@ from .._atomic import atomic_path
 from .._version import __version__
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import load_text_table, one_line, output_columns, stack_xyz
+from ._common import load_text_table, output_columns, stack_xyz
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -125,11 +125,9 @@ def _ascii_vertices(path: Path, f: BinaryIO, skip: int, dtype: np.dtype, n_point
     data = np.empty(n_points, dtype=dtype)
     if n_points == 0:
         return data
-    try:
-        table = load_text_table(f, path, skip=skip, max_rows=n_points, comments=None,
-                                usecols=range(len(dtype.names)))
-    except ValueError as exc:
-        raise _bad(path, f"unreadable PLY vertex data ({one_line(exc)})") from None
+    table = load_text_table(
+        f, path, lambda problem: _bad(path, f"unreadable PLY vertex data ({problem})"),
+        skip=skip, max_rows=n_points, comments=None, usecols=range(len(dtype.names)))
     if len(table) < n_points:
         raise _bad(path, f"truncated PLY: {len(table)} of {n_points} vertices")
     with np.errstate(invalid="ignore", over="ignore"):  # the declared types, as a binary file

@@ -89,14 +89,12 @@ def read_text(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     delimiter = next((d for d in (",", ";", "\t") if d in first), None)
     tokens = [t.strip() for t in first.lstrip("/#").split(delimiter)] if first else []
     names = None if all(_is_number(t) for t in tokens) else tokens
-    try:
-        with path.open("rb") as f:
-            table = load_text_table(f, path, delimiter=delimiter, skip=n_skip if names else 0)
-    except ValueError as exc:
-        raise InvalidInputError(
-            f"{path}: unreadable text point data ({one_line(exc)}); use one header line and "
-            "numbers"
-        ) from None
+    with path.open("rb") as f:
+        table = load_text_table(
+            f, path, lambda problem: InvalidInputError(
+                f"{path}: unreadable text point data ({problem}); use one header line and "
+                "numbers"),
+            delimiter=delimiter, skip=n_skip if names else 0)
     if table.size == 0:
         return np.empty((0, 3)), {}
     if names is not None and len(names) != table.shape[1]:
