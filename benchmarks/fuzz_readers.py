@@ -235,7 +235,7 @@ def byte_boundary(data: bytes, rng: random.Random) -> bytes:
 
 def truncate(data: bytes, rng: random.Random) -> bytes:
     """Cut the file at a random length (often inside the header)."""
-    return data[: rng.randrange(min(len(data), 600) if rng.random() < 0.5 else max(len(data), 1))]
+    return data[: rng.randrange(max(1, min(len(data), 600) if rng.random() < 0.5 else len(data)))]
 
 
 def extend(data: bytes, rng: random.Random) -> bytes:
@@ -314,6 +314,17 @@ def las_field(data: bytes, rng: random.Random) -> bytes:
     pos, width = rng.choice(las_fields(data))
     return _put_int(data, pos, width, rng.choice(_INT_BOUNDS) if rng.random() < 0.8
                     else rng.getrandbits(8 * width))
+
+
+def laz_chunk_start(data: bytes, rng: random.Random) -> bytes:
+    """A 4-byte integer near the first LAZ chunk's start (its point count, first point and
+    layer sizes) set to a boundary value."""
+    try:
+        point_offset, _, _, record_length = struct.unpack_from("<IIBH", data, 96)
+    except struct.error:
+        return data
+    pos = point_offset + 8 + rng.randrange(8 + record_length + 4 * 24)
+    return _put_int(data, pos, 4, rng.choice(_INT_BOUNDS))
 
 
 def las_double(data: bytes, rng: random.Random) -> bytes:
@@ -453,7 +464,7 @@ def _replace_value(text: str, key: str, value: str) -> str:
 
 TARGETED: dict[str, tuple[Mutator, ...]] = {
     "las": (las_field, las_field, las_double),
-    "laz": (las_field, las_field, las_double),
+    "laz": (las_field, las_field, las_double, laz_chunk_start, laz_chunk_start),
     "ply": (ply_lines, ply_counts, ply_types),
     "pcd": (pcd_lines, pcd_counts, pcd_types, text_rows),
     "npy": (npy_header,),
@@ -529,6 +540,9 @@ def handmade_cases(bases: dict[str, bytes]) -> dict[str, tuple[str, bytes, int]]
             laz, struct.unpack_from("<I", laz, 96)[0], 8, 2**40), 0),
         "laz_chunk_size_0": (".laz", _put_int(
             laz, _vlr_body(laz, b"laszip encoded", 22204) + 12, 4, 0), 0),
+        "laz_layer_size_4GB": (".laz", _put_int(
+            laz14, struct.unpack_from("<I", laz14, 96)[0] + 8
+            + struct.unpack_from("<H", laz14, 105)[0] + 4, 4, 2**32 - 1), 0),
         "las_vlr_count_hang": (".las", _put_int(las_extra, 100, 4, 2**32 - 1), 0),
         "laz_vlr_count_hang": (".laz", _put_int(laz, 100, 4, 2**32 - 1), 0),
         "las_creation_date_overflow": (".las", _las_set(las, [(90, 2, 0xFFFF), (92, 2, 9999)]), 0),

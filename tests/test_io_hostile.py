@@ -101,12 +101,14 @@ def test_mutated_laz_in_child_processes(corpus: Path) -> None:
     ("laz_chunk_table_offset_past_end", r"chunk table offset 1099511627776 lies outside"),
     ("laz_chunk_size_0", r"chunk size 0"),
     ("laz_vlr_count_hang", r"declares 4294967295 VLRs"),
+    ("laz_layer_size_4GB", r"chunk 1 claims layers of 42949\d+ bytes in \d+ bytes"),
 ])
 def test_laz_rejected_before_lazrs(
     name: str, pattern: str, cases: dict[str, tuple[str, bytes, int]], tmp_path: Path
 ) -> None:
-    """Corrupt LAZ chunk tables and VLRs (lazrs aborted on a 3-68 GB table) are refused by the
-    structure check, which reads the file's bytes and never calls a decompressor."""
+    """Corrupt LAZ chunk tables, layers and VLRs (lazrs aborted allocating 3-68 GB) are refused
+    by the structure check, which reads the file's bytes and builds no decompressor (it calls
+    lazrs's chunk-table reader only once the table's entry count fits the file)."""
     path = tmp_path / f"{name}.laz"
     path.write_bytes(cases[name][1])
     with pytest.raises(InvalidInputError, match=pattern):
@@ -190,7 +192,7 @@ def test_laz_chunk_table_abort_case_in_a_child(cases: dict[str, tuple[str, bytes
                                                corpus: Path) -> None:
     """The 68 GB chunk table read end to end, in a child capped at 3 GB: a clean error."""
     ids = [i for i, (name, _) in enumerate(fuzz.Cases(corpus, 0).handmade)
-           if name.startswith("laz_chunk_table")]
+           if name.startswith(("laz_chunk_table", "laz_layer"))]
     results: dict[int, tuple[str, str]] = {}
     fuzz._run_batch(ids, argparse.Namespace(seed=0, timeout=60.0), corpus, results)
     assert {r[0] for r in results.values()} == {"clean_error"} and len(results) == len(ids)

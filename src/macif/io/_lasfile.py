@@ -33,6 +33,11 @@ _EXTRA_BYTES_RECORD = 192
 #: LAZ compressors lazrs decompresses: point-wise chunked (2) and layered chunked (3).
 _CHUNKED_COMPRESSORS = (2, 3)
 _VARIABLE_CHUNK_SIZE = 0xFFFFFFFF
+_LAYERED = 3
+#: Layers of the LAS 1.4 LASzip items: point (10), RGB (11), RGB + NIR (12), wave packet (13);
+#: extra bytes (14) have one layer per byte.
+_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+_BYTE14 = 14
 #: Largest decompressed LAZ chunk accepted, bytes: lazrs allocates a whole chunk's points at once.
 #: LASzip writes 50 000 points a chunk (3.4 MB at 67 bytes a point); this allows 75x that.
 MAX_CHUNK_BYTES = 1 << 28
@@ -160,8 +165,9 @@ def _check_laz(f: BinaryIO, payload: bytes | None, h: _Header, path: Path,
         raise corrupt_las(path, f"LASzip VLR of {len(payload)} bytes for {n_items} items")
     if compressor not in _CHUNKED_COMPRESSORS or chunk_size == 0:
         raise corrupt_las(path, f"LASzip compressor {compressor} with chunk size {chunk_size}")
-    item_bytes = sum(_LASZIP_ITEM.unpack_from(payload, _LASZIP_VLR.size + i * 6)[1]
-                     for i in range(n_items))
+    items = [_LASZIP_ITEM.unpack_from(payload, _LASZIP_VLR.size + i * _LASZIP_ITEM.size)
+             for i in range(n_items)]
+    item_bytes = sum(size for _, size, _ in items)
     if item_bytes != h.record_length:
         raise corrupt_las(path, f"LASzip items of {item_bytes} bytes for {h.record_length}-byte "
                              "point records")
@@ -196,6 +202,27 @@ def _check_laz(f: BinaryIO, payload: bytes | None, h: _Header, path: Path,
     if largest * h.record_length > MAX_CHUNK_BYTES:
         raise corrupt_las(path, f"a chunk of {largest} points of {h.record_length} bytes, "
                              f"beyond the {MAX_CHUNK_BYTES} bytes accepted")
+    if compressor == _LAYERED:
+        _check_layers(f, h, items, entries, path)
+
+
+def _check_layers(f: BinaryIO, h: _Header, items: list[tuple[int, int, int]],
+                  entries: list[tuple[int, int]], path: Path) -> None:
+    """Each layered chunk's layer sizes (lazrs allocates each) against the chunk's bytes.
+
+    A layered chunk holds its first point raw, its point count (u32), one u32 size per layer of
+    every item, then the layers.
+    """
+    n_layers = sum(_LAYERS.get(kind, size if kind == _BYTE14 else 0) for kind, size, _ in items)
+    head = h.record_length + 4 + 4 * n_layers
+    pos = h.point_offset + 8
+    for i, (_, size) in enumerate(entries):
+        raw = _read_exact(f, pos, head, path, f"chunk {i + 1}'s layer sizes")
+        layers = struct.unpack_from(f"<{n_layers}I", raw, h.record_length + 4)
+        if head + sum(layers) > size:
+            raise corrupt_las(path, f"chunk {i + 1} claims layers of {sum(layers)} bytes in "
+                                    f"{size} bytes")
+        pos += size
 
 
 def check_las_structure(path: Path) -> None:
