@@ -549,6 +549,9 @@ def handmade_cases(bases: dict[str, bytes]) -> dict[str, tuple[str, bytes, int]]
         "las_point_offset_4GB": (".las", _put_int(las, 96, 4, 2**32 - 1), 0),
         "las_zero_sized_extra_dim": (".las", _extra_bytes_type(las_extra, 0, 0), 0),
         "las_scale_0": (".las", _put_double(las, 131, 0.0), 0),
+        "las_extra_dim_scale_0": (".las", _put_double(_put_int(
+            las_extra, _vlr_body(las_extra, b"LASF_Spec", 4) + 3, 1, 8),
+            _vlr_body(las_extra, b"LASF_Spec", 4) + 112, 0.0), 0),
         "las_point_count_huge": (".las", _put_int(las, 107, 4, 2**32 - 1), 0),
         "las14_point_count_huge": (".las", _put_int(las_extra, 247, 8, 2**63), 0),
         "las_evlr_count_hang": (".las", _las_set(las_extra, [(235, 8, 375), (243, 4, 2**32 - 1)]),

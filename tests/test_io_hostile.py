@@ -133,6 +133,7 @@ def test_laz_chunk_entries_checked(bases: dict[str, bytes], tmp_path: Path) -> N
     ("las_zero_sized_extra_dim", InvalidInputError, r"extra dimension 1 has data type 0 with "
                                                     r"size 0"),
     ("las_scale_0", InvalidInputError, r"coordinate scale \[0\.0, 0\.001, 0\.001\] holds 0"),
+    ("las_extra_dim_scale_0", InvalidInputError, r"extra dimension 1 has scale 0\.0"),
     ("las_point_count_huge", InvalidInputError, r"4294967295 points of 20 bytes declared"),
     ("las14_point_count_huge", InvalidInputError, r"9223372036854775808 points of \d+ bytes"),
     ("npy_token_error", InvalidInputError, r"corrupt or unreadable \.npy header"),

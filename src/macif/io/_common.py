@@ -95,9 +95,10 @@ def check_finite(xyz: np.ndarray, path: Path) -> None:
 
 
 def stack_xyz(columns: Sequence[np.ndarray]) -> FloatArray:
-    """The x, y, z columns as one float64 ``(n, 3)`` array; a signalling NaN (a float32 bit
-    pattern that warns when widened) becomes a NaN, which :func:`check_finite` refuses."""
-    with np.errstate(invalid="ignore"):
+    """The x, y, z columns as one float64 ``(n, 3)`` array, without numpy's cast warnings: a
+    signalling float32 NaN becomes a NaN, a float128 beyond float64 an infinity, both of which
+    :func:`check_finite` refuses."""
+    with np.errstate(invalid="ignore", over="ignore"):
         return np.column_stack([np.asarray(c, dtype=np.float64) for c in columns])
 
 

@@ -157,7 +157,8 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
             mask = None if win is None else in_window(xyz, offset, win)
             xyz_parts.append(xyz if mask is None else xyz[mask])
             for name in names:
-                values = np.asarray(chunk[name])
+                with np.errstate(invalid="ignore", over="ignore"):  # laspy's extra-dim scaling
+                    values = np.asarray(chunk[name])
                 attr_parts[name].append(values if mask is None else values[mask])
 
         overlaps = win is None or (

@@ -30,6 +30,9 @@ _EVLR_HEADER = struct.Struct("<H16sHQ32s")
 _LASZIP_VLR = struct.Struct("<HHBBHIIqqH")  # the fixed part of the "laszip encoder" VLR
 _LASZIP_ITEM = struct.Struct("<HHH")  # item type, size, version
 _EXTRA_BYTES_RECORD = 192
+#: Offset of the first scale in an extra-bytes descriptor, and the option bit that applies it.
+_EXTRA_SCALE = 112
+_EXTRA_SCALE_BIT = 8
 #: LAZ compressors lazrs decompresses: point-wise chunked (2) and layered chunked (3).
 _CHUNKED_COMPRESSORS = (2, 3)
 _VARIABLE_CHUNK_SIZE = 0xFFFFFFFF
@@ -153,6 +156,10 @@ def _check_extra_bytes(payload: bytes, path: Path) -> None:
         if data_type > 30 or (data_type == 0 and options == 0):
             raise corrupt_las(path, f"extra dimension {start // _EXTRA_BYTES_RECORD + 1} has "
                                  f"data type {data_type} with size {options}")
+        scale = struct.unpack_from("<d", payload, start + _EXTRA_SCALE)[0]
+        if data_type and options & _EXTRA_SCALE_BIT and not (math.isfinite(scale) and scale):
+            raise corrupt_las(path, f"extra dimension {start // _EXTRA_BYTES_RECORD + 1} has "
+                                 f"scale {scale} (every value would be the offset)")
 
 
 def _check_laz(f: BinaryIO, payload: bytes | None, h: _Header, path: Path,

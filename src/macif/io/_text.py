@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import tokenize
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -140,7 +141,9 @@ def _npy_array(path: Path) -> np.ndarray:
                 raise ValueError(f"unknown format version {version}")
             read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                            else np.lib.format.read_array_header_2_0)
-            shape, fortran_order, dtype = read_header(f)
+            with warnings.catch_warnings():  # numpy's notice on a Python 2 header
+                warnings.simplefilter("ignore", UserWarning)
+                shape, fortran_order, dtype = read_header(f)
         except _NPY_HEADER_ERRORS as exc:
             raise InvalidInputError(
                 f"{path}: corrupt or unreadable .npy header ({one_line(exc)}); re-save it"
