@@ -1,10 +1,14 @@
-"""Structure checks of a LAS/LAZ file, from its bytes, before laspy or lazrs see it.
+"""Structure checks of a LAS/LAZ file, from its bytes, before laspy reads it or lazrs builds a
+decompressor.
 
 laspy trusts the header's counts and offsets (a VLR count of 2**32 - 1 loops past the end of
-the file; a point-data offset of 2**32 - 1 reads 4 GB), and lazrs allocates the chunk table a
-corrupt LAZ file declares (up to 68 GB, an allocation failure that aborts the process). So every
-count, offset and size that decides a read or an allocation is checked here against the file's
-size first; what passes leaves laspy and lazrs reading at most the file's own bytes.
+the file; a point-data offset of 2**32 - 1 reads 4 GB), and lazrs allocates what a corrupt LAZ
+file declares (a chunk table of up to 68 GB, a chunk of 2**32 - 1 points, a 4 GB layer): an
+allocation failure there aborts the process, which no ``except`` catches. So every count, offset
+and size that decides a read or an allocation is checked here against the file's size first.
+The chunk table's entries are arithmetic coded: lazrs's chunk-table reader decodes them, once
+their count fits the file. What passes allocates at most a few times the file's size, plus one
+chunk of :data:`MAX_CHUNK_BYTES`.
 """
 
 from __future__ import annotations
@@ -101,6 +105,8 @@ def _parse_header(f: BinaryIO, path: Path) -> _Header:
 
 
 def _check_header(h: _Header, path: Path, file_size: int) -> None:
+    """Sizes and offsets within the file, finite non-zero scales, bounds within reach, a point
+    format laspy reads with a record long enough for it."""
     if not _HEADER_SIZES[h.minor] <= h.header_size <= h.point_offset <= file_size:
         raise corrupt_las(path, f"header size {h.header_size} and point-data offset "
                              f"{h.point_offset} do not fit a {file_size}-byte LAS 1.{h.minor} file")
@@ -164,7 +170,8 @@ def _check_extra_bytes(payload: bytes, path: Path) -> None:
 
 def _check_laz(f: BinaryIO, payload: bytes | None, h: _Header, path: Path,
                file_size: int) -> None:
-    """The LASzip VLR and the chunk table's offset and entry count, as lazrs will read them."""
+    """The LASzip VLR, the chunk table's offset, entry count and entries, the largest chunk and
+    (layered files) each chunk's layer sizes: everything lazrs allocates by."""
     if payload is None or len(payload) < _LASZIP_VLR.size:
         raise corrupt_las(path, "compressed points without a valid LASzip VLR")
     compressor, _, _, _, _, _, chunk_size, _, _, n_items = _LASZIP_VLR.unpack_from(payload)
