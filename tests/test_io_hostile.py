@@ -21,6 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import circle_points
+from macif._validation import check_seed
 from macif.errors import InvalidInputError, MacifError, UnsupportedFormatError
 from macif.fit import METHODS, fit_circle
 from macif.io import read_cloud
@@ -225,7 +226,14 @@ def test_bad_seed_is_a_clean_error(seed: object) -> None:
             fit_circle(circle_points(30), method, seed=seed)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("seed", [-1, True, 2.0, "3"])
+def test_check_seed_refuses(seed: object) -> None:
+    with pytest.raises(InvalidInputError, match=r"seed must be an integer >= 0 or None"):
+        check_seed(seed)
+
+
 def test_numpy_integer_seed_is_accepted() -> None:
+    assert check_seed(np.uint8(5)) == 5 and check_seed(None) is None
     a = fit_circle(circle_points(40, sigma_m=0.01), "rht", seed=np.int64(3))
     b = fit_circle(circle_points(40, sigma_m=0.01), "rht", seed=3)
     assert a.radius_m == b.radius_m

@@ -142,8 +142,42 @@ def check_rng(seed: RNGLike, *, name: str = "seed") -> np.random.Generator:
     """
     if seed is None or isinstance(seed, np.random.Generator):
         return np.random.default_rng(seed)
-    if isinstance(seed, numbers.Integral) and not isinstance(seed, (bool, np.bool_)) and seed >= 0:
+    if _is_seed(seed):
         return np.random.default_rng(int(seed))
     raise InvalidInputError(
         f"{name} must be an integer >= 0, a numpy Generator or None, got {seed!r}"
     )
+
+
+def check_seed(seed: Any, *, name: str = "seed") -> int | None:
+    """A seed for :class:`numpy.random.SeedSequence`: a non-negative integer, or None.
+
+    Parameters
+    ----------
+    seed : int or None
+        numpy integers are accepted; bools, negative numbers and other types are not.
+    name : str, default="seed"
+        What the message calls it.
+
+    Returns
+    -------
+    int or None
+
+    Raises
+    ------
+    InvalidInputError
+        Anything else (numpy would raise its own ValueError or TypeError deep inside).
+
+    Examples
+    --------
+    >>> check_seed(np.int64(7))
+    7
+    """
+    if seed is None or _is_seed(seed):
+        return None if seed is None else int(seed)
+    raise InvalidInputError(f"{name} must be an integer >= 0 or None, got {seed!r}")
+
+
+def _is_seed(value: Any) -> bool:
+    return (isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+            and value >= 0)
