@@ -432,7 +432,7 @@ def npy_header(data: bytes, rng: random.Random) -> bytes:
     elif choice == 2:
         text = _replace_value(text, "fortran_order", rng.choice(("True", "False", "1", "None")))
     else:
-        pos = rng.randrange(len(text))
+        pos = rng.randrange(len(text) + 1)
         text = text[:pos] + rng.choice(("(", "[", "'", '"""', "{", "\\", "#")) + text[pos:]
     header = text.encode("latin1")
     if rng.random() < 0.8:  # keep the length field consistent most of the time
@@ -784,7 +784,11 @@ def run(args: argparse.Namespace) -> int:
     for t in threads:
         t.join()
     elapsed = time.monotonic() - started
-    return _report(cases, results, elapsed, args)
+    status = _report(cases, results, elapsed, args)
+    if len(results) < n:
+        print(f"{n - len(results)} inputs not read: a harness error (see above)")
+        return 1
+    return status
 
 
 def _report(cases: Cases, results: dict[int, tuple[str, str]], elapsed: float,
