@@ -432,7 +432,7 @@ def npy_header(data: bytes, rng: random.Random) -> bytes:
     elif choice == 2:
         text = _replace_value(text, "fortran_order", rng.choice(("True", "False", "1", "None")))
     else:
-        pos = rng.randrange(len(text) + 1)
+        pos = rng.randrange(len(text)) if text else 0
         text = text[:pos] + rng.choice(("(", "[", "'", '"""', "{", "\\", "#")) + text[pos:]
     header = text.encode("latin1")
     if rng.random() < 0.8:  # keep the length field consistent most of the time
