@@ -82,7 +82,7 @@ def test_mutated_inputs_keep_the_contract(
 
 
 def test_mutated_laz_in_child_processes(corpus: Path) -> None:
-    """The hand-made cases and 400 mutated inputs (a third of them LAZ) through the harness's
+    """The hand-made cases and 400 mutated inputs (a sixth of them LAZ) through the harness's
     children: an abort, a hang or a MemoryError there fails this test, not the test run."""
     results: dict[int, tuple[str, str]] = {}
     args = argparse.Namespace(seed=5, timeout=60.0)
