@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import tokenize
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -11,10 +13,21 @@ import numpy as np
 
 from .._atomic import atomic_path
 from ..cloud import PointCloud
-from ..errors import InvalidInputError
-from ._common import output_columns, split_columns
+from ..errors import InvalidInputError, UnsupportedFormatError
+from ._common import (
+    MAX_LINE_BYTES,
+    line_too_long,
+    load_text_table,
+    one_line,
+    output_columns,
+    split_columns,
+    stack_xyz,
+)
 
 _INT_EXACT = 2.0**53
+#: What ``numpy.lib.format`` raises on a garbled .npy header.
+_NPY_HEADER_ERRORS = (ValueError, SyntaxError, tokenize.TokenError, TypeError, OverflowError,
+                      RecursionError)
 
 
 def _is_number(token: str) -> bool:
@@ -35,7 +48,7 @@ def _xyz_and_rest(
             f"{path}: no x, y, z columns among {names}; name them x, y, z (or drop the header)"
         )
     picked = [lower[c] for c in "xyz"]
-    xyz = np.column_stack([np.asarray(columns[i], dtype=np.float64) for i in picked])
+    xyz = stack_xyz([columns[i] for i in picked])
     attributes: dict[str, np.ndarray] = {}
     for i, name in enumerate(names):
         if i not in picked:
@@ -48,9 +61,11 @@ def _first_line(path: Path) -> tuple[str, int]:
 
     A ``#`` line is a comment unless it names x, y and z (then it is the header).
     """
-    with path.open(encoding="utf-8", errors="replace") as f:
-        for number, line in enumerate(f, start=1):
-            text = line.strip()
+    with path.open("rb") as f:
+        for number, raw in enumerate(iter(lambda: f.readline(MAX_LINE_BYTES + 1), b""), 1):
+            if len(raw) > MAX_LINE_BYTES:
+                raise line_too_long(path)
+            text = raw.decode("utf-8", errors="replace").strip()
             words = {t.lower() for t in text.lstrip("/#").replace(",", " ").replace(";", " ").split()}
             if text and (not text.startswith("#") or {"x", "y", "z"} <= words):
                 return text, number
@@ -75,15 +90,12 @@ def read_text(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     delimiter = next((d for d in (",", ";", "\t") if d in first), None)
     tokens = [t.strip() for t in first.lstrip("/#").split(delimiter)] if first else []
     names = None if all(_is_number(t) for t in tokens) else tokens
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2,
-                               skiprows=n_skip if names else 0, encoding="utf-8")
-    except ValueError as exc:
-        raise InvalidInputError(
-            f"{path}: unreadable text point data ({exc}); use one header line and numbers"
-        ) from None
+    with path.open("rb") as f:
+        table = load_text_table(
+            f, path, lambda problem: InvalidInputError(
+                f"{path}: unreadable text point data ({problem}); use one header line and "
+                "numbers"),
+            delimiter=delimiter, skip=n_skip if names else 0)
     if table.size == 0:
         return np.empty((0, 3)), {}
     if names is not None and len(names) != table.shape[1]:
@@ -119,13 +131,62 @@ def write_text(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | No
                    comments="", encoding="utf-8")
 
 
+def _npy_array(path: Path) -> np.ndarray:
+    """The array of a .npy file, its header checked against the file's size before reading."""
+    file_size = path.stat().st_size
+    with path.open("rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0), (3, 0)):
+                raise ValueError(f"unknown format version {version}")
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            with warnings.catch_warnings():  # numpy's notice on a Python 2 header
+                warnings.simplefilter("ignore", UserWarning)
+                shape, fortran_order, dtype = read_header(f)
+        except _NPY_HEADER_ERRORS as exc:
+            raise InvalidInputError(
+                f"{path}: corrupt or unreadable .npy header ({one_line(exc)}); re-save it"
+            ) from None
+        if dtype.subdtype is not None:  # a sub-array dtype adds axes to the array
+            dtype, sub_shape = dtype.subdtype
+            shape = (*shape, *sub_shape)
+        count = math.prod(shape)
+        if (dtype.hasobject or not dtype.itemsize or min(shape, default=0) < 0
+                or count * dtype.itemsize > file_size - f.tell()):
+            raise InvalidInputError(
+                f"{path}: .npy header declares shape {shape} of {dtype} "
+                f"({count * dtype.itemsize} bytes, {file_size - f.tell()} present; objects and "
+                "empty records are refused); re-save it with numbers"
+            )
+        data = np.fromfile(f, dtype=dtype, count=count)
+    return data.reshape(shape, order="F" if fortran_order else "C")
+
+
+def _check_npy_fields(path: Path, dtype: np.dtype) -> None:
+    """Structured fields must be numbers; x, y and z single numbers."""
+    for name in dtype.names:
+        field = dtype[name]
+        scalar = field.kind in "biuf" and not field.names and not field.shape
+        if not (scalar or (field.subdtype is not None and field.base.kind in "biuf"
+                           and not field.base.names)) or (
+            name.lower() in ("x", "y", "z") and not scalar
+        ):
+            raise UnsupportedFormatError(
+                f"{path}: field {name!r} of dtype {field} is not a number (x, y, z: one number "
+                "per point, others numbers or arrays of numbers); re-save it without it"
+            )
+
+
 def read_npy(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """File coordinates and attributes of an ``(n, >=3)`` array or a structured array."""
-    try:
-        array = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise InvalidInputError(f"{path}: corrupt or unreadable .npy ({exc}); re-save it") from None
+    """File coordinates and attributes of an ``(n, >=3)`` array or a 1-D structured array."""
+    array = _npy_array(path)
     if array.dtype.names:
+        if array.ndim != 1:
+            raise InvalidInputError(
+                f"{path}: structured array of shape {array.shape}; expected one record per point"
+            )
+        _check_npy_fields(path, array.dtype)
         names = list(array.dtype.names)
         return _xyz_and_rest(path, names, [array[n] for n in names])
     if array.ndim != 2 or array.shape[1] < 3:
