@@ -76,8 +76,8 @@ MIN_RADIUS_M = 0.03
 CELL_M = 0.01
 #: Most cells of the accumulator (bounds memory: 8 bytes a cell).
 MAX_CELLS = 2_000_000
-#: Voting points per slab, at most (a seeded sample beyond).
-MAX_VOTERS_PER_SLAB = 15_000
+#: Voxel centroids per slab whose normals are estimated and vote, at most (a seeded sample).
+MAX_VOTERS_PER_SLAB = 3_000
 #: Peaks kept per slab for the chain.
 PEAKS_PER_SLAB = 5
 #: Consecutive slabs of a chain may differ by this much in centre (metres per slab, at least) ...
@@ -195,10 +195,14 @@ def voxel_centroids(points: FloatArray, voxel_m: float) -> FloatArray:
     return sums / counts[:, None]  # type: ignore[no-any-return]
 
 
-def surface_normals(points: FloatArray, k: int = NORMAL_NEIGHBOURS) -> tuple[FloatArray, FloatArray]:
-    """Unit normals (n, 3) and surface variation (n,) of every point from its ``k`` neighbours."""
+def surface_normals(
+    points: FloatArray, k: int = NORMAL_NEIGHBOURS, *, query: np.ndarray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Unit normals (m, 3) and surface variation (m,) of the points ``query`` indexes (default:
+    every point) from their ``k`` nearest neighbours among all ``points``."""
     k = min(k, len(points))
-    _, idx = cKDTree(points).query(points, k=k)
+    at = points if query is None else points[query]
+    _, idx = cKDTree(points).query(at, k=k)
     nb = points[idx]  # (n, k, 3)
     mean = nb.mean(axis=1)
     cov = np.einsum("nki,nkj->nij", nb, nb) / k - mean[:, :, None] * mean[:, None, :]
@@ -354,11 +358,6 @@ def isolate_stem(
     cen = voxel_centroids(pts, VOXEL_M)
     if len(cen) < NORMAL_NEIGHBOURS:
         return _not_found(z_range, f"{len(cen)} voxels at {lo:.2f}-{hi:.2f} m: too few to isolate")
-    normals, variation = surface_normals(cen)
-    horizontal = np.hypot(normals[:, 0], normals[:, 1])
-    voter = (np.abs(normals[:, 2]) < MAX_NORMAL_Z) & (variation < MAX_SURFACE_VARIATION)
-    normal_xy = normals[:, :2] / np.maximum(horizontal, 1e-12)[:, None]
-    grid = _grid(cen[:, :2], r_max_m)
     n_slabs = max(1, round((hi - lo) / SLAB_M))
     edges = np.linspace(lo - origin[2], hi - origin[2], n_slabs + 1)
 
@@ -366,12 +365,18 @@ def isolate_stem(
         return np.clip(np.searchsorted(edges, zz, side="right") - 1, 0, n_slabs - 1)  # type: ignore[no-any-return]
 
     voxel_slab, slab_of = slab_index(cen[:, 2]), slab_index(pts[:, 2])
+    # a seeded sample of each slab's centroids is enough to vote (their neighbours are all)
+    query = np.concatenate([_sample(np.flatnonzero(voxel_slab == s), rng) for s in range(n_slabs)])
+    normals, variation = surface_normals(cen, query=query)
+    horizontal = np.hypot(normals[:, 0], normals[:, 1])
+    voter = (np.abs(normals[:, 2]) < MAX_NORMAL_Z) & (variation < MAX_SURFACE_VARIATION)
+    normal_xy = normals[:, :2] / np.maximum(horizontal, 1e-12)[:, None]
+    grid = _grid(cen[:, :2], r_max_m)
     peaks = []
     for s in range(n_slabs):
-        vote = np.flatnonzero(voter & (voxel_slab == s))
-        if len(vote) > MAX_VOTERS_PER_SLAB:
-            vote = np.sort(rng.choice(vote, MAX_VOTERS_PER_SLAB, replace=False))
-        peaks.append(_slab_peaks(cen[vote, :2], normal_xy[vote], grid) if len(vote) >= 10 else [])
+        vote = np.flatnonzero(voter & (voxel_slab[query] == s))
+        xy = cen[query[vote], :2]
+        peaks.append(_slab_peaks(xy, normal_xy[vote], grid) if len(vote) >= 10 else [])
     rows = []
     for s, p in _best_chain(peaks):
         in_slab = slab_of == s
@@ -387,6 +392,13 @@ def isolate_stem(
     r0, sr = _line_or_level(zs, rs)
     logger.debug("isolation: %d slabs on the stem, radius %.3f m", len(zs), float(np.median(rs)))
     return StemIsolation(True, zs, xs, ys, rs, covs, z_range, (x0, sx, y0, sy), (r0, sr))
+
+
+def _sample(indices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """At most ``MAX_VOTERS_PER_SLAB`` of ``indices`` (a seeded sample, in order)."""
+    if len(indices) <= MAX_VOTERS_PER_SLAB:
+        return indices
+    return np.sort(rng.choice(indices, MAX_VOTERS_PER_SLAB, replace=False))
 
 
 def _line_or_level(z: FloatArray, v: FloatArray) -> tuple[float, float]:
