@@ -7,6 +7,7 @@ import shutil
 
 import pytest
 
+import macif.batch
 import macif.pipeline
 from macif.batch import run_batch, warm_up_worker
 from macif.pipeline import PlotConfig
@@ -33,7 +34,7 @@ def test_interrupted_batch_resumes(two_plots, tmp_path, monkeypatch):
             raise RuntimeError("killed")
         return real(path, **kwargs)
 
-    monkeypatch.setattr(macif.pipeline, "process_plot", second_crashes)
+    monkeypatch.setattr(macif.batch, "process_plot", second_crashes)
     first = run_batch(two_plots, out, config=CONFIG, figures=False)
     assert [i.status for i in first.inputs] == ["done", "failed"]
     assert "RuntimeError: killed" in first.inputs[1].error
@@ -41,7 +42,7 @@ def test_interrupted_batch_resumes(two_plots, tmp_path, monkeypatch):
     record = json.loads((out / "a" / "run.json").read_text())
     assert record["peak_memory_mb"]["main"] > 0 and record["timings_s"]["total"] > 0
 
-    monkeypatch.setattr(macif.pipeline, "process_plot", real)
+    monkeypatch.setattr(macif.batch, "process_plot", real)
     again = run_batch(two_plots, out, config=CONFIG, figures=False)
     assert [i.status for i in again.inputs] == ["skipped", "done"]
     assert again.inputs[0].n_trees == first.inputs[0].n_trees == 4

@@ -162,13 +162,13 @@ def test_refine_equals_the_numpy_reference_and_ignores_a_branch_base():
 def test_compiled_sorts_match_numpy():
     """The small sorts of the compiled kernels: Shell sort as np.sort, the index sort stable."""
     from macif._continuity_kernel import _stable_sort_by
-    from macif.fit._hyper_rlts_kernel import _shell_sort
+    from macif._jit import shell_sort
 
     rng = np.random.default_rng(2)
     for n in (0, 1, 2, 7, 80, 1500):
         a = rng.integers(0, 5, n).astype(np.float64) if n % 2 else rng.normal(size=n)
         got = a.copy()
-        _shell_sort(got)
+        shell_sort(got)
         np.testing.assert_array_equal(got, np.sort(a))
         idx = rng.permutation(n).astype(np.int64)
         expected = idx[np.argsort(a[idx], kind="stable")]

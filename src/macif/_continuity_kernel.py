@@ -4,8 +4,8 @@ The refinement runs for every accepted, corrected and reference section of every
 hundred times per tree, each a handful of rounds), and in numpy its cost was the per-call overhead
 of some 20 small array operations per round. Here a round is one pass to find the band, one to
 count its sectors and a selection per sector, then the compiled Hyper fit
-(:func:`macif.fit._hyper_rlts_kernel._hyper_points`) and the disc IoU of
-:func:`macif.geometry._disc_iou` (the same Python function, compiled).
+(:func:`macif._jit.hyper_points`) and the disc IoU of
+:func:`macif._scalar.disc_iou_scalar` (the same Python function, compiled).
 
 Imported on first use, so ``import macif`` does not load numba; ``cache=True`` keeps the machine
 code between runs.
@@ -18,18 +18,14 @@ import math
 import numpy as np
 from numba import njit
 
-from .fit._hyper_rlts_kernel import _JIT, _hyper_points, _shell_sort
-from .geometry import _disc_iou
+from ._jit import JIT, disc_iou_compiled, hyper_points, shell_sort
 
 #: Angular sectors of the balanced band (4.5 degrees each).
 BAND_SECTORS = 80
 #: A band stops when the circle moves less than this, metres.
 SETTLED_M = 5e-4
 
-_disc_iou_compiled = njit(**_JIT)(_disc_iou)
-
-
-@njit(**_JIT)
+@njit(**JIT)
 def _stable_sort_by(idx, key):  # pragma: no cover - compiled
     """Sort the indices ``idx`` in place by ``key[idx]``, equal keys keeping their order
     (insertion sort: a sector holds a few dozen points)."""
@@ -42,7 +38,7 @@ def _stable_sort_by(idx, key):  # pragma: no cover - compiled
         idx[j] = v
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _balanced_band(x, y, a, b, r, band_m, xs, ys):  # pragma: no cover - compiled
     """Copy to ``xs, ys`` (relative to the centre) the points within ``band_m`` of the circle,
     at most the median count of the occupied sectors per sector, the closest first; returns
@@ -70,7 +66,7 @@ def _balanced_band(x, y, a, b, r, band_m, xs, ys):  # pragma: no cover - compile
         sector[i] = s
         counts[s] += 1
     occupied = counts[counts > 0]
-    _shell_sort(occupied)
+    shell_sort(occupied)
     k = len(occupied)
     cap = max(1, int((occupied[(k - 1) // 2] + occupied[k // 2]) / 2))
     starts = np.zeros(BAND_SECTORS + 1, dtype=np.int64)
@@ -97,7 +93,7 @@ def _balanced_band(x, y, a, b, r, band_m, xs, ys):  # pragma: no cover - compile
     return n_out
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def refine_circle(
     x, y, a, b, r, band_m, rounds, min_points, min_iou
 ):  # pragma: no cover - compiled
@@ -109,11 +105,11 @@ def refine_circle(
             n_band = _balanced_band(x, y, a, b, r, band, xs, ys)
             if n_band < min_points:
                 break
-            da, db, new_r = _hyper_points(xs, ys, n_band)
+            da, db, new_r = hyper_points(xs, ys, n_band)
             new_a = da + a
             new_b = db + b
             if not (
-                math.isfinite(new_r) and _disc_iou_compiled(a, b, r, new_a, new_b, new_r) >= min_iou
+                math.isfinite(new_r) and disc_iou_compiled(a, b, r, new_a, new_b, new_r) >= min_iou
             ):
                 break
             moved = max(abs(new_a - a), abs(new_b - b), abs(new_r - r))

@@ -63,3 +63,78 @@ def check_choice(value: str, choices: tuple[str, ...] | list[str], name: str) ->
             f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}"
         )
     return value
+
+
+def check_in_range(
+    value: Any,
+    name: str,
+    low: float,
+    high: float,
+    *,
+    include_low: bool = False,
+    include_high: bool = True,
+) -> float:
+    """A number in the interval from ``low`` to ``high``, by default ``(low, high]``.
+
+    The message names the interval in the usual notation, e.g. ``h_frac must be in (0, 1]``.
+    """
+    interval = (
+        f"{'[' if include_low else '('}{low:g}, {high:g}{']' if include_high else ')'}"
+    )
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be in {interval}, got {value!r}") from None
+    above = number >= low if include_low else number > low
+    below = number <= high if include_high else number < high
+    if not (above and below):
+        raise InvalidInputError(f"{name} must be in {interval}, got {value!r}")
+    return number
+
+
+def check_positive_int(value: Any, name: str) -> int:
+    """An integer of at least 1 (anything ``int()`` accepts, as the callers always did)."""
+    if int(value) < 1:
+        raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_nonnegative(value: Any, name: str) -> float:
+    """A finite number of at least 0."""
+    number = float(value)
+    if not (np.isfinite(number) and number >= 0):
+        raise InvalidInputError(f"{name} must be a number >= 0, got {number!r}")
+    return number
+
+
+def check_finite(value: Any, name: str, unit: str = "") -> float:
+    """A finite number (``unit`` names it in the message, e.g. ``"metres"``)."""
+    number = float(value)
+    if not np.isfinite(number):
+        what = f"a finite number of {unit}" if unit else "a finite number"
+        raise InvalidInputError(f"{name} must be {what}, got {number!r}")
+    return number
+
+
+def check_seed(seed: Any, *, allow_none: bool = False) -> int | None:
+    """A random seed: a non-negative integer (not a bool), or None where ``allow_none``."""
+    if seed is None and allow_none:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        extra = " or None" if allow_none else ""
+        raise InvalidInputError(f"seed must be a non-negative integer{extra}, got {seed!r}")
+    return int(seed)
+
+
+def check_per_point(values: Any, n_points: int, name: str, what: str = "value") -> FloatArray:
+    """One finite number per point: a new float64 array of shape ``(n_points,)``."""
+    array = np.array(values, dtype=np.float64, copy=True).reshape(-1)
+    if array.shape != (n_points,):
+        raise InvalidInputError(
+            f"{name} must have one {what} per point, shape ({n_points},), got {np.shape(values)}"
+        )
+    if not np.isfinite(array).all():
+        raise InvalidInputError(
+            f"{name} holds {int((~np.isfinite(array)).sum())} NaN or infinite value(s)"
+        )
+    return array

@@ -17,8 +17,11 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from ._atomic import atomic_write_text
 from .errors import MacifError
-from .pipeline import PlotConfig
+from .pipeline import PlotConfig, measure_tree, process_plot
 
 logger = logging.getLogger(__name__)
 
@@ -210,8 +213,6 @@ def _writing(target: Path) -> Iterator[None]:
     """Mark ``target`` incomplete (and drop an older ``run.json``) while its outputs are made;
     the mark is removed when they all are written, ``run.json`` last, or when an input that
     failed left nothing else in the folder."""
-    from ._atomic import atomic_write_text
-
     marker = target / INCOMPLETE_MARKER
     atomic_write_text(marker, _INCOMPLETE_TEXT)
     (target / "run.json").unlink(missing_ok=True)
@@ -253,7 +254,6 @@ def _run_one(
             write_tiled_outputs(tiled, target)
         return tiled
     from .outputs import write_outputs
-    from .pipeline import process_plot
 
     # local workers are kept past the stem fits: one draws the figures while the clouds are written
     pool = (
@@ -279,10 +279,6 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
 
     Run as the workers start, while the main process reads the cloud and finds the trees.
     """
-    import numpy as np
-
-    from .pipeline import measure_tree
-
     rng = np.random.default_rng(0)
     angle = rng.uniform(0.0, 2 * np.pi, 200)
     xy = 0.15 * np.c_[np.cos(angle), np.sin(angle)] + rng.normal(0.0, 0.003, (200, 2))
@@ -297,8 +293,6 @@ def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:
     """Concatenate the inputs' ``trees.csv`` files into one, with a leading ``source`` column."""
     import csv
     import io
-
-    from ._atomic import atomic_write_text
 
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")

@@ -43,13 +43,13 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ._scalar import disc_iou_scalar
 from ._typing import FloatArray
-from ._validation import check_choice
+from ._validation import check_choice, check_in_range, check_positive_int
 from .errors import InvalidInputError
 from .fit import CircleFit
 from .fit.hyper_rlts import hyper_rlts_runs
 from .fit.quality import section_quality
-from .geometry import _disc_iou
 from .robust import robust_z
 
 logger = logging.getLogger(__name__)
@@ -198,10 +198,7 @@ class MacifParams:
         for guard in self.guards:
             check_choice(guard, GUARDS, "each of guards")
         for name in ("window", "n_mc", "top_k", "min_points", "max_carried"):
-            if int(getattr(self, name)) < 1:
-                raise InvalidInputError(
-                    f"{name} must be a positive integer, got {getattr(self, name)!r}"
-                )
+            check_positive_int(getattr(self, name), name)
         if not self.crop_factors or min(self.crop_factors) <= 0:
             raise InvalidInputError(
                 f"crop_factors must be positive numbers, got {self.crop_factors!r}"
@@ -210,8 +207,7 @@ class MacifParams:
             raise InvalidInputError(
                 f"max_radius_slope must be >= 0 or None, got {self.max_radius_slope!r}"
             )
-        if not 0 < self.iou_threshold <= 1:
-            raise InvalidInputError(f"iou_threshold must be in (0, 1], got {self.iou_threshold!r}")
+        check_in_range(self.iou_threshold, "iou_threshold", 0, 1)
 
     @classmethod
     def paper(cls, **overrides: Any) -> MacifParams:
@@ -436,7 +432,7 @@ class _Chain:
 
 def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:
     """:func:`macif.geometry.circle_iou` of two (x, y, r) circles."""
-    return _disc_iou(
+    return disc_iou_scalar(
         float(c1[0]), float(c1[1]), float(c1[2]), float(c2[0]), float(c2[1]), float(c2[2])
     )
 

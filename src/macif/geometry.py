@@ -5,18 +5,14 @@ All functions are vectorised over leading array dimensions; lengths are metres.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import numpy.typing as npt
 
+from ._scalar import (
+    CONCENTRIC_TOLERANCE,
+    disc_iou_scalar,
+)
 from ._typing import FloatArray
-
-#: Relative size below which three points count as collinear (|cross| / (|p2-p1| |p3-p1|)).
-COLLINEAR_TOLERANCE = 1e-10
-#: Centre distance, relative to the larger radius, below which two discs count as concentric
-#: (the lens formula divides by the distance; the IoU changes by less than this there).
-CONCENTRIC_TOLERANCE = 1e-12
 
 
 def circumcircle(
@@ -38,7 +34,7 @@ def circumcircle(
 
     Notes
     -----
-    Each triple is :func:`_circumcircle`, compiled (:mod:`macif._geometry_kernel`).
+    Each triple is :func:`macif._scalar.circumcircle_scalar`, compiled (:mod:`macif._geometry_kernel`).
     """
     from ._geometry_kernel import circumcircles
 
@@ -47,26 +43,6 @@ def circumcircle(
     flat = [np.ascontiguousarray(p.reshape(-1, 2)[:, i]) for p in (a, b, c) for i in (0, 1)]
     x, y, radius, valid = circumcircles(*flat)
     return x.reshape(shape), y.reshape(shape), radius.reshape(shape), valid.reshape(shape)
-
-
-def _circumcircle(
-    x1: float, y1: float, x2: float, y2: float, x3: float, y3: float
-) -> tuple[float, float, float, bool]:
-    """Centre, radius and validity of the circle through three points, in plain floats.
-
-    Degenerate (collinear or coincident, :data:`COLLINEAR_TOLERANCE`) triples give NaN, False.
-    """
-    bx, by = x2 - x1, y2 - y1
-    cx, cy = x3 - x1, y3 - y1
-    cross = bx * cy - by * cx
-    b2 = bx * bx + by * by
-    c2 = cx * cx + cy * cy
-    scale = math.sqrt(b2 * c2)
-    if not (scale > 0 and abs(cross) > COLLINEAR_TOLERANCE * scale):
-        return math.nan, math.nan, math.nan, False
-    ux = (cy * b2 - by * c2) / (2.0 * cross)
-    uy = (bx * c2 - cx * b2) / (2.0 * cross)
-    return x1 + ux, y1 + uy, math.hypot(ux, uy), True
 
 
 def circle_iou(
@@ -90,7 +66,7 @@ def circle_iou(
     """
     if all(np.ndim(v) == 0 for v in (x1, y1, r1, x2, y2, r2)):
         # one pair (the MACiF propagation loop): the same formula with plain floats, ~50x faster
-        return np.float64(_disc_iou(*(float(v) for v in (x1, y1, r1, x2, y2, r2))))
+        return np.float64(disc_iou_scalar(*(float(v) for v in (x1, y1, r1, x2, y2, r2))))
     x1, y1, r1, x2, y2, r2 = np.broadcast_arrays(
         *(np.asarray(v, dtype=np.float64) for v in (x1, y1, r1, x2, y2, r2))
     )
@@ -115,22 +91,3 @@ def circle_iou(
     inter = np.where(contained, np.pi * np.minimum(r1s, r2s) ** 2, np.where(disjoint, 0.0, lens))
     union = np.pi * r1s**2 + np.pi * r2s**2 - inter
     return np.where(ok, np.minimum(inter / union, 1.0), np.nan)  # equal discs round to 1 + ulp
-
-
-def _disc_iou(x1: float, y1: float, r1: float, x2: float, y2: float, r2: float) -> float:
-    """:func:`circle_iou` of one pair of discs, in plain floats."""
-    d = math.hypot(x1 - x2, y1 - y2)
-    if not (r1 > 0 and r2 > 0 and math.isfinite(r1) and math.isfinite(r2) and math.isfinite(d)):
-        return math.nan
-    if d <= abs(r1 - r2) or d <= CONCENTRIC_TOLERANCE * max(r1, r2):
-        inter = math.pi * min(r1, r2) ** 2
-    elif d >= r1 + r2:
-        inter = 0.0
-    else:
-        cos1 = min(1.0, max(-1.0, (d * d + r1 * r1 - r2 * r2) / (2 * d * r1)))
-        cos2 = min(1.0, max(-1.0, (d * d + r2 * r2 - r1 * r1) / (2 * d * r2)))
-        kite = (-d + r1 + r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2)
-        inter = (
-            r1 * r1 * math.acos(cos1) + r2 * r2 * math.acos(cos2) - 0.5 * math.sqrt(max(kite, 0.0))
-        )
-    return min(inter / (math.pi * r1 * r1 + math.pi * r2 * r2 - inter), 1.0)

@@ -13,18 +13,21 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ._typing import FloatArray
+from ._validation import check_choice, check_positive, check_seed
 from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
+from .fit import fit_circle
+from .io import crs_is_geographic, read_cloud
+from .isolation import ISOLATE_CHOICES
+from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
+from .stem import fit_stem, stem_method
 from .table import Table
-
-if TYPE_CHECKING:
-    from .segmentation import Dtm
 
 logger = logging.getLogger(__name__)
 
@@ -97,14 +100,7 @@ class PlotConfig:
 
     def __post_init__(self) -> None:
         """Check and normalise every setting (method name, numbers as floats): one-line errors."""
-        from ._validation import check_choice, check_positive
-        from .isolation import ISOLATE_CHOICES
-        from .stem import stem_method
-
-        seed = self.seed
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-            raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
-        values: dict[str, Any] = {"method": stem_method(self.method), "seed": int(seed)}
+        values: dict[str, Any] = {"method": stem_method(self.method), "seed": check_seed(self.seed)}
         values["isolate"] = check_choice(self.isolate, ISOLATE_CHOICES, "isolate")
         for name in ("breast_height_m", "stem_radius_m", "cloth_resolution_m",
                      "class_threshold_m", "max_height_m"):  # fmt: skip
@@ -249,8 +245,6 @@ def tree_seed(seed: int, tree_id: int) -> int:
 
 
 def _check_projected(cloud: PointCloud) -> None:
-    from .io import crs_is_geographic
-
     if crs_is_geographic(cloud.crs_wkt):
         raise InvalidInputError(
             f"{cloud.source or 'cloud'}: coordinates are in a geographic CRS (degrees); "
@@ -284,8 +278,6 @@ def _heights(
             raise InvalidInputError(f"{cloud.source}: no attribute named {name!r} for heights")
         logger.info("using the existing height field %r", name)
         return np.asarray(cloud.attributes[name], dtype=np.float64), None
-    from .segmentation import height_above_ground
-
     t0 = time.perf_counter()
     hag, dtm = height_above_ground(cloud.xyz, dtm=dtm, **config.ground_options())
     timings["ground"] = time.perf_counter() - t0
@@ -318,8 +310,6 @@ def _segment(
             stems[int(t)] = members[_near_stem_axis(cloud.xyz[members], hag[members], config)]
             heights[int(t)] = float(np.max(hag[members]))
         return ids, stems, heights, {t: t for t in stems}
-    from .segmentation import detect_stems, individualize_trees
-
     t0 = time.perf_counter()
     axes = detect_stems(cloud.xyz, hag, stripe_m=config.stripe_m, rng=config.seed)
     timings["stem_detection"] = time.perf_counter() - t0
@@ -342,8 +332,6 @@ def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.
     The stem centre is a HyperRLTS circle through the points 1.0-1.6 m above ground (within
     1.5 m of their median); a tree without such points keeps all its points.
     """
-    from .fit import fit_circle
-
     band = (hag > config.breast_height_m - 0.3) & (hag < config.breast_height_m + 0.3)
     if band.sum() < 10:
         return np.ones(len(xyz), dtype=bool)
@@ -368,8 +356,6 @@ def measure_tree(
     to workers; it depends only on its arguments. The tree's seed comes from ``config.seed`` and
     ``seed_key`` (default: the tree id).
     """
-    from .stem import fit_stem
-
     pts = np.column_stack([xyz_local[:, 0], xyz_local[:, 1], hag])
     return fit_stem(
         pts,
@@ -507,8 +493,6 @@ def _process(
     if isinstance(path_or_cloud, PointCloud):
         cloud = path_or_cloud
     else:
-        from .io import read_cloud
-
         t0 = time.perf_counter()
         cloud = read_cloud(path_or_cloud)
         timings["read"] = time.perf_counter() - t0

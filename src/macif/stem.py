@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._typing import FloatArray
-from ._validation import check_choice, check_positive, check_xyz
+from ._validation import check_choice, check_finite, check_positive, check_seed, check_xyz
 from ._version import __version__
 from .cloud import PointCloud
 from .continuity import MacifParams, correct_sections
@@ -567,19 +567,13 @@ def fit_stem(
     method = stem_method(method)
     check_choice(align, ("auto", "none", "pca"), "align")
     check_choice(isolate, ISOLATE_CHOICES, "isolate")
-    breast_height = float(breast_height)
-    if not math.isfinite(breast_height):
-        raise InvalidInputError(
-            f"breast_height must be a finite number of metres, got {breast_height!r}"
-        )
+    breast_height = check_finite(breast_height, "breast_height", "metres")
     thickness_m = check_positive(thickness_m, "thickness_m")
     step_m = check_positive(step_m, "step_m")
     mparams = MacifParams.from_any(params)
+    seed = check_seed(seed, allow_none=True)
     if seed is None:
         seed = int(np.random.SeedSequence().entropy % (1 << 63))  # type: ignore[operator]
-    elif not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InvalidInputError(f"seed must be a non-negative integer or None, got {seed!r}")
-    seed = int(seed)
     xyz, offset = input_points(cloud_or_xyz)
     all_params: dict[str, Any] = {
         "breast_height_m": breast_height, "thickness_m": thickness_m, "step_m": step_m, "align": align,

@@ -38,21 +38,21 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_path
+from ._atomic import atomic_path, atomic_write_text
 from ._typing import FloatArray
+from ._validation import check_nonnegative, check_positive
 from ._version import __version__
+from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
-from .parallel import peak_memory_mb
-from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure
+from .io import in_window, read_bounds, read_cloud
+from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
+from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure, process_plot
+from .segmentation import Dtm, dtm_from_file
 from .table import Table
-
-if TYPE_CHECKING:
-    from .cloud import PointCloud
-    from .segmentation import Dtm
 
 logger = logging.getLogger(__name__)
 
@@ -144,11 +144,8 @@ def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) 
         ) from None
     if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmin <= xmax and ymin <= ymax):
         raise InvalidInputError(f"bounds must be finite with min <= max, got {bounds!r}")
-    tile_size_m, buffer_m = float(tile_size_m), float(buffer_m)
-    if not (np.isfinite(tile_size_m) and tile_size_m > 0):
-        raise InvalidInputError(f"tile_size_m must be a positive number, got {tile_size_m!r}")
-    if not (np.isfinite(buffer_m) and buffer_m >= 0):
-        raise InvalidInputError(f"buffer_m must be a number >= 0, got {buffer_m!r}")
+    tile_size_m = check_positive(tile_size_m, "tile_size_m")
+    buffer_m = check_nonnegative(buffer_m, "buffer_m")
     n_cols = _strips(xmax - xmin, tile_size_m, buffer_m)
     n_rows = _strips(ymax - ymin, tile_size_m, buffer_m)
     tiles = []
@@ -247,9 +244,6 @@ def process_tile(
     other failure is returned in ``error``, never raised. With ``outdir``, the tile's
     ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
     """
-    from .io import read_cloud
-    from .pipeline import process_plot
-
     timings: dict[str, float] = {}
     empty = Table.from_rows([], columns=TREE_COLUMNS)
     n_points, crs_wkt = 0, None
@@ -414,10 +408,6 @@ def process_tiled(
     -------
     TiledResult
     """
-    from .io import read_bounds
-    from .parallel import DaskMap, ProcessMap, make_map
-    from .segmentation import dtm_from_file
-
     config = config or PlotConfig()
     t_start = time.perf_counter()
     bounds = read_bounds(path)
@@ -485,8 +475,6 @@ def _fields_of(path: str | Path, bounds: Sequence[float]) -> PointCloud:
 
     ``bounds`` are the file's (:func:`macif.io.read_bounds`): the window read lies beside them.
     """
-    from .io import read_cloud
-
     xmin, ymin = bounds[0] - 1.0, bounds[1] - 1.0
     return read_cloud(path, bounds=(xmin, ymin, xmin, ymin))
 
@@ -565,8 +553,6 @@ class CutPoints:
 
     def read(self, source: str | Path) -> PointCloud:
         """The tile's cloud: the points ``read_cloud(source, bounds=tile.buffered)`` reads."""
-        from .cloud import PointCloud
-
         xyz = np.empty((self.n_points, 3), dtype="<f8")
         row = 0
         for path in self.paths:
@@ -610,8 +596,6 @@ class _TileCutter:
 
     def __call__(self, xyz: FloatArray, k: int) -> None:
         """Write the points of chunk ``k`` ``(n, 3)``, local frame, to their tiles' files."""
-        from .io._common import in_window
-
         xy = xyz[:, :2]
         for row in self.rows.values():
             _, ymin, _, ymax = row[0].buffered
@@ -642,7 +626,6 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     Per-tile tables are written by the workers (``outdir`` of :func:`process_tiled`);
     ``run.json`` is written last, so its presence means the run is complete.
     """
-    from ._atomic import atomic_write_text
     from .outputs import dumps_json, write_geojson, write_geopackage
 
     out = Path(outdir)

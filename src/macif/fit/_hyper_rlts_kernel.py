@@ -3,7 +3,7 @@
 The random triples are drawn by the numpy Generator in :mod:`macif.fit.hyper_rlts`; this module
 does the per-candidate work: residuals to the triple's circle, the h-th smallest by selection, the
 h-subset (ties to the lower point index) gathered into contiguous arrays, its centred moments,
-the Hyper fit with the Newton stopping rules of :func:`macif.fit.algebraic._newton_root_scalar`,
+the Hyper fit with the Newton stopping rules of :func:`macif._scalar.newton_root_scalar`,
 and the objective. It mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) and
 :func:`macif.robust.robust_z` to rounding: sums run over four fixed accumulators here, pairwise
 in numpy (differences ~1e-16 relative). Loops are written so the compiler vectorises them
@@ -21,106 +21,25 @@ import math
 import numpy as np
 from numba import njit
 
-from .algebraic import _newton_root_scalar
-
-_JIT = {"cache": True, "error_model": "numpy", "nogil": True}
-
-#: The Hyper fit's Newton root: the plain-float function of :mod:`macif.fit.algebraic`, compiled.
-_newton_root = njit(**_JIT)(_newton_root_scalar)
+from .._jit import JIT, hyper_points, shell_sort, sum4
 
 
-#: Sums keep their written order (no fastmath reassociation): reassociated SIMD sums depend on
-#: the arrays' memory alignment, so two processes could differ in the last bit, and results
-#: must be identical whichever worker or machine computes them. The long sums are instead split
-#: by hand over four accumulators (:func:`_sum4`): a fixed order, and independent dependency
-#: chains the processor overlaps.
-
-
-@njit(**_JIT)
-def _sum4(x, n):  # pragma: no cover - compiled
-    """Sum of ``x[:n]`` over four accumulators (indices by remainder mod 4), added pairwise."""
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    s3 = 0.0
-    for j in range(0, n - 3, 4):
-        s0 += x[j]
-        s1 += x[j + 1]
-        s2 += x[j + 2]
-        s3 += x[j + 3]
-    for j in range(n - n % 4, n):
-        s0 += x[j]
-    return (s0 + s1) + (s2 + s3)
-
-
-@njit(**_JIT)
-def _hyper_points(x, y, n):  # pragma: no cover - compiled
-    """Hyper circle (a, b, r) of the first ``n`` points of ``x, y``; NaN if degenerate.
-
-    Mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) on the moments about
-    the points' centroid.
-    """
-    xm = _sum4(x, n) / n
-    ym = _sum4(y, n) / n
-    sxx = 0.0
-    syy = 0.0
-    sxy = 0.0
-    sxz = 0.0
-    syz = 0.0
-    szz = 0.0
-    for j in range(n):
-        u = x[j] - xm
-        v = y[j] - ym
-        z = u * u + v * v
-        sxx += u * u
-        syy += v * v
-        sxy += u * v
-        sxz += u * z
-        syz += v * z
-        szz += z * z
-    mxx = sxx / n
-    myy = syy / n
-    mxy = sxy / n
-    mxz = sxz / n
-    myz = syz / n
-    mzz = szz / n
-    mz = mxx + myy
-    cov_xy = mxx * myy - mxy * mxy
-    if cov_xy <= 1e-12 * mz * mz:  # degenerate_scatter
-        return np.nan, np.nan, np.nan
-    var_z = mzz - mz * mz
-    a0 = mxz * (mxz * myy - myz * mxy) + myz * (myz * mxx - mxz * mxy) - var_z * cov_xy
-    a1 = var_z * mz + 4 * cov_xy * mz - mxz * mxz - myz * myz
-    a2 = 4 * cov_xy - 3 * mz * mz - mzz
-    eta = _newton_root(a0, a1, a2, 0.0, 4.0)
-    det = eta * eta - eta * mz + cov_xy
-    a = (mxz * (myy - eta) - myz * mxy) / (2 * det)
-    b = (myz * (mxx - eta) - mxz * mxy) / (2 * det)
-    r2 = a * a + b * b + mz - 2.0 * eta
-    if not r2 > 0:
-        return np.nan, np.nan, np.nan
-    r = math.sqrt(r2)
-    if not (math.isfinite(r) and math.isfinite(a) and math.isfinite(b)):
-        return np.nan, np.nan, np.nan
-    return a + xm, b + ym, r
-
-
-@njit(**_JIT)
+@njit(**JIT)
 def _sum_squared_residuals(x, y, n, a, b, r, buf):  # pragma: no cover - compiled
     """Sum of ``(|p - c| - r)**2`` over the first ``n`` points (``buf``: scratch, >= n).
 
     Two passes: the squared residuals (a loop without a sum, which vectorises), then
-    :func:`_sum4`.
+    :func:`macif._jit.sum4`.
     """
     for j in range(n):
         dx = x[j] - a
         dy = y[j] - b
         e = math.sqrt(dx * dx + dy * dy) - r
         buf[j] = e * e
-    return _sum4(buf, n)
+    return sum4(buf, n)
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _gather_subset(x, y, values, h, kth, xs, ys):  # pragma: no cover - compiled
     """Copy to ``xs, ys`` the ``h`` points with the smallest ``values`` (``kth``: the h-th
     smallest), in index order; ties at ``kth`` go to the lower indices. ``xs, ys``: m + 1."""
@@ -145,26 +64,7 @@ def _gather_subset(x, y, values, h, kth, xs, ys):  # pragma: no cover - compiled
         n += take
 
 
-#: Shell sort gaps (Ciura), largest first.
-_GAPS = (701, 301, 132, 57, 23, 10, 4, 1)
-
-
-@njit(**_JIT)
-def _shell_sort(a):  # pragma: no cover - compiled
-    """Sort ``a`` in place (Shell sort: a few lines, where ``np.sort`` takes seconds to
-    compile)."""
-    n = len(a)
-    for gap in _GAPS:
-        for i in range(gap, n):
-            v = a[i]
-            j = i
-            while j >= gap and a[j - gap] > v:
-                a[j] = a[j - gap]
-                j -= gap
-            a[j] = v
-
-
-@njit(**_JIT)
+@njit(**JIT)
 def _select(work, k):  # pragma: no cover - compiled
     """The k-th smallest (0-based) of ``work`` (reordered in place): quickselect, median of 3.
 
@@ -176,7 +76,7 @@ def _select(work, k):  # pragma: no cover - compiled
     while hi > lo:
         budget -= 1
         if budget == 0:
-            _shell_sort(work[lo : hi + 1])
+            shell_sort(work[lo : hi + 1])
             return work[k]
         mid = (lo + hi) >> 1
         a = work[lo]
@@ -206,7 +106,7 @@ def _select(work, k):  # pragma: no cover - compiled
     return work[k]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _count_below(values, t):  # pragma: no cover - compiled
     c = 0
     for j in range(len(values)):  # indexed, not ``for v in values``: this one vectorises
@@ -214,7 +114,7 @@ def _count_below(values, t):  # pragma: no cover - compiled
     return c
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _nonnegative_range(values):  # pragma: no cover - compiled
     """Smallest and largest of non-negative finite ``values`` (at least one).
 
@@ -235,7 +135,7 @@ def _nonnegative_range(values):  # pragma: no cover - compiled
     return both_f[0], both_f[1]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _kth(values, buf, k):  # pragma: no cover - compiled
     """The k-th smallest (0-based) of ``values`` (left unchanged; ``buf``: scratch, n + 1)."""
     lo = np.inf
@@ -246,7 +146,7 @@ def _kth(values, buf, k):  # pragma: no cover - compiled
     return _kth_within(values, buf, k, lo, top)
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _kth_within(values, buf, k, lo, top):  # pragma: no cover - compiled
     """:func:`_kth` given the smallest (``lo``) and largest (``top``) of ``values``.
 
@@ -282,7 +182,7 @@ def _kth_within(values, buf, k, lo, top):  # pragma: no cover - compiled
     return _select(buf[:m], k - n_lo)
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
     """Hyper refits of the h-subsets of every candidate circle and their objectives.
 
@@ -324,7 +224,7 @@ def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
         lo, top = _nonnegative_range(dist)
         kth = _kth_within(dist, work, h - 1, lo, top)
         _gather_subset(x, y, dist, h, kth, xs, ys)
-        a, b, r = _hyper_points(xs, ys, h)
+        a, b, r = hyper_points(xs, ys, h)
         out[i, 0] = a
         out[i, 1] = b
         out[i, 2] = r
@@ -351,7 +251,7 @@ def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
     return out
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _median(values, buf):  # pragma: no cover - compiled
     """Median of ``values``, the mean of the two middle values for even n (as ``np.median``)."""
     n = len(values)
@@ -370,7 +270,7 @@ def _median(values, buf):  # pragma: no cover - compiled
     return (lower + upper) / 2
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
     """Hyper refit of the points with robust z-score ``<= cutoff`` to the circle (a, b, r).
 
@@ -396,15 +296,15 @@ def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
         n_in += z <= cutoff
     if n_in < 3:
         return np.nan, np.nan, np.nan, np.nan, n_in
-    ra, rb, rr = _hyper_points(xs, ys, n_in)
+    ra, rb, rr = hyper_points(xs, ys, n_in)
     if not math.isfinite(rr):
         return np.nan, np.nan, np.nan, np.nan, n_in
     return ra, rb, rr, math.sqrt(_sum_squared_residuals(xs, ys, n_in, ra, rb, rr, buf) / n_in), n_in
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def hyper_circle(x, y):  # pragma: no cover - compiled
     """Hyper circle (a, b, r) of all points ``x, y``: the single-fit path of
     :func:`macif.fit.algebraic.algebraic_circles` (MACiF's refinements call it thousands of
     times per stem, where numpy's per-call overhead dominates)."""
-    return _hyper_points(x, y, len(x))
+    return hyper_points(x, y, len(x))

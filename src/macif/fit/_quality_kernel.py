@@ -12,16 +12,16 @@ import math
 import numpy as np
 from numba import njit
 
-from ._hyper_rlts_kernel import _JIT
+from .._jit import JIT
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _sector(angle, n_sectors):  # pragma: no cover - compiled
     """Sector index of ``angle`` among ``n_sectors`` equal sectors (taken modulo the count)."""
     return np.int64(math.floor(angle / (2 * math.pi / n_sectors))) % n_sectors
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def quality_values(
     x, y, a, b, r, n_sectors, width_m, times_r, band_lo, band_hi, per_sector, min_cci, max_cci
 ):  # pragma: no cover - compiled

@@ -19,12 +19,12 @@ Journal of Statistics 3, 886-911. https://doi.org/10.1214/09-EJS419
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from .._scalar import NEWTON_MAX_ITER, newton_root_scalar
 from .._typing import FloatArray
 from .._validation import check_xy
 from ..errors import InvalidInputError
@@ -32,10 +32,6 @@ from ._result import CircleFit, geometric_residuals
 
 AlgebraicVariant = Literal["kasa", "pratt", "taubin", "hyper"]
 ALGEBRAIC_VARIANTS: tuple[str, ...] = ("kasa", "pratt", "taubin", "hyper")
-
-#: Newton iteration cap of Chernov's reference implementations.
-_NEWTON_MAX_ITER = 99
-
 
 def _central_moments(x: FloatArray, y: FloatArray) -> tuple[FloatArray, ...]:
     """Moments of points centred per row: arrays of shape (k, n) -> 8 arrays of shape (k,)."""
@@ -60,7 +56,7 @@ def _newton_root(
 ) -> FloatArray:
     """Root of ``a0 + a1 e + a2 e^2 + a3 e^3 + a4 e^4`` by Newton from 0, as Chernov stops it."""
     if a0.size == 1:  # one circle: plain floats are ~50x faster than size-1 arrays
-        root = _newton_root_scalar(
+        root = newton_root_scalar(
             float(a0.flat[0]),
             float(a1.flat[0]),
             float(a2.flat[0]),
@@ -72,7 +68,7 @@ def _newton_root(
     p = a0.copy()
     active = np.ones(a0.shape, dtype=bool)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        for _ in range(_NEWTON_MAX_ITER):
+        for _ in range(NEWTON_MAX_ITER):
             dp = a1 + eta * (2 * a2 + eta * (3 * a3 + 4 * a4 * eta))
             eta_new = eta - p / dp
             p_new = a0 + eta_new * (a1 + eta_new * (a2 + eta_new * (a3 + a4 * eta_new)))
@@ -82,23 +78,6 @@ def _newton_root(
             active = step_ok
             if not active.any():
                 break
-    return eta
-
-
-def _newton_root_scalar(a0: float, a1: float, a2: float, a3: float, a4: float) -> float:
-    """:func:`_newton_root` for a single polynomial, with the same stopping rules."""
-    eta, p = 0.0, a0
-    for _ in range(_NEWTON_MAX_ITER):
-        dp = a1 + eta * (2 * a2 + eta * (3 * a3 + 4 * a4 * eta))
-        if dp == 0.0:
-            break
-        eta_new = eta - p / dp
-        if not math.isfinite(eta_new) or eta_new == eta:
-            break
-        p_new = a0 + eta_new * (a1 + eta_new * (a2 + eta_new * (a3 + a4 * eta_new)))
-        if not abs(p_new) < abs(p):
-            break
-        eta, p = eta_new, p_new
     return eta
 
 

@@ -25,10 +25,10 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from .._scalar import circumcircle_scalar
 from .._typing import FloatArray, RNGLike
-from .._validation import check_choice, check_xy
+from .._validation import check_choice, check_in_range, check_xy
 from ..errors import InvalidInputError
-from ..geometry import _circumcircle
 from ._result import CircleFit
 
 METHOD = "hyper_rlts"
@@ -159,8 +159,7 @@ def hyper_rlts_runs(
     dense sections of simulated branches (tens of thousands of points).
     """
     check_choice(mse_on, ("hsubset", "trimmed"), "mse_on")
-    if not 0 < h_frac <= 1:
-        raise InvalidInputError(f"h_frac must be in (0, 1], got {h_frac!r}")
+    check_in_range(h_frac, "h_frac", 0, 1)
     if max_points is not None and max_points < 3:
         raise InvalidInputError(f"max_points must be at least 3, got {max_points!r}")
     pts = check_xy(xy)
@@ -178,7 +177,7 @@ def hyper_rlts_runs(
     y_all -= origin[1]
     if n == 3:
         corners = (float(v) for pair in zip(x_all, y_all) for v in pair)
-        cx, cy, r, valid = _circumcircle(*corners)
+        cx, cy, r, valid = circumcircle_scalar(*corners)
         if not valid:
             return [CircleFit.failure(METHOD, n, "the 3 points are collinear")] * n_runs
         fit = CircleFit(

@@ -33,8 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .._typing import FloatArray, IntArray, RNGLike
-from .._validation import check_choice, check_xy
-from ..errors import InvalidInputError
+from .._validation import check_choice, check_positive_int, check_xy
 from ..geometry import circumcircle
 from ._result import CircleFit, geometric_residuals
 
@@ -175,8 +174,7 @@ def fit_circle_rht(
     0.2
     """
     check_choice(variant, RHT_VARIANTS, "variant")
-    if int(n_iter) < 1:
-        raise InvalidInputError(f"n_iter must be a positive integer, got {n_iter!r}")
+    check_positive_int(n_iter, "n_iter")
     pts = check_xy(xy)
     n = len(pts)
     if n < 3:

@@ -31,11 +31,12 @@ import numpy as np
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
 from . import _las, _pcd, _ply, _text
-from ._common import Bounds, cloud_from_file_xyz, window
+from ._common import Bounds, cloud_from_file_xyz, in_window, window
 from ._crs import crs_is_geographic
 
 __all__ = [
     "crs_is_geographic",
+    "in_window",
     "read_bounds",
     "read_cloud",
     "read_xyz_chunk",

@@ -12,10 +12,10 @@ import math
 import numpy as np
 from numba import njit
 
-from ..fit._hyper_rlts_kernel import _JIT
+from .._jit import JIT
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def nearest_axis(x, y, z, ox, oy, oz, sx, sy):  # pragma: no cover - compiled
     """Index of the nearest axis of every point and its horizontal distance, metres.
 

@@ -33,7 +33,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .._typing import FloatArray, RNGLike
-from .._validation import check_positive, check_xyz
+from .._validation import check_in_range, check_per_point, check_positive, check_xyz
 from ..errors import InvalidInputError, NoTreesFoundError
 from ..fit import fit_circle
 from ..isolation import isolate_stem
@@ -122,19 +122,6 @@ class StemAxis:
         return np.c_[self.x_m + step * self.direction[0], self.y_m + step * self.direction[1]]
 
 
-def _check_hag(hag: npt.ArrayLike, n_points: int) -> FloatArray:
-    values = np.array(hag, dtype=np.float64, copy=True).reshape(-1)
-    if values.shape != (n_points,):
-        raise InvalidInputError(
-            f"hag must have one height per point, shape ({n_points},), got {np.shape(hag)}"
-        )
-    if not np.isfinite(values).all():
-        raise InvalidInputError(
-            f"hag holds {int((~np.isfinite(values)).sum())} NaN or infinite value(s)"
-        )
-    return values
-
-
 def _check_stripe(stripe_m: tuple[float, float]) -> tuple[float, float]:
     low, high = (float(v) for v in stripe_m)
     if not (np.isfinite(low) and np.isfinite(high) and 0 <= low < high):
@@ -194,7 +181,7 @@ def estimate_density(
         stripe, NaN with fewer than 2 points).
     """
     xyz = check_xyz(xyz)
-    hag = _check_hag(hag, len(xyz))
+    hag = check_per_point(hag, len(xyz), "hag", "height")
     low, high = _check_stripe(stripe_m)
     footprint = _footprint_m2(xyz[:, :2])
     n_ground = int((np.abs(hag) <= GROUND_BAND_M).sum())
@@ -485,12 +472,10 @@ def detect_stems(
         they were rejected, and which parameter to change.
     """
     xyz = check_xyz(xyz)
-    hag = _check_hag(hag, len(xyz))
+    hag = check_per_point(hag, len(xyz), "hag", "height")
     low, high = _check_stripe(stripe_m)
-    if not 0 < verticality_min < 1:
-        raise InvalidInputError(f"verticality_min must be in (0, 1), got {verticality_min}")
-    if not 0 < min_height_fraction <= 1:
-        raise InvalidInputError(f"min_height_fraction must be in (0, 1], got {min_height_fraction}")
+    check_in_range(verticality_min, "verticality_min", 0, 1, include_high=False)
+    check_in_range(min_height_fraction, "min_height_fraction", 0, 1)
     max_tilt_deg = check_positive(max_tilt_deg, "max_tilt_deg")
     rng = np.random.default_rng(rng)
 

@@ -21,9 +21,9 @@ import numpy as np
 import numpy.typing as npt
 
 from .._typing import FloatArray
-from .._validation import check_positive, check_xyz
+from .._validation import check_per_point, check_positive, check_xyz
 from ..errors import InvalidInputError
-from .stems import GROUND_BAND_M, StemAxis, _check_hag
+from .stems import GROUND_BAND_M, StemAxis
 
 logger = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ def individualize_trees(
     TreeSegmentation
     """
     xyz = check_xyz(xyz)
-    hag = _check_hag(hag, len(xyz))
+    hag = check_per_point(hag, len(xyz), "hag", "height")
     stem_radius_m = check_positive(stem_radius_m, "stem_radius_m")
     limit = np.inf if max_distance_m is None else check_positive(max_distance_m, "max_distance_m")
     if not stems:

@@ -1,0 +1,125 @@
+"""numba settings and the compiled helpers every kernel shares.
+
+Every ``_..._kernel`` module compiles with :data:`JIT` and takes its shared helpers from here;
+this module imports no kernel and no module that calls one, so no import cycle can pass through
+it. The plain-float formulas of :mod:`macif._scalar` are compiled here once for all kernels.
+
+``cache=True`` keeps the machine code in ``__pycache__`` (or numba's user cache directory), so
+only the first call on a machine compiles; ``error_model="numpy"`` gives IEEE results (inf, NaN)
+instead of ``ZeroDivisionError``, as the numpy code does; ``nogil`` lets threads run kernels in
+parallel. Imported on first use of a kernel, so ``import macif`` does not load numba.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._scalar import circumcircle_scalar, disc_iou_scalar, newton_root_scalar
+
+#: Options of every compiled function of macif.
+JIT = {"cache": True, "error_model": "numpy", "nogil": True}
+
+#: The Hyper fit's Newton root (:func:`macif._scalar.newton_root_scalar`), compiled.
+newton_root = njit(**JIT)(newton_root_scalar)
+#: Circle through three points (:func:`macif._scalar.circumcircle_scalar`), compiled.
+circumcircle_compiled = njit(**JIT)(circumcircle_scalar)
+#: IoU of two discs (:func:`macif._scalar.disc_iou_scalar`), compiled.
+disc_iou_compiled = njit(**JIT)(disc_iou_scalar)
+
+
+#: Sums keep their written order (no fastmath reassociation): reassociated SIMD sums depend on
+#: the arrays' memory alignment, so two processes could differ in the last bit, and results
+#: must be identical whichever worker or machine computes them. The long sums are instead split
+#: by hand over four accumulators (:func:`sum4`): a fixed order, and independent dependency
+#: chains the processor overlaps.
+
+
+@njit(**JIT)
+def sum4(x, n):  # pragma: no cover - compiled
+    """Sum of ``x[:n]`` over four accumulators (indices by remainder mod 4), added pairwise."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    for j in range(0, n - 3, 4):
+        s0 += x[j]
+        s1 += x[j + 1]
+        s2 += x[j + 2]
+        s3 += x[j + 3]
+    for j in range(n - n % 4, n):
+        s0 += x[j]
+    return (s0 + s1) + (s2 + s3)
+
+
+@njit(**JIT)
+def hyper_points(x, y, n):  # pragma: no cover - compiled
+    """Hyper circle (a, b, r) of the first ``n`` points of ``x, y``; NaN if degenerate.
+
+    Mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) on the moments about
+    the points' centroid.
+    """
+    xm = sum4(x, n) / n
+    ym = sum4(y, n) / n
+    sxx = 0.0
+    syy = 0.0
+    sxy = 0.0
+    sxz = 0.0
+    syz = 0.0
+    szz = 0.0
+    for j in range(n):
+        u = x[j] - xm
+        v = y[j] - ym
+        z = u * u + v * v
+        sxx += u * u
+        syy += v * v
+        sxy += u * v
+        sxz += u * z
+        syz += v * z
+        szz += z * z
+    mxx = sxx / n
+    myy = syy / n
+    mxy = sxy / n
+    mxz = sxz / n
+    myz = syz / n
+    mzz = szz / n
+    mz = mxx + myy
+    cov_xy = mxx * myy - mxy * mxy
+    if cov_xy <= 1e-12 * mz * mz:  # degenerate_scatter
+        return np.nan, np.nan, np.nan
+    var_z = mzz - mz * mz
+    a0 = mxz * (mxz * myy - myz * mxy) + myz * (myz * mxx - mxz * mxy) - var_z * cov_xy
+    a1 = var_z * mz + 4 * cov_xy * mz - mxz * mxz - myz * myz
+    a2 = 4 * cov_xy - 3 * mz * mz - mzz
+    eta = newton_root(a0, a1, a2, 0.0, 4.0)
+    det = eta * eta - eta * mz + cov_xy
+    a = (mxz * (myy - eta) - myz * mxy) / (2 * det)
+    b = (myz * (mxx - eta) - mxz * mxy) / (2 * det)
+    r2 = a * a + b * b + mz - 2.0 * eta
+    if not r2 > 0:
+        return np.nan, np.nan, np.nan
+    r = math.sqrt(r2)
+    if not (math.isfinite(r) and math.isfinite(a) and math.isfinite(b)):
+        return np.nan, np.nan, np.nan
+    return a + xm, b + ym, r
+
+
+#: Shell sort gaps (Ciura), largest first.
+GAPS = (701, 301, 132, 57, 23, 10, 4, 1)
+
+
+@njit(**JIT)
+def shell_sort(a):  # pragma: no cover - compiled
+    """Sort ``a`` in place (Shell sort: a few lines, where ``np.sort`` takes seconds to
+    compile)."""
+    n = len(a)
+    for gap in GAPS:
+        for i in range(gap, n):
+            v = a[i]
+            j = i
+            while j >= gap and a[j - gap] > v:
+                a[j] = a[j - gap]
+                j -= gap
+            a[j] = v
