@@ -196,7 +196,7 @@ def main() -> None:
 
 
 def _compare(results: dict) -> None:
-    from macif.tiles import match_trees
+    from macif.tiles import pair_trees_by_position
 
     def trees(name: str):
         return _table(Path(results[name]["dir"]) / "trees.csv")
@@ -205,7 +205,7 @@ def _compare(results: dict) -> None:
     tiled = next((name for name in ("tiled1", "tiled2") if name in results), None)
     if untiled and tiled:
         u, t = trees(untiled), trees(tiled)
-        ia, ib, dist = match_trees(u, t, max_distance_m=0.05)
+        ia, ib, dist = pair_trees_by_position(u, t, max_distance_m=0.05)
         ddbh = np.abs(np.asarray(u["dbh_m"])[ia] - np.asarray(t["dbh_m"])[ib])
         both = np.isfinite(ddbh)  # a DBH in both runs
         print(

@@ -14,11 +14,11 @@ import macif
 from conftest import circle_points, shared_data
 from macif.errors import InvalidInputError
 from macif.fit import METHODS, fit_circle
-from macif.fit.dendro import fit_circle_3dfin, largest_cluster
 from macif.fit.hyper_rlts import fit_circle_hyper_rlts
 from macif.fit.lsq import fit_circle_lsq
 from macif.fit.quality import section_quality
 from macif.fit.rht import fit_circle_rht
+from macif.fit.threedfin import fit_circle_3dfin, largest_cluster
 
 UTM = np.array([5e5, 4.5e6])
 # 3DFin's fit needs more than 80 points; every synthetic section here has more.
@@ -459,7 +459,7 @@ def test_treescope_dbh_rmse_hyper_rlts_paper_faithful(treescope):
 
 
 def test_3dfin_clustering_of_dense_sections_is_bounded_and_keeps_the_stem():
-    from macif.fit.dendro import EXACT_CLUSTER_LIMIT, largest_cluster
+    from macif.fit.threedfin import EXACT_CLUSTER_LIMIT, largest_cluster
 
     rng = np.random.default_rng(3)
     t = rng.uniform(0, 2 * np.pi, 3000)

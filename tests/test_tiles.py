@@ -9,7 +9,7 @@ import pytest
 from macif.errors import InvalidInputError
 from macif.io import read_bounds, read_cloud, write_cloud
 from macif.pipeline import PlotConfig, process_plot
-from macif.tiles import TILE_ID_STRIDE, match_trees, plan_tiles, process_tiled
+from macif.tiles import TILE_ID_STRIDE, pair_trees_by_position, plan_tiles, process_tiled
 
 
 def test_plan_covers_bounds_with_disjoint_cores():
@@ -91,7 +91,7 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     )
     assert len(tiled.tiles) >= 2 and not any(t.error for t in tiled.tiles)
     assert len(tiled.trees) == len(whole.trees)
-    ia, ib, dist = match_trees(whole.trees, tiled.trees)
+    ia, ib, dist = pair_trees_by_position(whole.trees, tiled.trees)
     assert len(ia) == len(whole.trees)
     assert dist.max() < 1e-9
     np.testing.assert_allclose(
@@ -142,7 +142,7 @@ def test_tiles_take_heights_from_a_height_field_without_a_dtm(small_plot, tmp_pa
     tiled = process_tiled(normalised, tile_size_m=8.0, buffer_m=4.0, config=config)
     assert "ground" not in tiled.timings_s  # no DTM: the field is the height above ground
     assert not any(t.error for t in tiled.tiles)
-    ia, ib, _ = match_trees(whole.trees, tiled.trees)
+    ia, ib, _ = pair_trees_by_position(whole.trees, tiled.trees)
     assert len(ia) == len(whole.trees) == len(tiled.trees)
     np.testing.assert_allclose(
         np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], rtol=0,

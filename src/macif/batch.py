@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_text
+from ._plotting import import_matplotlib
 from .errors import MacifError
 from .pipeline import PlotConfig, measure_tree, process_plot
 
@@ -284,8 +285,6 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
     xy = 0.15 * np.c_[np.cos(angle), np.sin(angle)] + rng.normal(0.0, 0.003, (200, 2))
     measure_tree(xy, rng.uniform(0.0, 2.0, 200), 0, config)
     if figures:
-        from .report import import_matplotlib
-
         import_matplotlib()
 
 

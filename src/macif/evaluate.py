@@ -33,6 +33,7 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
+from ._plotting import pyplot
 from ._typing import FloatArray, IntArray
 from ._version import __version__
 from .errors import InvalidInputError, MacifError
@@ -694,18 +695,9 @@ def markdown_tables(result: EvaluationResult) -> str:
     return "\n".join(parts)
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_abs_error(result: EvaluationResult, *, ax: Any = None) -> Any:
     """Bar chart of the mean absolute DBH error (cm, with its std) by method and dataset."""
-    plt = _pyplot()
+    plt = pyplot()
     if ax is None:
         _, ax = plt.subplots(figsize=(9, 4.5))
     methods, datasets = result.params["methods"], result.datasets
@@ -735,7 +727,7 @@ def plot_abs_error(result: EvaluationResult, *, ax: Any = None) -> Any:
 
 def plot_estimates(result: EvaluationResult, *, fig: Any = None) -> Any:
     """Estimated against reference DBH (cm), one panel per method, colour by dataset."""
-    plt = _pyplot()
+    plt = pyplot()
     methods = result.params["methods"]
     if fig is None:
         fig = plt.figure(figsize=(3.2 * len(methods), 3.9))
@@ -760,7 +752,7 @@ def plot_estimates(result: EvaluationResult, *, fig: Any = None) -> Any:
 
 def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
     """Mean absolute diameter error (cm) by height band, one panel per dataset with profiles."""
-    plt = _pyplot()
+    plt = pyplot()
     bands = result.bands
     datasets = [d for d in result.datasets if (bands["dataset"] == d).any()]
     n_cols = min(len(datasets), 3) or 1
@@ -793,7 +785,7 @@ def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
 def _save(fig: Any, path: Path) -> Path:
     from ._atomic import atomic_path
 
-    plt = _pyplot()
+    plt = pyplot()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)

@@ -1,8 +1,8 @@
 """Figures of a stem fit: section points with the circles before and after correction, and the
 diameter profile over height (like the MACiF paper's Figures 7-8).
 
-matplotlib is imported only when a figure is drawn, with the non-interactive Agg backend;
-nothing here calls ``plt.show``.
+matplotlib is imported only when a figure is drawn (:mod:`macif._plotting`: a plain Figure
+rendered by Agg, without pyplot); nothing here calls ``plt.show``.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._atomic import atomic_path
+from ._plotting import new_figure
 from .cloud import PointCloud
 from .stem import StemResult, input_points
 
@@ -44,17 +45,12 @@ def plot_stem(
     -------
     matplotlib.figure.Figure
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
     local, offset = input_points(cloud_or_xyz)
     pts = local + offset  # the frame of the result's x_m, y_m
     z_pts = result.axis.forward(local)[:, 2]
     sec = result.sections
     half = float(result.params.get("thickness_m", 0.07)) / 2
-    fig = Figure(figsize=(13, 6.5), layout="constrained")
+    fig = new_figure(13, 6.5, layout="constrained")
     grid = fig.add_gridspec(2, 4)
     z = np.asarray(sec["z_m"], dtype=float)
     has_points = np.asarray(sec["n_points"]) > 0

@@ -8,7 +8,8 @@ Files in ``OUTDIR`` (``<name>`` is the input's file stem):
 ``trees.csv``, ``sections.csv``
     The tree table and the long section table (UTF-8 CSV, metres).
 ``trees.geojson`` (always) and ``trees.gpkg`` (when ``pyogrio`` is installed: ``macif[gis]``)
-    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member.
+    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member (an
+    ``EPSG:n`` code, read by :func:`macif.io.epsg_code`) or else its WKT as ``crs_wkt``.
 ``<name>_trees.laz``
     The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions, in the input's
     CRS, scale and offset.
@@ -35,6 +36,7 @@ import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
 from .cloud import PointCloud
+from .io import epsg_code, write_cloud
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -93,26 +95,12 @@ def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> Non
             }
         )
     doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
-    epsg = _epsg_code(crs_wkt)
+    epsg = epsg_code(crs_wkt)
     if epsg is not None:
         doc["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{epsg}"}}
     elif crs_wkt:
         doc["crs_wkt"] = crs_wkt
     atomic_write_text(path, dumps_json(doc))
-
-
-def _epsg_code(crs_wkt: str | None) -> int | None:
-    """The EPSG code of a CRS given as ``EPSG:n`` or as WKT whose last ID/AUTHORITY is EPSG."""
-    if not crs_wkt:
-        return None
-    import re
-
-    text = crs_wkt.strip()
-    m = re.fullmatch(r"EPSG:(\d+)", text, flags=re.IGNORECASE)
-    if m:
-        return int(m.group(1))
-    ids = re.findall(r'(?:AUTHORITY|ID)\["EPSG",\s*"?(\d+)"?\]', text)
-    return int(ids[-1]) if ids else None
 
 
 def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> bool:
@@ -135,7 +123,7 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
         else np.asarray(sel[c])
         for c in names
     ]
-    epsg = _epsg_code(crs_wkt)
+    epsg = epsg_code(crs_wkt)
     crs = f"EPSG:{epsg}" if epsg else crs_wkt
     with atomic_path(path) as tmp, warnings.catch_warnings():
         # a cloud without a CRS gives a layer without one: say nothing, as for the other outputs
@@ -156,7 +144,6 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
 
 def write_tree_cloud(result: Any, path: str | Path) -> None:
     """The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions."""
-    from .io import write_cloud
 
     extra = {
         "treeID": np.asarray(result.tree_id, dtype=np.int32),
@@ -230,7 +217,6 @@ def write_outputs(
     :class:`macif.parallel.ProcessMap`), the figures are drawn there while this process writes
     the tables and point clouds. ``run.json`` comes last. Returns the written files by kind.
     """
-    from .io import write_cloud
     from .report import write_figures, write_report
 
     out = Path(outdir)

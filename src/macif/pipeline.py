@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from ._seeds import POSITION_CELL_M as POSITION_CELL_M  # the grid of position_key
+from ._seeds import position_cell
 from ._typing import FloatArray
 from ._validation import check_choice, check_positive, check_seed
 from ._version import __version__
@@ -26,7 +28,7 @@ from .fit import fit_circle
 from .io import crs_is_geographic, read_cloud
 from .isolation import ISOLATE_CHOICES
 from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
-from .stem import fit_stem, stem_method
+from .stem import GOOD_STATUSES, fit_stem, stem_method
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -54,8 +56,6 @@ TREE_COLUMNS: tuple[str, ...] = (
 
 ProgressCallback = Callable[[int, int], None]
 
-#: Cell size of the position grid that seeds detected trees (:func:`position_key`), metres.
-POSITION_CELL_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -209,22 +209,57 @@ class PlotResult:
 
     def run_record(self) -> dict[str, Any]:
         """The run record written as ``run.json``: configuration, seed, version, timings, failures."""
-        return {
-            "macif_version": self.version,
-            "input": self.cloud.source,
-            "n_points": len(self.cloud),
-            "crs_wkt": self.cloud.crs_wkt,
-            "offset_m": [float(v) for v in self.cloud.offset],
-            "config": self.config.to_dict(),
-            "seed": self.config.seed,
-            "n_trees": self.n_trees,
-            "n_dbh_measured": int(np.isfinite(np.asarray(self.trees["dbh_m"], dtype=float)).sum())
-            if self.n_trees
-            else 0,
-            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
-            "failures": [asdict(f) for f in self.failures],
-            **dict(self.extra),
-        }
+        return make_run_record(
+            version=self.version,
+            source=self.cloud.source,
+            n_points=len(self.cloud),
+            crs_wkt=self.cloud.crs_wkt,
+            frame={"offset_m": [float(v) for v in self.cloud.offset]},
+            config=self.config,
+            trees=self.trees,
+            timings_s=self.timings_s,
+            failures=self.failures,
+            extra=self.extra,
+        )
+
+
+def make_run_record(
+    *,
+    version: str,
+    source: str | None,
+    n_points: int,
+    crs_wkt: str | None,
+    config: PlotConfig,
+    trees: Table,
+    timings_s: Mapping[str, float],
+    failures: tuple[TreeFailure, ...],
+    extra: Mapping[str, Any],
+    frame: Mapping[str, Any] | None = None,
+    tiling: Mapping[str, Any] | None = None,
+    resources: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The run record (``run.json``) of a plot run, whole (:class:`PlotResult`) or tiled
+    (:class:`macif.tiles.TiledResult`): input, configuration, seed, version, counts, timings
+    and failures. ``frame`` (the local frame's offset), ``tiling`` and ``resources`` (memory,
+    tiles) add the keys only one kind of run has; ``extra`` comes last."""
+    n_trees = len(trees)
+    dbh = np.asarray(trees["dbh_m"], dtype=float) if n_trees else np.zeros(0)
+    return {
+        "macif_version": version,
+        "input": source,
+        "n_points": n_points,
+        "crs_wkt": crs_wkt,
+        **dict(frame or {}),
+        "config": config.to_dict(),
+        "seed": config.seed,
+        **dict(tiling or {}),
+        "n_trees": n_trees,
+        "n_dbh_measured": int(np.isfinite(dbh).sum()),
+        "timings_s": {k: round(v, 4) for k, v in timings_s.items()},
+        **dict(resources or {}),
+        "failures": [asdict(f) for f in failures],
+        **dict(extra),
+    }
 
 
 def _number(value: Any, name: str) -> float:
@@ -290,7 +325,7 @@ def position_key(x_m: float, y_m: float) -> int:
     Detected trees are seeded by position, not by their id, so a tree gets the same random
     numbers whether the whole plot or one tile of it is processed (ids differ between the two).
     """
-    ix, iy = (int(np.floor(v / POSITION_CELL_M)) % 2**31 for v in (x_m, y_m))
+    ix, iy = (c % 2**31 for c in position_cell([x_m, y_m]))
     return ix * 2**31 + iy
 
 
@@ -391,7 +426,7 @@ def _tree_row(
     config: PlotConfig,
 ) -> dict[str, Any]:
     status = np.asarray(stem.sections["status"]) if len(stem.sections) else np.array([])
-    ok = np.isin(status, ["reference", "accepted", "corrected", "fitted"])
+    ok = np.isin(status, GOOD_STATUSES)
     return {
         "tree_id": tree_id,
         "x_m": xy[0] + offset[0],

@@ -10,24 +10,10 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
+from ._plotting import new_figure
 
 #: Trees per profile sheet (a grid of small diameter-over-height panels).
 PROFILES_PER_SHEET = 30
-
-
-def _figure(width_in: float, height_in: float) -> Any:
-    """A matplotlib Figure drawn with Agg, without pyplot (no GUI backend, ~1 s less import)."""
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=(width_in, height_in))
-
-
-def import_matplotlib() -> None:
-    """Import the parts of matplotlib the figures use (a worker does it while it waits)."""
-    import importlib
-
-    for name in ("matplotlib.figure", "matplotlib.patches", "matplotlib.backends.backend_agg"):
-        importlib.import_module(name)
 
 
 def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
@@ -38,7 +24,7 @@ def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0
     from matplotlib.patches import Circle
 
     if ax is None:
-        ax = _figure(7, 7).add_subplot()
+        ax = new_figure(7, 7).add_subplot()
     x = np.asarray(trees["x_m"], dtype=float) - offset_m[0]
     y = np.asarray(trees["y_m"], dtype=float) - offset_m[1]
     dbh = np.asarray(trees["dbh_m"], dtype=float)
@@ -74,7 +60,7 @@ def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
     cols = min(6, n)
     rows = math.ceil(n / cols)
     if fig is None:
-        fig = _figure(2.2 * cols, 2.4 * rows)
+        fig = new_figure(2.2 * cols, 2.4 * rows)
     sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
     for k, t in enumerate(tree_ids):
         ax = fig.add_subplot(rows, cols, k + 1)
@@ -115,7 +101,7 @@ def write_figures(
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
-    fig = _figure(7, 7)
+    fig = new_figure(7, 7)
     ax = fig.add_subplot()
     plot_map(trees, ax=ax, offset_m=offset_m)
     out["fig_plot_map"] = _save(fig, folder / "plot_map.png")

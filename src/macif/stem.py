@@ -75,7 +75,10 @@ AXIS_MIN_TILT_DEG = 1.0
 # spawn-key streams of the per-section generators (see _section_rng)
 _STREAM_INITIAL, _STREAM_MC, _STREAM_AXIS, _STREAM_ISOLATE = 0, 1, 2, 3
 _KEY_OFFSET = 1 << 20
-_GOOD = ("reference", "accepted", "corrected", "fitted")
+
+#: Section statuses whose circle counts as measured (what ``n_sections_ok`` counts, what the
+#: profile, taper and volume use): a reference, accepted, corrected or (baseline) fitted circle.
+GOOD_STATUSES: tuple[str, ...] = ("reference", "accepted", "corrected", "fitted")
 
 SECTION_COLUMNS: tuple[str, ...] = (
     "z_m", "x_m", "y_m", "radius_m", "diameter_m", "n_points", "rmse_m", "iou_ref", "status",
@@ -85,7 +88,7 @@ SECTION_COLUMNS: tuple[str, ...] = (
 
 
 @dataclass(frozen=True)
-class StemAxis:
+class StemFrame:
     """The straightening of a stem: heights are measured along the axis from the ground.
 
     A point ``p`` maps to ``rotation @ (p - pivot_m) + pivot_m``; ``pivot_m`` is the axis point at
@@ -160,7 +163,7 @@ class _LazySectionRngs(Sequence[np.random.Generator]):
 
 def estimate_axis(
     xyz: FloatArray, *, entropy: int, align: Literal["auto", "none", "pca"] = "auto"
-) -> StemAxis:
+) -> StemFrame:
     """Robust stem axis from coarse slabs; rotate only when the stem is long enough to tell.
 
     The points are cut into ``AXIS_SLAB_M`` (0.3 m) slabs; each slab with at least 10 points is
@@ -172,7 +175,7 @@ def estimate_axis(
     points to z, as the paper does (section 3.3); ``"none"`` never rotates.
     """
     nan = math.nan
-    identity = StemAxis(np.zeros(3), np.eye(3), nan, nan, False)
+    identity = StemFrame(np.zeros(3), np.eye(3), nan, nan, False)
     if len(xyz) < 3:
         return identity
     if align == "pca":
@@ -225,7 +228,7 @@ def estimate_axis(
         pivot = np.array([x0, y0, 0.0])
     rotate = align == "pca" or (align == "auto" and lean >= AXIS_MIN_TILT_DEG)
     rotation = _rotation_to_z(direction) if rotate else np.eye(3)
-    return StemAxis(pivot, rotation, lean, azimuth, rotate)
+    return StemFrame(pivot, rotation, lean, azimuth, rotate)
 
 
 @dataclass(frozen=True)
@@ -263,7 +266,7 @@ class StemResult:
         How the result was made (``params`` holds every parameter used) and why it failed.
     sections : Table
         One row per section (columns :data:`SECTION_COLUMNS`).
-    axis : StemAxis
+    axis : StemFrame
         The straightening that was applied.
     """
 
@@ -285,7 +288,7 @@ class StemResult:
     version: str
     message: str
     sections: Table
-    axis: StemAxis = field(repr=False)
+    axis: StemFrame = field(repr=False)
     isolation: StemIsolation | None = field(default=None, repr=False)
 
     def status_counts(self) -> dict[str, int]:
@@ -684,7 +687,7 @@ def fit_stem(
         **quality, "initial_x_m": ix, "initial_y_m": iy, "initial_radius_m": init[:, 2],
     })  # fmt: skip
 
-    good = np.isin(status.astype(str), _GOOD) & np.isfinite(final).all(axis=1)
+    good = np.isin(status.astype(str), GOOD_STATUSES) & np.isfinite(final).all(axis=1)
     if grid.breast_height_index is None:
         dbh = BreastHeight.failed(
             f"no points around breast height {breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
@@ -727,10 +730,11 @@ def fit_stem(
 
 
 __all__ = [
+    "GOOD_STATUSES",
     "SECTION_COLUMNS",
     "STEM_METHODS",
     "BreastHeight",
-    "StemAxis",
+    "StemFrame",
     "StemResult",
     "breast_height_estimate",
     "estimate_axis",

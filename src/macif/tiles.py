@@ -20,7 +20,7 @@ Tree ids of a tiled run are ``tile.index * TILE_ID_STRIDE + local id`` (the loca
 the plot pipeline gave the tree inside its buffered tile, and seeds its random choices): unique,
 deterministic for a given tiling, and known to the worker without any coordination, so per-tile
 outputs are final as soon as the tile is done. A tiled and an untiled run of one plot number
-their trees differently; match them by position (:func:`match_trees`).
+their trees differently; match them by position (:func:`pair_trees_by_position`).
 
 Tiles, not trees, are the unit of parallel work: stem detection and tree individualisation take
 much of a plot's time and run inside one tile, so only a map over tiles keeps every core busy, and
@@ -36,7 +36,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,14 @@ from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
 from .io import in_window, read_bounds, read_cloud
 from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
-from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure, process_plot
+from .pipeline import (
+    TREE_COLUMNS,
+    PlotConfig,
+    PlotResult,
+    TreeFailure,
+    make_run_record,
+    process_plot,
+)
 from .segmentation import Dtm, dtm_from_file
 from .table import Table
 
@@ -321,18 +328,7 @@ class TiledResult:
 
     def run_record(self) -> dict[str, Any]:
         """The run record (``run.json``): config, tiling, per-stage time, peak memory, failures."""
-        dbh = np.asarray(self.trees["dbh_m"], dtype=float) if self.n_trees else np.zeros(0)
-        return {
-            "macif_version": self.version,
-            "input": self.source,
-            "n_points": int(sum(t.n_points for t in self.tiles)),
-            "crs_wkt": self.crs_wkt,
-            "config": self.config.to_dict(),
-            "seed": self.config.seed,
-            "tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m},
-            "n_trees": self.n_trees,
-            "n_dbh_measured": int(np.isfinite(dbh).sum()),
-            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+        resources = {
             "peak_memory_mb": {
                 "main": round(peak_memory_mb(), 1),
                 "worker_max": round(max((t.peak_memory_mb for t in self.tiles), default=0.0), 1),
@@ -349,9 +345,20 @@ class TiledResult:
                 }
                 for t in self.tiles
             ],
-            "failures": [asdict(f) for f in self.failures],
-            **self.extra,
         }
+        return make_run_record(
+            version=self.version,
+            source=self.source,
+            n_points=int(sum(t.n_points for t in self.tiles)),
+            crs_wkt=self.crs_wkt,
+            config=self.config,
+            trees=self.trees,
+            timings_s=self.timings_s,
+            failures=self.failures,
+            extra=self.extra,
+            tiling={"tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m}},
+            resources=resources,
+        )
 
 
 def process_tiled(
@@ -644,10 +651,13 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     return written
 
 
-def match_trees(
+def pair_trees_by_position(
     a: Table, b: Table, *, max_distance_m: float = 0.5
 ) -> tuple[np.ndarray, np.ndarray, FloatArray]:
-    """Pair the trees of two tables by nearest position (file frame), one to one.
+    """Pair the trees of two tables by nearest position (file frame), one to one, greedily.
+
+    Each tree of ``a`` takes its nearest tree of ``b``; a tree of ``b`` claimed twice goes to the
+    nearer claimant (for the optimal one-to-one assignment see :func:`macif.evaluate.match_trees`).
 
     Returns
     -------

@@ -11,7 +11,7 @@ Methods (names used everywhere, API and CLI):
 ``rht``
     Randomized Hough transform as 3D Forest implements it (:mod:`macif.fit.rht`).
 ``3dfin``
-    3DFin-style fit with its quality checks and clustering retry (:mod:`macif.fit.dendro`).
+    3DFin-style fit with its quality checks and clustering retry (:mod:`macif.fit.threedfin`).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ _METHODS: dict[str, tuple[str, str, bool]] = {
     "hyper": ("algebraic", "fit_circle_algebraic", False),
     "hyper_rlts": ("hyper_rlts", "fit_circle_hyper_rlts", True),
     "rht": ("rht", "fit_circle_rht", True),
-    "3dfin": ("dendro", "fit_circle_3dfin", False),
+    "3dfin": ("threedfin", "fit_circle_3dfin", False),
 }
 _ALIASES = {"hyper-rlts": "hyper_rlts", "ls": "lsq", "3DFin": "3dfin"}
 

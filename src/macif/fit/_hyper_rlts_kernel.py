@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from .._jit import JIT, hyper_points, shell_sort, sum4
+from ..robust import MAD_NORMAL_SCALE
 
 
 @njit(**JIT)
@@ -285,7 +286,7 @@ def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
     med = _median(res, buf)
     for j in range(n):
         res[j] = abs(res[j] - med)
-    spread = 1.4826 * _median(res, buf)
+    spread = MAD_NORMAL_SCALE * _median(res, buf)
     xs = np.empty(n + 1)
     ys = np.empty(n + 1)
     n_in = 0

@@ -1,6 +1,6 @@
 """Quality values of a fitted section circle: 3DFin's sector occupancy and inner points, FSCT's CCI.
 
-One implementation, used by the 3DFin-style fit (:mod:`macif.fit.dendro`) and by the stem fit for
+One implementation, used by the 3DFin-style fit (:mod:`macif.fit.threedfin`) and by the stem fit for
 every section of every method.
 
 References

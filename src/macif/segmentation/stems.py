@@ -32,11 +32,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .._seeds import POSITION_CELL_M, position_cell
 from .._typing import FloatArray, RNGLike
 from .._validation import check_in_range, check_per_point, check_positive, check_xyz
 from ..errors import InvalidInputError, NoTreesFoundError
 from ..fit import fit_circle
 from ..isolation import isolate_stem
+from ..robust import MAD_NORMAL_SCALE
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +71,7 @@ MAX_FIT_POINTS = 3000
 #: Candidates with at least this many points are placed by stem isolation.
 ISOLATE_MIN_POINTS = 500
 #: Cell of the position grid that seeds each candidate's circle fit, metres.
-POSITION_SEED_CELL_M = 0.5
+POSITION_SEED_CELL_M = POSITION_CELL_M
 
 
 @dataclass(frozen=True)
@@ -268,7 +270,7 @@ def _line(points: FloatArray) -> tuple[FloatArray, FloatArray]:
     offsets = points - centroid
     distance = np.linalg.norm(offsets - np.outer(offsets @ direction, direction), axis=1)
     median = np.median(distance)
-    keep = distance <= median + 3 * 1.4826 * np.median(np.abs(distance - median)) + 1e-9
+    keep = distance <= median + 3 * MAD_NORMAL_SCALE * np.median(np.abs(distance - median)) + 1e-9
     if keep.sum() >= 3:
         centroid = points[keep].mean(axis=0)
         direction = np.linalg.svd(points[keep] - centroid, full_matrices=False)[2][0]
@@ -364,8 +366,8 @@ class _StripeStems:
         idx = self.points_of(candidate.voxels)
         # the candidate's own generator, seeded by where it is: the same stem gets the same
         # circle whatever else the cloud (or a tile of it) holds
-        cell = np.floor(candidate.centre[:2] / POSITION_SEED_CELL_M).astype(np.int64)
-        rng = np.random.default_rng([self.entropy, *(int(c) + 2**40 for c in cell)])
+        cell = position_cell(candidate.centre[:2])
+        rng = np.random.default_rng([self.entropy, *(c + 2**40 for c in cell)])
         if len(idx) >= ISOLATE_MIN_POINTS and self._place_isolated(candidate, idx, target_z, rng):
             return
         pts = self.points[idx]
