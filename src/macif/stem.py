@@ -567,130 +567,45 @@ def fit_stem(
     >>> round(res.dbh_m, 3), res.dbh_status
     (0.3, 'measured')
     """
-    method = stem_method(method)
-    check_choice(align, ("auto", "none", "pca"), "align")
-    check_choice(isolate, ISOLATE_CHOICES, "isolate")
-    breast_height = check_finite(breast_height, "breast_height", "metres")
-    thickness_m = check_positive(thickness_m, "thickness_m")
-    step_m = check_positive(step_m, "step_m")
-    mparams = MacifParams.from_any(params)
-    seed = check_seed(seed, allow_none=True)
-    if seed is None:
-        seed = int(np.random.SeedSequence().entropy % (1 << 63))  # type: ignore[operator]
+    s = _stem_settings(method, seed, breast_height, thickness_m, step_m, align, isolate, params)
     xyz, offset = input_points(cloud_or_xyz)
-    all_params: dict[str, Any] = {
-        "breast_height_m": breast_height, "thickness_m": thickness_m, "step_m": step_m, "align": align,
-        "isolate": isolate,
-    }  # fmt: skip
-    if method in ("macif", "hyper_rlts"):
-        all_params.update(
-            mparams.as_dict()
-            if method == "macif"
-            else {"n_iter": mparams.n_iter, "h_frac": mparams.h_frac}
-        )
-
-    isolation: StemIsolation | None = None
-    if isolate == "auto" and len(xyz):
-        isolation = isolate_stem(
-            xyz,
-            breast_height_m=breast_height,
-            r_max_m=mparams.r_max_m,
-            rng=_section_rng(seed, _STREAM_ISOLATE, 0),
-        )
-        if isolation.found:
-            xyz = xyz[isolation.keep(xyz)]
-    axis = estimate_axis(xyz, entropy=seed, align=align)
+    xyz, isolation = _isolate(xyz, s)
+    axis = estimate_axis(xyz, entropy=s.seed, align=align)
     pts = axis.forward(xyz)
     z = pts[:, 2]
     z_lo = max(float(z.min()), 0.0) if len(z) else 0.0
     z_hi = float(z.max()) if len(z) else -1.0
     grid = section_grid(
-        z_lo, z_hi, thickness_m=thickness_m, step_m=step_m, breast_height_m=breast_height
+        z_lo, z_hi, thickness_m=s.thickness_m, step_m=s.step_m, breast_height_m=s.breast_height
     )
     centers = grid.centers_m
-    keys = np.rint((centers - breast_height) / step_m).astype(np.int64)
-    members = grid.members(z)
-    sections_xy = [pts[m, :2] for m in members]
+    keys = np.rint((centers - s.breast_height) / s.step_m).astype(np.int64)
+    sections_xy = [pts[m, :2] for m in grid.members(z)]
     n_sec = len(centers)
 
-    initial: list[CircleFit] = []
-    for xy, key in zip(sections_xy, keys):
-        rng = _section_rng(seed, _STREAM_INITIAL, int(key))
-        if len(xy) < mparams.min_points:
-            initial.append(
-                CircleFit.failure(method, len(xy), f"fewer than {mparams.min_points} points")
-            )
-        elif method == "macif":
-            initial.append(
-                fit_circle_hyper_rlts(
-                    xy,
-                    n_iter=mparams.n_iter,
-                    h_frac=mparams.h_frac,
-                    r_max_m=mparams.r_max_m,
-                    max_points=mparams.max_fit_points,
-                    rng=rng,
-                )
-            )
-        elif method == "hyper_rlts":
-            initial.append(
-                fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng)
-            )
-        else:
-            initial.append(fit_circle(xy, method, seed=rng))
+    initial = _initial_fits(sections_xy, keys, s)
     init = np.array([[f.x_m, f.y_m, f.radius_m] for f in initial], dtype=np.float64).reshape(
         n_sec, 3
     )
     init_ok = np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
     init[~init_ok] = np.nan
-    iou_ref = np.full(n_sec, np.nan)
-
-    if method == "macif":
-        coverage = np.array([
-            section_quality(xy, *c)["arc_coverage"] if ok else np.nan
-            for xy, c, ok in zip(sections_xy, init, init_ok)
-        ])  # fmt: skip
-        rngs = _LazySectionRngs(seed, _STREAM_MC, keys)
-        corr = correct_sections(
-            sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=mparams
-        )
-        final = np.c_[corr.x_m, corr.y_m, corr.radius_m]
-        status = corr.status.astype(object)
-        iou_ref = corr.iou_ref
-    else:
-        final = init.copy()
-        n_pts = np.array([len(xy) for xy in sections_xy])
-        status = np.where(
-            n_pts < mparams.min_points, "empty", np.where(init_ok, "fitted", "failed")
-        ).astype(object)
-
-    n_points = np.array([len(xy) for xy in sections_xy], dtype=np.int64)
-    quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
-               "arc_coverage": np.full(n_sec, np.nan), "rim_contrast": np.full(n_sec, np.nan)}  # fmt: skip
-    rmse = np.full(n_sec, np.nan)
-    for i, (xy, c) in enumerate(zip(sections_xy, final)):
-        if np.isfinite(c).all() and len(xy):
-            for k, v in section_quality(xy, *c).items():
-                quality[k][i] = v
-            quality["rim_contrast"][i] = rim_contrast(xy, *c)
-            resid2 = np.sort((np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - c[2]) ** 2)
-            rmse[i] = math.sqrt(resid2[: max(1, math.ceil(mparams.h_frac * len(xy)))].mean())
+    final, status, iou_ref = _corrected(sections_xy, centers, keys, initial, init, init_ok, s)
+    quality, rmse = _section_quality(sections_xy, final, s.mparams.h_frac)
 
     # back to the input frame (and the file frame for a PointCloud)
-    def to_input(xy: FloatArray) -> FloatArray:
-        return axis.backward(np.c_[xy, centers])[:, :2] + offset[:2] if n_sec else xy
-
-    fx, fy = to_input(final[:, :2]).T if n_sec else (final[:, 0], final[:, 1])
-    ix, iy = to_input(init[:, :2]).T if n_sec else (init[:, 0], init[:, 1])
+    fx, fy = _to_input_frame(final[:, :2], centers, axis, offset)
+    ix, iy = _to_input_frame(init[:, :2], centers, axis, offset)
     sections = Table({
         "z_m": centers, "x_m": fx, "y_m": fy, "radius_m": final[:, 2], "diameter_m": 2 * final[:, 2],
-        "n_points": n_points, "rmse_m": rmse, "iou_ref": iou_ref, "status": np.asarray(status, dtype=object),
+        "n_points": np.array([len(xy) for xy in sections_xy], dtype=np.int64), "rmse_m": rmse,
+        "iou_ref": iou_ref, "status": np.asarray(status, dtype=object),
         **quality, "initial_x_m": ix, "initial_y_m": iy, "initial_radius_m": init[:, 2],
     })  # fmt: skip
 
     good = np.isin(status.astype(str), GOOD_STATUSES) & np.isfinite(final).all(axis=1)
     if grid.breast_height_index is None:
         dbh = BreastHeight.failed(
-            f"no points around breast height {breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
+            f"no points around breast height {s.breast_height:g} m (stem covers z {z_lo:.2f}-{z_hi:.2f} m)"
             if len(z)
             else "the stem has no points"
         )
@@ -704,30 +619,198 @@ def fit_stem(
     message = dbh.message
     if not good.any() and not message:
         message = "no section could be fitted"
+    profile = _profile(dbh.status, good, centers, final[:, 2], s.step_m, axis)
+    if message:
+        logger.info("fit_stem: %s", message)
+    return StemResult(
+        dbh_m=dbh.dbh_m, dbh_status=dbh.status, dbh_quality=dbh.quality,
+        unchecked_dbh_m=dbh.unchecked_dbh_m, x_m=dbh.x_m, y_m=dbh.y_m, **profile,
+        method=s.method, seed=s.seed, params=s.all_params, version=__version__, message=message,
+        sections=sections, axis=axis, isolation=isolation,
+    )  # fmt: skip
 
+
+@dataclass(frozen=True)
+class _StemSettings:
+    """The checked settings of one :func:`fit_stem` call."""
+
+    method: str
+    seed: int
+    breast_height: float
+    thickness_m: float
+    step_m: float
+    isolate: str
+    mparams: MacifParams
+    all_params: dict[str, Any]
+
+
+def _stem_settings(
+    method: str,
+    seed: int | None,
+    breast_height: float,
+    thickness_m: float,
+    step_m: float,
+    align: str,
+    isolate: str,
+    params: MacifParams | dict[str, Any] | None,
+) -> _StemSettings:
+    """Check :func:`fit_stem`'s arguments, draw a seed for ``seed=None``, and collect the
+    parameters recorded in ``result.params``."""
+    method = stem_method(method)
+    check_choice(align, ("auto", "none", "pca"), "align")
+    check_choice(isolate, ISOLATE_CHOICES, "isolate")
+    breast_height = check_finite(breast_height, "breast_height", "metres")
+    thickness_m = check_positive(thickness_m, "thickness_m")
+    step_m = check_positive(step_m, "step_m")
+    mparams = MacifParams.from_any(params)
+    checked_seed = check_seed(seed, allow_none=True)
+    if checked_seed is None:
+        checked_seed = int(np.random.SeedSequence().entropy % (1 << 63))  # type: ignore[operator]
+    all_params: dict[str, Any] = {
+        "breast_height_m": breast_height, "thickness_m": thickness_m, "step_m": step_m, "align": align,
+        "isolate": isolate,
+    }  # fmt: skip
+    if method in ("macif", "hyper_rlts"):
+        all_params.update(
+            mparams.as_dict()
+            if method == "macif"
+            else {"n_iter": mparams.n_iter, "h_frac": mparams.h_frac}
+        )
+    return _StemSettings(
+        method, checked_seed, breast_height, thickness_m, step_m, isolate, mparams, all_params
+    )
+
+
+def _isolate(xyz: FloatArray, s: _StemSettings) -> tuple[FloatArray, StemIsolation | None]:
+    """The stem isolation stage: the points kept (all of them when no stem is isolated)."""
+    if s.isolate != "auto" or not len(xyz):
+        return xyz, None
+    isolation = isolate_stem(
+        xyz,
+        breast_height_m=s.breast_height,
+        r_max_m=s.mparams.r_max_m,
+        rng=_section_rng(s.seed, _STREAM_ISOLATE, 0),
+    )
+    return (xyz[isolation.keep(xyz)] if isolation.found else xyz), isolation
+
+
+def _initial_fits(
+    sections_xy: list[FloatArray], keys: np.ndarray, s: _StemSettings
+) -> list[CircleFit]:
+    """The first circle of every section: HyperRLTS for MACiF, else the baseline's own fit."""
+    mparams = s.mparams
+    initial: list[CircleFit] = []
+    for xy, key in zip(sections_xy, keys):
+        rng = _section_rng(s.seed, _STREAM_INITIAL, int(key))
+        if len(xy) < mparams.min_points:
+            initial.append(
+                CircleFit.failure(s.method, len(xy), f"fewer than {mparams.min_points} points")
+            )
+        elif s.method == "macif":
+            initial.append(
+                fit_circle_hyper_rlts(
+                    xy,
+                    n_iter=mparams.n_iter,
+                    h_frac=mparams.h_frac,
+                    r_max_m=mparams.r_max_m,
+                    max_points=mparams.max_fit_points,
+                    rng=rng,
+                )
+            )
+        elif s.method == "hyper_rlts":
+            initial.append(
+                fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng)
+            )
+        else:
+            initial.append(fit_circle(xy, s.method, seed=rng))
+    return initial
+
+
+def _corrected(
+    sections_xy: list[FloatArray],
+    centers: FloatArray,
+    keys: np.ndarray,
+    initial: list[CircleFit],
+    init: FloatArray,
+    init_ok: np.ndarray,
+    s: _StemSettings,
+) -> tuple[FloatArray, np.ndarray, FloatArray]:
+    """Final circles ``(n, 3)``, section statuses and IoU with the reference: MACiF's correction
+    (:func:`macif.continuity.correct_sections`), or a baseline's circles as they are."""
+    if s.method == "macif":
+        coverage = np.array([
+            section_quality(xy, *c)["arc_coverage"] if ok else np.nan
+            for xy, c, ok in zip(sections_xy, init, init_ok)
+        ])  # fmt: skip
+        rngs = _LazySectionRngs(s.seed, _STREAM_MC, keys)
+        corr = correct_sections(
+            sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=s.mparams
+        )
+        final = np.c_[corr.x_m, corr.y_m, corr.radius_m]
+        return final, corr.status.astype(object), corr.iou_ref
+    n_pts = np.array([len(xy) for xy in sections_xy])
+    status = np.where(
+        n_pts < s.mparams.min_points, "empty", np.where(init_ok, "fitted", "failed")
+    ).astype(object)
+    return init.copy(), status, np.full(len(centers), np.nan)
+
+
+def _section_quality(
+    sections_xy: list[FloatArray], final: FloatArray, h_frac: float
+) -> tuple[dict[str, FloatArray], FloatArray]:
+    """The quality columns of the section table (NaN where a section has no circle) and the
+    RMSE of the ``h_frac`` best-fitting points of each section, metres."""
+    n_sec = len(final)
+    quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
+               "arc_coverage": np.full(n_sec, np.nan), "rim_contrast": np.full(n_sec, np.nan)}  # fmt: skip
+    rmse = np.full(n_sec, np.nan)
+    for i, (xy, c) in enumerate(zip(sections_xy, final)):
+        if np.isfinite(c).all() and len(xy):
+            for k, v in section_quality(xy, *c).items():
+                quality[k][i] = v
+            quality["rim_contrast"][i] = rim_contrast(xy, *c)
+            resid2 = np.sort((np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - c[2]) ** 2)
+            rmse[i] = math.sqrt(resid2[: max(1, math.ceil(h_frac * len(xy)))].mean())
+    return quality, rmse
+
+
+def _to_input_frame(
+    xy: FloatArray, centers: FloatArray, axis: StemFrame, offset: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Section centres ``xy`` at heights ``centers`` (straightened frame) as x, y of the input
+    frame (the file frame for a PointCloud)."""
+    if not len(centers):
+        return xy[:, 0], xy[:, 1]
+    back = axis.backward(np.c_[xy, centers])[:, :2] + offset[:2]
+    return back[:, 0], back[:, 1]
+
+
+def _profile(
+    dbh_status: str,
+    good: np.ndarray,
+    centers: FloatArray,
+    radius: FloatArray,
+    step_m: float,
+    axis: StemFrame,
+) -> dict[str, float]:
+    """Lean, taper, volume and the height range of the good sections (:class:`StemResult`
+    fields); all NaN when the DBH failed, since such a stem has no profile to report."""
     taper = volume = z_min = z_max = math.nan
     lean = (axis.lean_deg, axis.lean_azimuth_deg)
-    if dbh.status == "failed":  # a stem without a trustworthy DBH has no profile to report
+    if dbh_status == "failed":
         lean = (math.nan, math.nan)
     elif good.any():
         zg = centers[good]
         z_min, z_max = float(zg.min()), float(zg.max())
         if good.sum() >= 2 and np.ptp(zg) > 0:
-            taper = float(np.polyfit(zg, 2 * final[good, 2], 1)[0])
+            taper = float(np.polyfit(zg, 2 * radius[good], 1)[0])
         covered = (centers >= z_min) & (centers <= z_max)
-        r = _interp_good(centers, final[:, 2], good, centers[covered])
+        r = _interp_good(centers, radius, good, centers[covered])
         volume = float(np.sum(np.pi * r**2) * step_m)
-    if message:
-        logger.info("fit_stem: %s", message)
-    return StemResult(
-        dbh_m=dbh.dbh_m, dbh_status=dbh.status, dbh_quality=dbh.quality,
-        unchecked_dbh_m=dbh.unchecked_dbh_m, x_m=dbh.x_m, y_m=dbh.y_m,
-        lean_deg=lean[0], lean_azimuth_deg=lean[1], taper_m_per_m=taper,
-        volume_m3=volume, z_min_m=z_min, z_max_m=z_max, method=method, seed=seed,
-        params=all_params, version=__version__, message=message, sections=sections, axis=axis,
-        isolation=isolation,
-    )  # fmt: skip
-
+    return {
+        "lean_deg": lean[0], "lean_azimuth_deg": lean[1], "taper_m_per_m": taper,
+        "volume_m3": volume, "z_min_m": z_min, "z_max_m": z_max,
+    }  # fmt: skip
 
 __all__ = [
     "GOOD_STATUSES",

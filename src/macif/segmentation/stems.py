@@ -519,15 +519,7 @@ def detect_stems(
         len(pieces),
     )
 
-    described = [stripe.describe(vertical[p], with_circle=False) for p in pieces]
-    candidates = [c for c in described if c is not None]
-    # pieces of one stem one above the other: axes within a few centimetres
-    candidates = _regroup(stripe, candidates, _merge(candidates, max(0.1, 3 * voxel_m)))
-    # sides of one stem (two arcs): circle centres within half the larger radius
-    radii = np.array([c.radius_m if np.isfinite(c.radius_m) else 0.0 for c in candidates])
-    candidates = _regroup(
-        stripe, candidates, _merge(candidates, 0.5 * np.maximum.outer(radii, radii))
-    )
+    candidates = _merged_candidates(stripe, [vertical[p] for p in pieces], voxel_m)
 
     reasons: Counter[str] = Counter()
     kept = []
@@ -548,21 +540,36 @@ def detect_stems(
         )
     kept.sort(key=lambda c: -c.n_points)
     logger.info("stems: %d found; rejected: %s", len(kept), dict(reasons))
-    return [
-        StemAxis(
-            stem_id=i,
-            x_m=float(c.centre[0]),
-            y_m=float(c.centre[1]),
-            direction=c.direction.copy(),
-            n_points=c.n_points,
-            z_min_m=c.z_min_m,
-            z_max_m=c.z_max_m,
-            radius_hint_m=float(c.radius_m),
-            tilt_deg=c.tilt_deg,
-            z_m=float(c.centre[2]),
-        )
-        for i, c in enumerate(kept, start=1)
-    ]
+    return [_stem_axis(i, c) for i, c in enumerate(kept, start=1)]
+
+
+def _stem_axis(stem_id: int, c: _Candidate) -> StemAxis:
+    """The detected stem ``stem_id`` of a kept candidate."""
+    return StemAxis(
+        stem_id=stem_id,
+        x_m=float(c.centre[0]),
+        y_m=float(c.centre[1]),
+        direction=c.direction.copy(),
+        n_points=c.n_points,
+        z_min_m=c.z_min_m,
+        z_max_m=c.z_max_m,
+        radius_hint_m=float(c.radius_m),
+        tilt_deg=c.tilt_deg,
+        z_m=float(c.centre[2]),
+    )
+
+
+def _merged_candidates(
+    stripe: _StripeStems, pieces: list[np.ndarray], voxel_m: float
+) -> list[_Candidate]:
+    """Candidates of the vertical pieces (voxel indices), merged where they are one stem."""
+    described = [stripe.describe(piece, with_circle=False) for piece in pieces]
+    candidates = [c for c in described if c is not None]
+    # pieces of one stem one above the other: axes within a few centimetres
+    candidates = _regroup(stripe, candidates, _merge(candidates, max(0.1, 3 * voxel_m)))
+    # sides of one stem (two arcs): circle centres within half the larger radius
+    radii = np.array([c.radius_m if np.isfinite(c.radius_m) else 0.0 for c in candidates])
+    return _regroup(stripe, candidates, _merge(candidates, 0.5 * np.maximum.outer(radii, radii)))
 
 
 def _pieces(points: FloatArray, link_m: float, min_size: int) -> list[np.ndarray]:

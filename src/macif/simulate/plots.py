@@ -213,6 +213,146 @@ def _crown(
     return foliage, branches
 
 
+class _Points:
+    """The plot's points as they are made: chunks of points and their labels."""
+
+    def __init__(self) -> None:
+        self.chunks: list[FloatArray] = []
+        self.labels: list[np.ndarray] = []
+
+    def add(self, points: FloatArray, label: int | np.ndarray, dz_m: float = 0.0) -> None:
+        """Add ``points`` (raised by ``dz_m``) with one label or a label per point."""
+        self.chunks.append(points + np.array([0.0, 0.0, dz_m]) if dz_m else points)
+        self.labels.append(np.broadcast_to(np.asarray(label, np.int8), (len(points),)))
+
+    def take(self) -> tuple[FloatArray, np.ndarray]:
+        """All points and labels, concatenated; the chunks are released."""
+        xyz = np.concatenate(self.chunks)
+        self.chunks.clear()
+        labels = np.concatenate(self.labels)
+        self.labels.clear()
+        return xyz, labels
+
+
+def _ground_and_understory(
+    acc: _Points,
+    rng: np.random.Generator,
+    setting: _Preset,
+    ground: _Ground,
+    size: FloatArray,
+    understory: bool,
+) -> None:
+    """Ground points over the plot, and shrubs when ``understory``."""
+    n_ground = rng.poisson(setting.ground_points_per_m2 * size.prod())
+    gx, gy = rng.uniform(0, size[0], n_ground), rng.uniform(0, size[1], n_ground)
+    acc.add(
+        np.c_[gx, gy, ground(gx, gy) + rng.normal(0, setting.ground_noise_m, n_ground)],
+        LABEL_GROUND,
+    )
+    del gx, gy
+    if understory:
+        n_shrubs = rng.poisson(setting.shrubs_per_m2 * size.prod())
+        for centre in rng.uniform(0, size, (n_shrubs, 2)):
+            m = setting.points_per_shrub
+            xy = centre + rng.normal(0, rng.uniform(0.3, 0.8), (m, 2))
+            acc.add(
+                np.c_[xy, ground(xy[:, 0], xy[:, 1]) + rng.uniform(0, rng.uniform(0.4, 1.0), m)],
+                LABEL_CLUTTER,
+            )
+
+
+def _tree(
+    acc: _Points,
+    rng: np.random.Generator,
+    setting: _Preset,
+    ground: _Ground,
+    tree_id: int,
+    bx: float,
+    by: float,
+    *,
+    one_sided: bool | None,
+    origin: FloatArray,
+    dbh_range_m: tuple[float, float],
+    occluded_fraction: float,
+    branch_fraction: float,
+    crowns: bool,
+) -> dict[str, Any]:
+    """Draw one tree at ``(bx, by)``: add its stem (branches, crown) points; its truth row."""
+    dbh = rng.uniform(*dbh_range_m)
+    height = (1.3 + H_ASYMPTOTE_M * (1 - math.exp(-H_RATE_PER_M * dbh))) * rng.uniform(0.9, 1.1)
+    crown_base = height * rng.uniform(0.45, 0.65)
+    lean, lean_az = rng.uniform(0, MAX_LEAN_DEG), rng.uniform(0, 360)
+    occluded = rng.uniform() < occluded_fraction
+    n_views = 1 if occluded else (2 if rng.uniform() < setting.two_view_fraction else None)
+    hidden_deg = 0.0
+    if occluded and setting.occluded_sector_deg is not None:
+        n_views, hidden_deg = None, rng.uniform(*setting.occluded_sector_deg)
+    if setting.conifer:  # the crown's view hides the stem instead
+        n_views, hidden_deg = None, 0.0
+    stem = simulate_stem(
+        rng=rng,
+        dbh_m=dbh,
+        height_m=height if setting.conifer else crown_base,
+        x_m=bx,
+        y_m=by,
+        points_per_m2=rng.uniform(*setting.bark_points_per_m2),
+        noise_m=rng.uniform(*setting.noise_m),
+        density_decay_per_m=setting.density_decay_per_m,
+        butt_swell=rng.uniform(0.05, 0.2),
+        lean_deg=lean,
+        lean_azimuth_deg=lean_az,
+        sweep_m=rng.uniform(0, 0.02),
+        ellipticity=rng.uniform(0, 0.08),
+        n_views=n_views,
+        occluded_sector_deg=hidden_deg,
+    )
+    z_base = float(ground(bx, by))
+    has_branches = rng.uniform() < branch_fraction
+    if setting.conifer:
+        if crowns:
+            stem = with_conifer_crown(stem, rng=rng, one_sided=bool(one_sided))
+            crown_base = stem.params["first_whorl_height_m"]
+        occluded = crowns and bool(stem.params["one_sided"])
+        has_branches = crowns
+        acc.add(stem.xyz, stem.labels, z_base)
+    elif has_branches:
+        branched = add_branches(
+            stem.xyz,
+            rng=rng,
+            n_branches=(1, 4),
+            length_m=(0.3, 1.2),
+            size_ratio=(1.1, 1.4),
+            breast_height_m=rng.uniform(1.0, crown_base),
+            z_range_m=(1.0, crown_base),
+        )
+        acc.add(
+            branched.xyz,
+            np.where(branched.is_branch, LABEL_BRANCH, 0).astype(np.int8),
+            z_base,
+        )
+    else:
+        acc.add(stem.xyz, stem.labels, z_base)
+    if crowns and not setting.conifer:
+        top = np.array([bx, by]) + crown_base * math.tan(math.radians(lean)) * np.array(
+            [math.cos(math.radians(lean_az)), math.sin(math.radians(lean_az))]
+        )
+        radius = 4 * dbh + rng.uniform(0.5, 1.5)
+        foliage, twigs = _crown(rng, setting, top, crown_base, height, crown_radius_m=radius)
+        acc.add(foliage, LABEL_CROWN, z_base)
+        acc.add(twigs, LABEL_BRANCH, z_base)
+    return {
+        "tree_id": tree_id,
+        "x_m": stem.x_m + origin[0],
+        "y_m": stem.y_m + origin[1],
+        "dbh_m": stem.dbh_m,
+        "height_m": height,
+        "crown_base_m": crown_base,
+        "lean_deg": lean,
+        "has_branches": has_branches,
+        "occluded": occluded or n_views is not None,
+    }
+
+
 def simulate_plot(
     *,
     rng: RNGLike = None,
@@ -287,118 +427,19 @@ def simulate_plot(
     positions = _place_trees(rng, int(n_trees), size, float(min_spacing_m))
     one_sided = one_sided_half(rng, len(positions)) if setting.conifer else None
 
-    chunks: list[FloatArray] = []
-    labels: list[np.ndarray] = []
-
-    def add(points: FloatArray, label: int | np.ndarray, dz_m: float = 0.0) -> None:
-        chunks.append(points + np.array([0.0, 0.0, dz_m]) if dz_m else points)
-        labels.append(np.broadcast_to(np.asarray(label, np.int8), (len(points),)))
-
-    n_ground = rng.poisson(setting.ground_points_per_m2 * size.prod())
-    gx, gy = rng.uniform(0, size[0], n_ground), rng.uniform(0, size[1], n_ground)
-    add(
-        np.c_[gx, gy, ground(gx, gy) + rng.normal(0, setting.ground_noise_m, n_ground)],
-        LABEL_GROUND,
-    )
-    del gx, gy
-    if understory:
-        n_shrubs = rng.poisson(setting.shrubs_per_m2 * size.prod())
-        for centre in rng.uniform(0, size, (n_shrubs, 2)):
-            m = setting.points_per_shrub
-            xy = centre + rng.normal(0, rng.uniform(0.3, 0.8), (m, 2))
-            add(
-                np.c_[xy, ground(xy[:, 0], xy[:, 1]) + rng.uniform(0, rng.uniform(0.4, 1.0), m)],
-                LABEL_CLUTTER,
-            )
-
-    rows = []
-    for tree_id, (bx, by) in enumerate(positions, start=1):
-        dbh = rng.uniform(*dbh_range_m)
-        height = (1.3 + H_ASYMPTOTE_M * (1 - math.exp(-H_RATE_PER_M * dbh))) * rng.uniform(0.9, 1.1)
-        crown_base = height * rng.uniform(0.45, 0.65)
-        lean, lean_az = rng.uniform(0, MAX_LEAN_DEG), rng.uniform(0, 360)
-        occluded = rng.uniform() < occluded_fraction
-        n_views = 1 if occluded else (2 if rng.uniform() < setting.two_view_fraction else None)
-        hidden_deg = 0.0
-        if occluded and setting.occluded_sector_deg is not None:
-            n_views, hidden_deg = None, rng.uniform(*setting.occluded_sector_deg)
-        if setting.conifer:  # the crown's view hides the stem instead
-            n_views, hidden_deg = None, 0.0
-        stem = simulate_stem(
-            rng=rng,
-            dbh_m=dbh,
-            height_m=height if setting.conifer else crown_base,
-            x_m=bx,
-            y_m=by,
-            points_per_m2=rng.uniform(*setting.bark_points_per_m2),
-            noise_m=rng.uniform(*setting.noise_m),
-            density_decay_per_m=setting.density_decay_per_m,
-            butt_swell=rng.uniform(0.05, 0.2),
-            lean_deg=lean,
-            lean_azimuth_deg=lean_az,
-            sweep_m=rng.uniform(0, 0.02),
-            ellipticity=rng.uniform(0, 0.08),
-            n_views=n_views,
-            occluded_sector_deg=hidden_deg,
+    acc = _Points()
+    _ground_and_understory(acc, rng, setting, ground, size, understory)
+    rows = [
+        _tree(
+            acc, rng, setting, ground, tree_id, bx, by,
+            one_sided=None if one_sided is None else bool(one_sided[tree_id - 1]),
+            origin=origin, dbh_range_m=dbh_range_m, occluded_fraction=occluded_fraction,
+            branch_fraction=branch_fraction, crowns=crowns,
         )
-        z_base = float(ground(bx, by))
-        has_branches = rng.uniform() < branch_fraction
-        if setting.conifer:
-            if crowns:
-                stem = with_conifer_crown(stem, rng=rng, one_sided=bool(one_sided[tree_id - 1]))
-                crown_base = stem.params["first_whorl_height_m"]
-            occluded = crowns and bool(stem.params["one_sided"])
-            has_branches = crowns
-            add(stem.xyz, stem.labels, z_base)
-        elif has_branches:
-            branched = add_branches(
-                stem.xyz,
-                rng=rng,
-                n_branches=(1, 4),
-                length_m=(0.3, 1.2),
-                size_ratio=(1.1, 1.4),
-                breast_height_m=rng.uniform(1.0, crown_base),
-                z_range_m=(1.0, crown_base),
-            )
-            add(
-                branched.xyz,
-                np.where(branched.is_branch, LABEL_BRANCH, 0).astype(np.int8),
-                z_base,
-            )
-        else:
-            add(stem.xyz, stem.labels, z_base)
-        if crowns and not setting.conifer:
-            top = np.array([bx, by]) + crown_base * math.tan(math.radians(lean)) * np.array(
-                [math.cos(math.radians(lean_az)), math.sin(math.radians(lean_az))]
-            )
-            foliage, twigs = _crown(
-                rng,
-                setting,
-                top,
-                crown_base,
-                height,
-                crown_radius_m=4 * dbh + rng.uniform(0.5, 1.5),
-            )
-            add(foliage, LABEL_CROWN, z_base)
-            add(twigs, LABEL_BRANCH, z_base)
-        rows.append(
-            {
-                "tree_id": tree_id,
-                "x_m": stem.x_m + origin[0],
-                "y_m": stem.y_m + origin[1],
-                "dbh_m": stem.dbh_m,
-                "height_m": height,
-                "crown_base_m": crown_base,
-                "lean_deg": lean,
-                "has_branches": has_branches,
-                "occluded": occluded or n_views is not None,
-            }
-        )
+        for tree_id, (bx, by) in enumerate(positions, start=1)
+    ]
 
-    xyz = np.concatenate(chunks)
-    chunks.clear()
-    sim_label = np.concatenate(labels)
-    labels.clear()
+    xyz, sim_label = acc.take()
     # the local frame PointCloud.from_xyz would choose (floor of the file minimum), shifted in
     # place instead of through from_xyz's full-size temporaries
     offset = np.zeros(3)

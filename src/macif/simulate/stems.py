@@ -258,6 +258,69 @@ def _clutter(
     return centres[blob] + rng.normal(size=(n_points, 3)) * sigma[blob, None]
 
 
+def _fork(
+    shape: _Shape,
+    rng: np.random.Generator,
+    top: float,
+    height_m: float,
+    points_per_m2: float,
+    density_decay_per_m: float,
+) -> list[tuple[FloatArray, FloatArray]]:
+    """Bark points of the two fork stems from ``top`` to ``height_m``: each of radius
+    ``R / sqrt(2)``, leaving the axis at :data:`FORK_ANGLE_DEG` on opposite sides."""
+    fork_dir = _unit(rng.uniform(0, 2 * np.pi))
+    spread = math.tan(math.radians(FORK_ANGLE_DEG))
+    r_fork = float(shape.major_radius(np.array([top]))[0]) / math.sqrt(2)
+    parts = []
+    for sign in (1.0, -1.0):
+
+        def offset(z: FloatArray, sign: float = sign) -> FloatArray:
+            return sign * (r_fork + (z - top) * spread)[:, None] * fork_dir
+
+        parts.append(
+            _surface_points(
+                shape,
+                rng,
+                z_lo=top,
+                z_hi=height_m,
+                points_per_m2=points_per_m2,
+                density_decay_per_m=density_decay_per_m,
+                radius_factor=1 / math.sqrt(2),
+                offset_m=offset,
+            )
+        )
+    return parts
+
+
+def _with_clutter_and_outliers(
+    stem: FloatArray,
+    shape: _Shape,
+    rng: np.random.Generator,
+    clutter_points: int,
+    outlier_fraction: float,
+    z_min_m: float,
+    height_m: float,
+) -> tuple[FloatArray, np.ndarray]:
+    """The stem points followed by clutter and uniform outliers, and the label of each."""
+    chunks = [stem]
+    if clutter_points:
+        centre = shape.axis(np.array([BREAST_HEIGHT_M]))[0]
+        chunks.append(_clutter(rng, clutter_points, centre, z_min_m, height_m, shape.scale_m))
+    n_out = round(outlier_fraction * len(stem))
+    if n_out:
+        margin = np.array([0.5, 0.5, 0.0])
+        box_lo, box_hi = stem.min(axis=0) - margin, stem.max(axis=0) + margin
+        chunks.append(rng.uniform(box_lo, box_hi, size=(n_out, 3)))
+    labels = np.concatenate(
+        [
+            np.full(len(stem), LABEL_STEM, np.int8),
+            np.full(clutter_points, LABEL_CLUTTER, np.int8),
+            np.full(n_out, LABEL_OUTLIER, np.int8),
+        ]
+    )
+    return (np.concatenate(chunks) if len(chunks) > 1 else stem), labels
+
+
 def simulate_stem(
     *,
     rng: RNGLike = None,
@@ -391,26 +454,7 @@ def simulate_stem(
         )
     ]
     if top < height_m:
-        fork_dir = _unit(rng.uniform(0, 2 * np.pi))
-        spread = math.tan(math.radians(FORK_ANGLE_DEG))
-        r_fork = float(shape.major_radius(np.array([top]))[0]) / math.sqrt(2)
-        for sign in (1.0, -1.0):
-
-            def offset(z: FloatArray, sign: float = sign) -> FloatArray:
-                return sign * (r_fork + (z - top) * spread)[:, None] * fork_dir
-
-            parts.append(
-                _surface_points(
-                    shape,
-                    rng,
-                    z_lo=top,
-                    z_hi=height_m,
-                    points_per_m2=points_per_m2,
-                    density_decay_per_m=density_decay_per_m,
-                    radius_factor=1 / math.sqrt(2),
-                    offset_m=offset,
-                )
-            )
+        parts += _fork(shape, rng, top, height_m, points_per_m2, density_decay_per_m)
     stem = np.concatenate([p[0] for p in parts])
     theta = np.concatenate([p[1] for p in parts])
     if noise_m > 0:
@@ -419,23 +463,9 @@ def simulate_stem(
         stem[:, 1] += e * np.sin(theta)
     stem = stem[_visible(theta, rng, occluded_sector_deg, n_views)]
 
-    chunks = [stem]
-    if clutter_points:
-        centre = shape.axis(np.array([BREAST_HEIGHT_M]))[0]
-        chunks.append(_clutter(rng, int(clutter_points), centre, z_min_m, height_m, shape.scale_m))
-    n_out = round(outlier_fraction * len(stem))
-    if n_out:
-        margin = np.array([0.5, 0.5, 0.0])
-        box_lo, box_hi = stem.min(axis=0) - margin, stem.max(axis=0) + margin
-        chunks.append(rng.uniform(box_lo, box_hi, size=(n_out, 3)))
-    labels = np.concatenate(
-        [
-            np.full(len(stem), LABEL_STEM, np.int8),
-            np.full(int(clutter_points), LABEL_CLUTTER, np.int8),
-            np.full(n_out, LABEL_OUTLIER, np.int8),
-        ]
+    xyz, labels = _with_clutter_and_outliers(
+        stem, shape, rng, int(clutter_points), outlier_fraction, z_min_m, height_m
     )
-    xyz = np.concatenate(chunks) if len(chunks) > 1 else stem
     xyz.setflags(write=False)
     labels.setflags(write=False)
 
