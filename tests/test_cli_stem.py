@@ -8,10 +8,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from macif import io, simulate
 from macif.cli import cli
-
-simulate = pytest.importorskip("macif.simulate")
-io = pytest.importorskip("macif.io")
 
 
 @pytest.fixture(scope="module")

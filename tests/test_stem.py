@@ -9,10 +9,9 @@ import pytest
 
 import macif
 from conftest import shared_data
+from macif import simulate
 from macif.errors import InvalidInputError
 from macif.stem import SECTION_COLUMNS, fit_stem
-
-simulate = pytest.importorskip("macif.simulate")
 
 
 @pytest.fixture(scope="module")

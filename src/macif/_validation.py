@@ -5,6 +5,7 @@ Each check returns a *new* float64 array, so no function of macif ever mutates a
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -93,8 +94,11 @@ def check_in_range(
 
 
 def check_positive_int(value: Any, name: str) -> int:
-    """An integer of at least 1 (anything ``int()`` accepts, as the callers always did)."""
-    if int(value) < 1:
+    """An integer of at least 1 (an integral float such as ``10.0`` is accepted; a bool is not)."""
+    integral = isinstance(value, int | np.integer) or (
+        isinstance(value, float | np.floating) and float(value).is_integer()
+    )
+    if isinstance(value, bool) or not integral or int(value) < 1:
         raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
     return int(value)
 
@@ -138,3 +142,33 @@ def check_per_point(values: Any, n_points: int, name: str, what: str = "value") 
             f"{name} holds {int((~np.isfinite(array)).sum())} NaN or infinite value(s)"
         )
     return array
+
+
+def check_number(
+    value: Any,
+    name: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    above_minimum: bool = False,
+    allow_inf: bool = False,
+) -> float:
+    """A real number (not a bool, not NaN; infinite only where ``allow_inf``) within bounds:
+    ``>= minimum`` (``> minimum`` where ``above_minimum``) and ``<= maximum``."""
+    conditions = []
+    if minimum is not None:
+        conditions.append(f"{'>' if above_minimum else '>='} {minimum:g}")
+    if maximum is not None:
+        conditions.append(f"<= {maximum:g}")
+    wanted = f"{name} must be a number{' ' + ' and '.join(conditions) if conditions else ''}"
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InvalidInputError(f"{wanted}, got {value!r}")
+    number = float(value)
+    ok = not math.isnan(number) and (allow_inf or math.isfinite(number))
+    if ok and minimum is not None:
+        ok = number > minimum if above_minimum else number >= minimum
+    if ok and maximum is not None:
+        ok = number <= maximum
+    if not ok:
+        raise InvalidInputError(f"{wanted}, got {value!r}")
+    return number

@@ -45,7 +45,7 @@ import numpy as np
 
 from ._scalar import disc_iou_scalar
 from ._typing import FloatArray
-from ._validation import check_choice, check_in_range, check_positive_int
+from ._validation import check_choice, check_in_range, check_number, check_positive_int
 from .errors import InvalidInputError
 from .fit import CircleFit
 from .fit.hyper_rlts import hyper_rlts_runs
@@ -208,6 +208,32 @@ class MacifParams:
                 f"max_radius_slope must be >= 0 or None, got {self.max_radius_slope!r}"
             )
         check_in_range(self.iou_threshold, "iou_threshold", 0, 1)
+        self._check_numbers()
+
+    def _check_numbers(self) -> None:
+        """Types and ranges of the remaining fields (the values are kept as given)."""
+        for name in ("ref_min_arc_coverage", "min_arc_coverage", "refine_min_iou"):
+            check_number(getattr(self, name), name, minimum=0, maximum=1)
+        check_in_range(self.h_frac, "h_frac", 0, 1)
+        for name in ("relmse_eps_m2", "rz_cutoff", "prediction_span_m", "refine_band_m"):
+            check_number(getattr(self, name), name, minimum=0, above_minimum=True)
+        check_number(self.r_max_m, "r_max_m", minimum=0, above_minimum=True, allow_inf=True)
+        for name in ("radius_tolerance", "radius_tolerance_m"):
+            check_number(getattr(self, name), name, minimum=0)
+        check_number(self.ref_max_radius_spread, "ref_max_radius_spread", minimum=0, allow_inf=True)
+        if self.ref_max_height_m is not None:
+            check_number(self.ref_max_height_m, "ref_max_height_m", minimum=0, above_minimum=True)
+        check_positive_int(self.refine_rounds, "refine_rounds")
+        if self.n_iter is not None:
+            check_positive_int(self.n_iter, "n_iter")
+        if self.max_fit_points is not None and check_positive_int(
+            self.max_fit_points, "max_fit_points"
+        ) < 3:
+            raise InvalidInputError(
+                f"max_fit_points must be at least 3, got {self.max_fit_points!r}"
+            )
+        if not isinstance(self.refine, bool | np.bool_):
+            raise InvalidInputError(f"refine must be True or False, got {self.refine!r}")
 
     @classmethod
     def paper(cls, **overrides: Any) -> MacifParams:
