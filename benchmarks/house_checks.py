@@ -6,6 +6,8 @@
 * no module imports another module's private name (a ``_..._kernel`` module's functions may be
   imported by the module that calls it; private modules themselves, such as ``_validation``, are
   fine);
+* every module imports only its own layer or lower ones (:data:`LAYERS`, the table of
+  ``docs/architecture.md``);
 * every document the code cites (``docs/*.md``) exists, and no file outside the repository
   (``ALGORITHMS.md``, ``DESIGN.md``, ``paper/...``) is cited.
 
@@ -23,7 +25,23 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "macif"
 MAX_FUNCTION_LINES = 80
 #: Files the package must not cite: they are not shipped with it.
-EXTERNAL_DOCS = re.compile(r"ALGORITHMS\.md|DESIGN\.md|STYLE\.md|MACiF-paper\.md")
+EXTERNAL_DOCS = re.compile(
+    r"ALGORITHMS(?:\.md)?\b|DESIGN\.md|STYLE\.md|ECOSYSTEM\.md|MACiF-paper\.md|spec §|paper/"
+)
+#: The layers of docs/architecture.md: a module imports only its own layer or lower ones.
+LAYERS: dict[str, int] = {
+    **dict.fromkeys(
+        ["errors", "_typing", "_version", "_atomic", "_validation", "_scalar", "_jit", "_seeds",
+         "_plotting", "robust", "table", "cloud", "sections", "parallel"],
+        0,
+    ),
+    **dict.fromkeys(["geometry", "_geometry_kernel", "fit", "io"], 1),
+    **dict.fromkeys(["isolation", "continuity", "_continuity_kernel"], 2),
+    **dict.fromkeys(["stem", "segmentation", "simulate"], 3),
+    **dict.fromkeys(["pipeline", "outputs", "report", "figures", "evaluate"], 4),
+    **dict.fromkeys(["tiles", "batch"], 5),
+    **dict.fromkeys(["", "cli"], 6),
+}
 CITED_DOC = re.compile(r"docs/[\w./-]+\.md")
 
 
@@ -185,6 +203,27 @@ def _imported_module_names(tree: ast.Module) -> set[str]:
     return names
 
 
+def _layer(module: str) -> int | None:
+    parts = module.split(".")
+    return LAYERS.get(parts[1] if len(parts) > 1 else "")
+
+
+def layer_violations() -> list[str]:
+    """Imports of a higher layer (docs/architecture.md), and modules in no layer."""
+    modules = _modules()
+    found = []
+    for name, targets in _imports(modules).items():
+        own = _layer(name)
+        if own is None:
+            found.append(f"{name}: in no layer of LAYERS")
+            continue
+        for target, _ in targets:
+            other = _layer(target)
+            if other is not None and other > own:
+                found.append(f"{name} (layer {own}) imports {target} (layer {other})")
+    return sorted(set(found))
+
+
 def doc_citations() -> list[str]:
     """Citations of documents that do not exist in the repository, or live outside it."""
     found = []
@@ -208,6 +247,7 @@ CHECKS = {
     "long functions": long_functions,
     "import cycles": import_cycles,
     "private imports": private_imports,
+    "layers": layer_violations,
     "doc citations": doc_citations,
 }
 

@@ -189,7 +189,7 @@ def test_noisy_120_degree_arc(method):
 
 
 def test_kasa_shrinks_short_arcs():
-    # Kasa's known bias towards small circles on partial arcs (ALGORITHMS.md 5.1)
+    # Kasa's known bias towards small circles on partial arcs (docs/algorithms.md §2.2)
     err = _radius_errors("kasa", arc_rad=2 * np.pi / 3)
     assert err[:, 0].mean() < 0
 

@@ -1,7 +1,7 @@
 """MACiF's stem-continuity correction over the sections of one stem.
 
 Stems change gradually in diameter and in centre position, so a good group of adjacent section
-circles can correct the bad ones (MACiF paper, section 3.4; ALGORITHMS.md 1.1-1.4):
+circles can correct the bad ones (MACiF paper, section 3.4; ``docs/algorithms.md`` §3):
 
 1. **Reference group.** A window of ``window`` (10) consecutive sections slides along the stem;
    each window is scored by the RelMSE of its centres and radii against straight-line models of
@@ -15,16 +15,16 @@ circles can correct the bad ones (MACiF paper, section 3.4; ALGORITHMS.md 1.1-1.
    candidates the one with the highest IoU wins. With no usable candidate the last reference
    circle is carried.
 
-Where the paper leaves a choice, :class:`MacifParams` names it, with ALGORITHMS.md's recommended
-default and its source. Three guards that the paper does not have are on by default (``guards``):
+Where the paper leaves a choice, :class:`MacifParams` names it, with the default chosen and its
+source (``docs/algorithms.md`` §3). Three guards that the paper does not have are on by default (``guards``):
 the literal "lowest MSE, then highest IoU" rule picks small circles fitted to the dense base of a
 branch inside the crop and shrinks the stem section by section, and HyperRLTS alone can lock onto
 a sub-arc with a tiny MSE on a clean stem. :meth:`MacifParams.paper` is the paper's rule.
 
 References
 ----------
-MACiF paper: "Tree stem diameter estimation using inexpensive UAV photogrammetric data and Monte
-Carlo methods", sections 3.4-3.5 (text in ``paper/MACiF-paper.md``).
+Prendes, C., et al. "Tree stem diameter estimation using inexpensive UAV photogrammetric data and
+Monte Carlo methods" (the MACiF paper), sections 3.4-3.5.
 Nurunnabi, A., West, G., Belton, D. (2015). Outlier detection and robust normal-curvature
 estimation in mobile laser scanning 3D point cloud data. Pattern Recognition 48(4), 1404-1419.
 https://doi.org/10.1016/j.patcog.2014.10.014
@@ -71,13 +71,13 @@ class MacifParams:
         Sections per reference window, moved one section at a time [paper 3.4].
     relmse : {"literal", "ratio"}, default="literal"
         RelMSE of a window: paper Eq. 2 with per-sample denominators ``(y - mean_window)^2``
-        guarded by ``relmse_eps_m2``, or ``sum (y - yhat)^2 / sum (y - mean)^2`` [ALGORITHMS 1.2].
+        guarded by ``relmse_eps_m2``, or ``sum (y - yhat)^2 / sum (y - mean)^2`` [docs/algorithms.md §3.2].
     relmse_eps_m2 : float, default=1e-12
-        Floor of the RelMSE denominators, m^2 [ALGORITHMS 1.2].
+        Floor of the RelMSE denominators, m^2 [docs/algorithms.md §3.2].
     regression : {"global", "window"}, default="global"
         Straight-line models of ``x``, ``y``, ``R`` over height fitted once on all eligible
         sections ("adjusted from the circles fitted across the entire stem", paper 3.4), or inside
-        each window [ALGORITHMS 1.2].
+        each window [docs/algorithms.md §3.2].
     ref_min_arc_coverage : float, default=0.3
         A section is eligible for the reference window only when its initial circle has at least
         this arc coverage (FSCT CCI, 0-1, :func:`macif.fit.quality.section_quality`) [not in the
@@ -100,21 +100,21 @@ class MacifParams:
         IoU with the last reference circle at or above which a circle is accepted [paper 3.4].
     crop_factors : tuple of float, default=(1.1, 1.3, 1.5)
         Crop radii as multiples of the last reference radius ("three cropping radii ... between
-        1.1 and 1.5 times", paper 3.4) [ALGORITHMS 1.2].
+        1.1 and 1.5 times", paper 3.4) [docs/algorithms.md §3.2].
     n_mc : int, default=10
-        HyperRLTS refits per crop radius (Monte Carlo repetitions; not stated) [ALGORITHMS 1.2].
+        HyperRLTS refits per crop radius (Monte Carlo repetitions; not stated) [docs/algorithms.md §3.2].
     top_k : int, default=5
         Lowest-MSE candidates among which the highest IoU wins [paper 3.4].
     min_points : int, default=10
         Fewer points in a section make it "empty"; fewer in a crop, no candidate
-        [ALGORITHMS 1.2].
+        [docs/algorithms.md §3.2].
     n_iter : int or None, default=None
-        HyperRLTS random triples (None: 69) [paper 3.4; ALGORITHMS 2.2].
+        HyperRLTS random triples (None: 69) [paper 3.4; docs/algorithms.md §2.3].
     h_frac : float, default=0.5
         HyperRLTS h-subset share [paper 3.4].
     r_max_m : float, default=1.0
         HyperRLTS rejects refits with a larger radius (a straight branch fits a huge circle)
-        [ALGORITHMS 2.1, optional guard].
+        [docs/algorithms.md §2.3, optional guard].
     max_fit_points : int or None, default=1000
         HyperRLTS searches on at most this many points of a section or crop (a seeded random
         sample; its reweighting step and the refinement use every point). Bounds the cost of the
@@ -149,7 +149,7 @@ class MacifParams:
         paper; bounds the run time and keeps extrapolated circles out of the profile].
     refine : bool, default=True
         Refit every final circle with the Hyper fit on the section points within
-        ``refine_band_m`` of it (the reweighting step of reweighted LTS, ALGORITHMS 2.6; not in
+        ``refine_band_m`` of it (the reweighting step of reweighted LTS, docs/algorithms.md §3.6; not in
         the paper). HyperRLTS keeps half of the points, so its radius is noisy; the refit uses the
         whole perimeter. A refit is kept only when its IoU with the circle is at least
         ``refine_min_iou``.

@@ -33,7 +33,8 @@ from .table import Table
 
 logger = logging.getLogger(__name__)
 
-#: Columns of ``trees.csv`` in order (DESIGN.md contract plus quality and bookkeeping columns).
+#: Columns of ``trees.csv`` in order: the tree table's contract (position, ground, DBH, height,
+#: lean, taper, volume) plus quality and bookkeeping columns (docs/architecture.md §3).
 TREE_COLUMNS: tuple[str, ...] = (
     "tree_id",
     "x_m",

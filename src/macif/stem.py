@@ -8,7 +8,9 @@ paper's baselines (section 3.5).
 
 References
 ----------
-MACiF paper, sections 3.3-3.5 (``paper/MACiF-paper.md``).
+Prendes, C., et al. "Tree stem diameter estimation using inexpensive UAV photogrammetric data
+and Monte Carlo methods" (the MACiF paper), sections 3.3-3.5; the method as implemented here:
+``docs/algorithms.md`` sections 1, 3 and 5.
 """
 
 from __future__ import annotations
@@ -311,7 +313,7 @@ class StemResult:
         return {"used": True, "found": iso.found, "radius_m": radius, "message": iso.message}
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON object of DESIGN.md (NaN as None)."""
+        """The result as a JSON object (``macif stem --json``; NaN as None)."""
 
         def plain(v: Any) -> Any:
             if isinstance(v, (float, np.floating)):

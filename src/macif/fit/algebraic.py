@@ -2,8 +2,8 @@
 
 All four work on moments of the points centred on their centroid (float64), which makes them
 invariant to large coordinate offsets such as UTM ones. Hyper and Pratt share the centre and
-``eta``; they differ only in the radius (``R_H**2 = R_P**2 - 4 eta``). See ``ALGORITHMS.md``
-section 2.3 and section 5.
+``eta``; they differ only in the radius (``R_H**2 = R_P**2 - 4 eta``). See ``docs/algorithms.md``
+§2.2.
 
 References
 ----------
@@ -111,7 +111,7 @@ def circles_from_moments(
     mzz: FloatArray,
     variant: AlgebraicVariant = "hyper",
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Circles from centroids ``xm, ym`` and central moments (ALGORITHMS.md 2.3), shape (k,).
+    """Circles from centroids ``xm, ym`` and central moments (docs/algorithms.md §2.2), shape (k,).
 
     The moments are means over each point set of ``u**2, v**2, u v, u z, v z, z**2`` with
     ``u, v`` the coordinates relative to the centroid and ``z = u**2 + v**2``.

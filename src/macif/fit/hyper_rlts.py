@@ -37,7 +37,7 @@ METHOD = "hyper_rlts"
 def n_iterations(
     probability: float = 0.9999, outlier_fraction: float = 0.5, sample_size: int = 3
 ) -> int:
-    """Random subsets needed so one is outlier-free with ``probability`` (ALGORITHMS.md 2.2).
+    """Random subsets needed so one is outlier-free with ``probability`` (docs/algorithms.md §2.3).
 
     ``ceil(log(1 - P) / log(1 - (1 - eps)**h0))``; the defaults give the paper's 69.
 

@@ -4,8 +4,8 @@ The default ``variant="geometric_reduced"`` minimises ``sum (r_i - mean(r))**2``
 only, with ``r_i = ||p_i - c||`` and the radius eliminated (``R = mean(r_i)``), by MINPACK's
 Levenberg-Marquardt (``scipy.optimize.leastsq``, ``maxfev=2000``) from the centroid: exactly
 ``dendromatics.sections.fit_circle`` (3DFin) and the SciPy-Cookbook "leastsq" circle
-(ALGORITHMS.md 3.1 and 5). ``variant="lm"`` is the full Levenberg-Marquardt over ``(a, b, R)``
-minimising ``sum (r_i - R)**2`` from the Hyper fit (ALGORITHMS.md 5.5). Both work on points
+(``docs/algorithms.md`` §2.1). ``variant="lm"`` is the full Levenberg-Marquardt over ``(a, b, R)``
+minimising ``sum (r_i - R)**2`` from the Hyper fit (``docs/algorithms.md`` §2.1). Both work on points
 centred on their centroid in float64, so UTM-sized offsets cost no precision.
 
 References

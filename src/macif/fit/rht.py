@@ -1,13 +1,13 @@
 """Randomized Hough transform circle fit, as 3D Forest implements it (Trochta et al. 2017).
 
 ``variant="3dforest"`` (default) reproduces 3D Forest's ``HoughTransform.cpp``
-(ALGORITHMS.md 4.2) with its quirks: 200 random triples, indices re-drawn only pairwise, the
+(``docs/algorithms.md`` §2.4) with its quirks: 200 random triples, indices re-drawn only pairwise, the
 circumcentre from the two perpendicular bisectors, the radius truncated to integer millimetres,
 collinear triples kept as a ``(0, 0, 0)`` candidate that still votes, and three *independent*
 1-D windowed vote counts - on ``|x|`` (window 5 mm), ``|y|`` (4.9 mm) and the radius (< 5 mm) -
 so the centre may combine the x of one candidate with the y of another.
 
-``variant="corrected"`` fixes the bugs (ALGORITHMS.md 4.3): three distinct indices, degenerate
+``variant="corrected"`` fixes the bugs (``docs/algorithms.md`` §2.4): three distinct indices, degenerate
 triples excluded, signed values, the radius unquantised, and a joint mode: the densest 5 mm bin
 of ``(x, y, r)``, estimated by the mean of its members.
 

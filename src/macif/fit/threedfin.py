@@ -1,7 +1,7 @@
 """3DFin-style circle fit: the LS fit, 3DFin's quality checks and one clustering retry.
 
-Re-implements dendromatics' ``fit_circle_check`` (ALGORITHMS.md 3.2) with the 3DFin 0.6.0
-configuration defaults (ALGORITHMS.md 3.3): the geometric least-squares fit
+Re-implements dendromatics' ``fit_circle_check`` (``docs/algorithms.md`` §2.5) with the 3DFin 0.6.0
+configuration defaults (listed there): the geometric least-squares fit
 (:func:`macif.fit.lsq.fit_circle_lsq`), then the checks "too many inner points", "too few
 occupied sectors" and "radius out of bounds". If a check fails, the points are clustered once by
 single linkage cut at ``max_dist_m`` and the largest cluster is fitted and checked again.

@@ -1,6 +1,6 @@
 """Stem detection in a height stripe: voxels, verticality, clusters, axes.
 
-The steps follow 3DFin's stripe detection (Laino et al. 2024; spec §3.6) re-implemented from its
+The steps follow 3DFin's stripe detection (Laino et al. 2024; ``docs/algorithms.md`` §7) re-implemented from its
 description, with every size derived from the measured point spacing instead of fixed numbers, so
 a 1 cm TLS cloud and a noisy 3 cm UAV photogrammetry cloud run with the same defaults:
 

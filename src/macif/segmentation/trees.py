@@ -1,6 +1,6 @@
 """Tree individualisation: every point above ground to the nearest stem axis.
 
-As in 3DFin (Laino et al. 2024; spec §3.6), points go to the stem axis nearest in horizontal
+As in 3DFin (Laino et al. 2024; ``docs/algorithms.md`` §8), points go to the stem axis nearest in horizontal
 distance (measured at the point's own elevation, so leaning axes are followed), a tree's stem is
 the points close to its axis from the ground up to where the stem enters the crown, and its
 height is a robust top of the points near the axis.
