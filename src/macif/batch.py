@@ -22,7 +22,10 @@ import numpy as np
 from ._atomic import atomic_write_text
 from ._plotting import import_matplotlib
 from .errors import MacifError
+from .outputs import write_outputs
+from .parallel import ProcessMap, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
+from .tiles import DEFAULT_BUFFER_M, process_tiled, write_tiled_outputs
 
 logger = logging.getLogger(__name__)
 
@@ -122,8 +125,6 @@ def run_batch(
         On Ctrl-C (a KeyboardInterrupt), with the outcome of the inputs finished before it; the
         input being written keeps its ``INCOMPLETE`` marker and is redone by the next run.
     """
-
-    from .tiles import DEFAULT_BUFFER_M
 
     config = config or PlotConfig()
     tiling = (
@@ -237,11 +238,7 @@ def _run_one(
     progress: Callable[[int, int], None] | None,
 ) -> Any:
     """Process one input (whole or tiled) and write its outputs; the result, for the summary."""
-    from .parallel import ProcessMap, make_map, peak_memory_mb
-
     if tiling is not None:
-        from .tiles import process_tiled, write_tiled_outputs
-
         with _writing(target):  # the tiles' tables are written into target as they come
             tiled = process_tiled(
                 path,
@@ -254,7 +251,6 @@ def _run_one(
             )
             write_tiled_outputs(tiled, target)
         return tiled
-    from .outputs import write_outputs
 
     # local workers are kept past the stem fits: one draws the figures while the clouds are written
     pool = (

@@ -33,11 +33,18 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
+from ._atomic import atomic_path, atomic_write_text
 from ._plotting import pyplot
 from ._typing import FloatArray, IntArray
+from ._validation import check_choice
 from ._version import __version__
 from .errors import InvalidInputError, MacifError
+from .io import read_cloud
+from .isolation import ISOLATE_CHOICES
+from .outputs import dumps_json
+from .parallel import make_map
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M
+from .stem import fit_stem, stem_method
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -256,8 +263,6 @@ def reference_samples(
         Only these clouds, in this order; each must be in the CSV (matched by resolved path, or
         else by file name). All rows of the CSV by default.
     """
-    from .io import read_cloud
-
     rows = read_reference_csv(reference_csv)
     if files is not None:
         by_path = {p.resolve(): (p, d, n) for p, d, n in rows}
@@ -288,8 +293,6 @@ def pine_profile_sample(path: str | Path, field_csv: str | Path) -> ReferenceSam
 
     The reference DBH is the profile's diameter at 1.3 m (linear interpolation).
     """
-    from .io import read_cloud
-
     field_csv = Path(field_csv)
     rows = _read_csv_rows(field_csv)
     if not rows or not {"height_m", "diameter_m"} <= set(rows[0]):
@@ -356,8 +359,6 @@ def _fit_one(
     xyz: FloatArray, method: str, seed: int, breast_height: float, isolate: str
 ) -> dict[str, Any]:
     """Fit one stem with one method; a macif error becomes a failed row (logged)."""
-    from .stem import fit_stem
-
     start = time.perf_counter()
     try:
         res = fit_stem(
@@ -532,11 +533,6 @@ def evaluate_datasets(
     -------
     EvaluationResult
     """
-    from ._validation import check_choice
-    from .isolation import ISOLATE_CHOICES
-    from .parallel import make_map
-    from .stem import stem_method
-
     methods = tuple(stem_method(m) for m in methods)
     if not methods:
         raise InvalidInputError("methods must name at least one method")
@@ -783,8 +779,6 @@ def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    from ._atomic import atomic_path
-
     plt = pyplot()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
@@ -802,9 +796,6 @@ def write_evaluation(
     (parameters: methods, seed, version), and with ``figures``: ``abs_error.png``,
     ``estimates.png``, ``profile_error.png`` (with profiles). Returns ``{name: path}``.
     """
-    from ._atomic import atomic_write_text
-    from .outputs import dumps_json
-
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}

@@ -37,6 +37,7 @@ import numpy as np
 from ._atomic import atomic_path, atomic_write_text
 from .cloud import PointCloud
 from .io import epsg_code, write_cloud
+from .report import write_figures, write_report
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -217,8 +218,6 @@ def write_outputs(
     :class:`macif.parallel.ProcessMap`), the figures are drawn there while this process writes
     the tables and point clouds. ``run.json`` comes last. Returns the written files by kind.
     """
-    from .report import write_figures, write_report
-
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     name = result.cloud.name

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ._atomic import atomic_write_text
 from .errors import InvalidInputError
 
 
@@ -148,7 +149,6 @@ class Table(Mapping[str, np.ndarray]):
         text = buf.getvalue()
         if path is None:
             return text
-        from ._atomic import atomic_write_text
 
         atomic_write_text(path, text)
         return None

@@ -49,6 +49,7 @@ from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
 from .io import in_window, read_bounds, read_cloud
+from .outputs import dumps_json, write_geojson, write_geopackage
 from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
 from .pipeline import (
     TREE_COLUMNS,
@@ -633,8 +634,6 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     Per-tile tables are written by the workers (``outdir`` of :func:`process_tiled`);
     ``run.json`` is written last, so its presence means the run is complete.
     """
-    from .outputs import dumps_json, write_geojson, write_geopackage
-
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     written = {"trees_csv": out / "trees.csv", "sections_csv": out / "sections.csv"}

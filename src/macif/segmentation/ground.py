@@ -36,9 +36,12 @@ import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy.spatial import cKDTree
 
+from .._atomic import atomic_path
 from .._typing import FloatArray
 from .._validation import check_positive, check_xy, check_xyz
 from ..errors import InvalidInputError, NoTreesFoundError
+from ..io import read_bounds, read_xyz_chunk, reads_in_chunks
+from ..parallel import serial_map
 
 logger = logging.getLogger(__name__)
 
@@ -324,8 +327,6 @@ def _ground_dtm(
     Chunk results merge in chunk order, so the DTM depends neither on the chunks nor on the map
     (``task_map(function, tasks) -> list``, in this process when None).
     """
-    from ..parallel import serial_map
-
     cloth_resolution_m = check_positive(cloth_resolution_m, "cloth_resolution_m")
     class_threshold_m = check_positive(class_threshold_m, "class_threshold_m")
     task_map = task_map or serial_map
@@ -426,8 +427,6 @@ def dtm_from_file(
         In the local frame of :func:`macif.read_cloud` ``(path)``, which every window of the file
         (``bounds=...``) shares.
     """
-    from ..io import read_bounds, reads_in_chunks
-
     n_points = read_bounds(path)[4]
     if not reads_in_chunks(path):
         chunk_size = max(n_points, 1)  # read whole anyway: once, not once per chunk
@@ -455,9 +454,6 @@ class _FileChunk:
     scratch_dir: str | None = None
 
     def __call__(self, k: int) -> FloatArray:
-        from .._atomic import atomic_path
-        from ..io import read_xyz_chunk
-
         copy = None if self.scratch_dir is None else Path(self.scratch_dir) / f"chunk.{k:09d}.xyz"
         if copy is not None and copy.exists():
             return np.fromfile(copy, dtype="<f8").reshape(-1, 3)

@@ -20,6 +20,7 @@ from .._typing import FloatArray, RNGLike
 from .._validation import check_choice, check_positive
 from ..cloud import PointCloud
 from ..errors import InvalidInputError
+from ..io import write_cloud
 from ..table import Table
 from ._crs import crs_wkt
 from .branches import add_branches, scatter_segments
@@ -466,8 +467,6 @@ def write_plot(plot: SyntheticPlot | SyntheticStem, path: str | Path) -> tuple[P
     (Path, Path)
         The cloud path and the truth CSV path.
     """
-    from ..io import write_cloud
-
     if isinstance(plot, SyntheticStem):
         cloud = PointCloud(plot.xyz, attributes={"sim_label": plot.labels})
     else:
