@@ -6,6 +6,8 @@
 * no module imports another module's private name (a ``_..._kernel`` module's functions may be
   imported by the module that calls it; private modules themselves, such as ``_validation``, are
   fine);
+* outside the CLI, macif modules are imported at the top of a module; only the numba kernels
+  are imported inside functions;
 * every module imports only its own layer or lower ones (:data:`LAYERS`, the table of
   ``docs/architecture.md``);
 * every document the code cites (``docs/*.md``) exists, and no file outside the repository
@@ -224,6 +226,32 @@ def layer_violations() -> list[str]:
     return sorted(set(found))
 
 
+def function_level_imports() -> list[str]:
+    """macif imports inside functions outside the CLI (which loads lazily so ``macif --help``
+    starts fast): only the numba kernels may be imported there (so ``import macif`` does not
+    load numba)."""
+    modules = _modules()
+    found = []
+    for name, path in modules.items():
+        if name == "macif" or name.startswith("macif.cli"):
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for func in ast.walk(tree):
+            if not isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(func):
+                if not isinstance(node, ast.ImportFrom):
+                    continue
+                target = _resolve(name, path.name == "__init__.py", node)
+                if not target.startswith("macif"):
+                    continue
+                names = [a.name for a in node.names]
+                if target.endswith("_kernel") or all(n.endswith("_kernel") for n in names):
+                    continue
+                found.append(f"{name}:{func.name} imports {target} ({', '.join(names)})")
+    return sorted(set(found))
+
+
 def doc_citations() -> list[str]:
     """Citations of documents that do not exist in the repository, or live outside it."""
     found = []
@@ -248,6 +276,7 @@ CHECKS = {
     "import cycles": import_cycles,
     "private imports": private_imports,
     "layers": layer_violations,
+    "function-level imports": function_level_imports,
     "doc citations": doc_citations,
 }
 
