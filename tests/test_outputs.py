@@ -80,3 +80,22 @@ def test_a_failing_cloud_is_raised_and_leaves_no_run_json(result, tmp_path, monk
         write_outputs(result, tmp_path)
     assert not (tmp_path / "run.json").exists()
     assert not list(tmp_path.rglob(".*part*"))
+
+
+@pytest.mark.parametrize(
+    "crs",
+    [
+        "EPSG:25830",
+        "urn:ogc:def:crs:EPSG::25830",
+        'PROJCS["ETRS89 / UTM zone 30N",GEOGCS["ETRS89",AUTHORITY["EPSG","4258"]],'
+        'AUTHORITY["EPSG","25830"]]',
+    ],
+)
+def test_geojson_names_the_epsg_code_of_a_code_or_a_wkt(tmp_path, crs):
+    from macif.outputs import write_geojson
+    from macif.table import Table
+
+    trees = Table.from_rows([{"tree_id": 1, "x_m": 1.0, "y_m": 2.0, "dbh_m": 0.3}])
+    write_geojson(trees, tmp_path / "t.geojson", crs_wkt=crs)
+    doc = json.loads((tmp_path / "t.geojson").read_text())
+    assert doc["crs"]["properties"]["name"] == "urn:ogc:def:crs:EPSG::25830"

@@ -8,8 +8,8 @@ Files in ``OUTDIR`` (``<name>`` is the input's file stem):
 ``trees.csv``, ``sections.csv``
     The tree table and the long section table (UTF-8 CSV, metres).
 ``trees.geojson`` (always) and ``trees.gpkg`` (when ``pyogrio`` is installed: ``macif[gis]``)
-    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member (an
-    ``EPSG:n`` code, read by :func:`macif.io.epsg_code`) or else its WKT as ``crs_wkt``.
+    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member (the
+    EPSG code of an ``EPSG:n`` string or of the WKT's identifier) or else its WKT as ``crs_wkt``.
 ``<name>_trees.laz``
     The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions, in the input's
     CRS, scale and offset.
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import struct
 import warnings
 from pathlib import Path
@@ -96,12 +97,23 @@ def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> Non
             }
         )
     doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
-    epsg = epsg_code(crs_wkt)
+    epsg = _crs_epsg(crs_wkt)
     if epsg is not None:
         doc["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{epsg}"}}
     elif crs_wkt:
         doc["crs_wkt"] = crs_wkt
     atomic_write_text(path, dumps_json(doc))
+
+
+def _crs_epsg(crs_wkt: str | None) -> int | None:
+    """The EPSG code of a CRS: an ``EPSG:n`` string (:func:`macif.io.epsg_code`, the one parser
+    of such strings), else the code of the last ``ID``/``AUTHORITY["EPSG", n]`` of a WKT (in
+    WKT1 and WKT2 the top-level CRS's own identifier comes last)."""
+    code = epsg_code(crs_wkt)
+    if code is not None or not crs_wkt:
+        return code
+    ids = re.findall(r'(?:AUTHORITY|ID)\["EPSG",\s*"?(\d+)"?\]', crs_wkt)
+    return int(ids[-1]) if ids else None
 
 
 def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> bool:
@@ -124,7 +136,7 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
         else np.asarray(sel[c])
         for c in names
     ]
-    epsg = epsg_code(crs_wkt)
+    epsg = _crs_epsg(crs_wkt)
     crs = f"EPSG:{epsg}" if epsg else crs_wkt
     with atomic_path(path) as tmp, warnings.catch_warnings():
         # a cloud without a CRS gives a layer without one: say nothing, as for the other outputs
