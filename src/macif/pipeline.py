@@ -34,7 +34,7 @@ from .table import Table
 logger = logging.getLogger(__name__)
 
 #: Columns of ``trees.csv`` in order: the tree table's contract (position, ground, DBH, height,
-#: lean, taper, volume) plus quality and bookkeeping columns (docs/architecture.md §3).
+#: lean, taper, volume) plus quality and bookkeeping columns (the outputs table of the README).
 TREE_COLUMNS: tuple[str, ...] = (
     "tree_id",
     "x_m",
@@ -56,7 +56,6 @@ TREE_COLUMNS: tuple[str, ...] = (
 )
 
 ProgressCallback = Callable[[int, int], None]
-
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,8 @@ Earth Obs. Geoinf. 69, 164-174. https://doi.org/10.1016/j.jag.2018.01.011
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import coo_matrix
@@ -76,6 +78,43 @@ def _components(xy: FloatArray, max_dist_m: float) -> np.ndarray:
     n = len(xy)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     return connected_components(graph, directed=False)[1]
+
+
+@dataclass(frozen=True)
+class _Checks:
+    """3DFin's quality checks of a circle (the arguments of :func:`fit_circle_3dfin`)."""
+
+    threshold: int
+    r_min_m: float
+    r_max_m: float
+    n_sectors: int
+    min_n_sectors: int
+    width_m: float
+    times_r: float
+
+
+def _fit_and_check(
+    points: FloatArray, checks: _Checks
+) -> tuple[CircleFit, dict[str, float], bool]:
+    """The LS circle of ``points``, its quality values, and whether it passes the checks."""
+    fit = fit_circle_lsq(points)
+    if not fit:
+        return fit, {}, False
+    q = section_quality(
+        points,
+        fit.x_m,
+        fit.y_m,
+        fit.radius_m,
+        n_sectors=checks.n_sectors,
+        width_m=checks.width_m,
+        times_r=checks.times_r,
+    )
+    ok = (
+        q["inner_points"] <= checks.threshold
+        and checks.r_min_m <= fit.radius_m <= checks.r_max_m
+        and round(q["sector_occupancy_pct"] * checks.n_sectors / 100) >= checks.min_n_sectors
+    )
+    return fit, q, ok
 
 
 def fit_circle_3dfin(
@@ -157,33 +196,14 @@ def fit_circle_3dfin(
     origin = pts.mean(axis=0)
     local = pts - origin
 
-    def fit_and_check(points: FloatArray) -> tuple[CircleFit, dict[str, float], bool]:
-        fit = fit_circle_lsq(points)
-        if not fit:
-            return fit, {}, False
-        q = section_quality(
-            points,
-            fit.x_m,
-            fit.y_m,
-            fit.radius_m,
-            n_sectors=n_sectors,
-            width_m=width_m,
-            times_r=times_r,
-        )
-        ok = (
-            q["inner_points"] <= threshold
-            and r_min_m <= fit.radius_m <= r_max_m
-            and round(q["sector_occupancy_pct"] * n_sectors / 100) >= min_n_sectors
-        )
-        return fit, q, ok
-
-    fit, q, ok = fit_and_check(local)
+    checks = _Checks(threshold, r_min_m, r_max_m, n_sectors, min_n_sectors, width_m, times_r)
+    fit, q, ok = _fit_and_check(local, checks)
     second_pass = 0.0
     message = ""
     if not ok:
         cluster = largest_cluster(local, max_dist_m)
         if len(cluster) > n_points_section:
-            retry = fit_and_check(cluster)
+            retry = _fit_and_check(cluster, checks)
             if retry[0] or not fit:
                 (fit, q, ok), second_pass = retry, 1.0
         else:
