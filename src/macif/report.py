@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
+from ._plotting import import_matplotlib as import_matplotlib  # kept: report.import_matplotlib is public
 from ._plotting import new_figure
 
 #: Trees per profile sheet (a grid of small diameter-over-height panels).
