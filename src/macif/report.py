@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
-from ._plotting import import_matplotlib as import_matplotlib  # kept: report.import_matplotlib is public
+# import_matplotlib re-exported: it was public here before the one matplotlib set-up (_plotting)
+from ._plotting import import_matplotlib as import_matplotlib
 from ._plotting import new_figure
 
 #: Trees per profile sheet (a grid of small diameter-over-height panels).
