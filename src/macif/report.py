@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
+
 # import_matplotlib re-exported: it was public here before the one matplotlib set-up (_plotting)
 from ._plotting import import_matplotlib as import_matplotlib
 from ._plotting import new_figure
