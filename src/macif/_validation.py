@@ -5,7 +5,6 @@ Each check returns a *new* float64 array, so no function of macif ever mutates a
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -164,7 +163,7 @@ def check_number(
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise InvalidInputError(f"{wanted}, got {value!r}")
     number = float(value)
-    ok = not math.isnan(number) and (allow_inf or math.isfinite(number))
+    ok = not np.isnan(number) and (allow_inf or bool(np.isfinite(number)))
     if ok and minimum is not None:
         ok = number > minimum if above_minimum else number >= minimum
     if ok and maximum is not None:
