@@ -149,7 +149,7 @@ def check_rng(seed: RNGLike, *, name: str = "seed") -> np.random.Generator:
     )
 
 
-def check_seed(seed: Any, *, name: str = "seed") -> int | None:
+def check_seed(seed: Any, *, name: str = "seed", allow_none: bool = True) -> int | None:
     """A seed for :class:`numpy.random.SeedSequence`: a non-negative integer, or None.
 
     Parameters
@@ -158,6 +158,8 @@ def check_seed(seed: Any, *, name: str = "seed") -> int | None:
         numpy integers are accepted; bools, negative numbers and other types are not.
     name : str, default="seed"
         What the message calls it.
+    allow_none : bool, default=True
+        Whether None (fresh entropy) is accepted.
 
     Returns
     -------
@@ -173,11 +175,108 @@ def check_seed(seed: Any, *, name: str = "seed") -> int | None:
     >>> check_seed(np.int64(7))
     7
     """
-    if seed is None or _is_seed(seed):
+    if (seed is None and allow_none) or _is_seed(seed):
         return None if seed is None else int(seed)
-    raise InvalidInputError(f"{name} must be an integer >= 0 or None, got {seed!r}")
+    extra = " or None" if allow_none else ""
+    raise InvalidInputError(f"{name} must be an integer >= 0{extra}, got {seed!r}")
 
 
 def _is_seed(value: Any) -> bool:
     return (isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
             and value >= 0)
+def check_in_range(
+    value: Any,
+    name: str,
+    low: float,
+    high: float,
+    *,
+    include_low: bool = False,
+    include_high: bool = True,
+) -> float:
+    """A number in the interval from ``low`` to ``high``, by default ``(low, high]``.
+
+    The message names the interval in the usual notation, e.g. ``h_frac must be in (0, 1]``.
+    """
+    interval = (
+        f"{'[' if include_low else '('}{low:g}, {high:g}{']' if include_high else ')'}"
+    )
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be in {interval}, got {value!r}") from None
+    above = number >= low if include_low else number > low
+    below = number <= high if include_high else number < high
+    if not (above and below):
+        raise InvalidInputError(f"{name} must be in {interval}, got {value!r}")
+    return number
+
+
+def check_positive_int(value: Any, name: str) -> int:
+    """An integer of at least 1 (an integral float such as ``10.0`` is accepted; a bool is not)."""
+    integral = isinstance(value, int | np.integer) or (
+        isinstance(value, float | np.floating) and float(value).is_integer()
+    )
+    if isinstance(value, bool) or not integral or int(value) < 1:
+        raise InvalidInputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_nonnegative(value: Any, name: str) -> float:
+    """A finite number of at least 0."""
+    number = float(value)
+    if not (np.isfinite(number) and number >= 0):
+        raise InvalidInputError(f"{name} must be a number >= 0, got {number!r}")
+    return number
+
+
+def check_finite(value: Any, name: str, unit: str = "") -> float:
+    """A finite number (``unit`` names it in the message, e.g. ``"metres"``)."""
+    number = float(value)
+    if not np.isfinite(number):
+        what = f"a finite number of {unit}" if unit else "a finite number"
+        raise InvalidInputError(f"{name} must be {what}, got {number!r}")
+    return number
+
+
+def check_per_point(values: Any, n_points: int, name: str, what: str = "value") -> FloatArray:
+    """One finite number per point: a new float64 array of shape ``(n_points,)``."""
+    array = np.array(values, dtype=np.float64, copy=True).reshape(-1)
+    if array.shape != (n_points,):
+        raise InvalidInputError(
+            f"{name} must have one {what} per point, shape ({n_points},), got {np.shape(values)}"
+        )
+    if not np.isfinite(array).all():
+        raise InvalidInputError(
+            f"{name} holds {int((~np.isfinite(array)).sum())} NaN or infinite value(s)"
+        )
+    return array
+
+
+def check_number(
+    value: Any,
+    name: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    above_minimum: bool = False,
+    allow_inf: bool = False,
+) -> float:
+    """A real number (not a bool, not NaN; infinite only where ``allow_inf``) within bounds:
+    ``>= minimum`` (``> minimum`` where ``above_minimum``) and ``<= maximum``."""
+    conditions = []
+    if minimum is not None:
+        conditions.append(f"{'>' if above_minimum else '>='} {minimum:g}")
+    if maximum is not None:
+        conditions.append(f"<= {maximum:g}")
+    wanted = f"{name} must be a number{' ' + ' and '.join(conditions) if conditions else ''}"
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise InvalidInputError(f"{wanted}, got {value!r}")
+    number = float(value)
+    ok = not np.isnan(number) and (allow_inf or bool(np.isfinite(number)))
+    if ok and minimum is not None:
+        ok = number > minimum if above_minimum else number >= minimum
+    if ok and maximum is not None:
+        ok = number <= maximum
+    if not ok:
+        raise InvalidInputError(f"{wanted}, got {value!r}")
+    return number

@@ -17,8 +17,15 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from ._atomic import atomic_write_text
+from ._plotting import import_matplotlib
 from .errors import MacifError
-from .pipeline import PlotConfig
+from .outputs import write_outputs
+from .parallel import ProcessMap, make_map, peak_memory_mb
+from .pipeline import PlotConfig, measure_tree, process_plot
+from .tiles import DEFAULT_BUFFER_M, process_tiled, write_tiled_outputs
 
 logger = logging.getLogger(__name__)
 
@@ -119,8 +126,6 @@ def run_batch(
         input being written keeps its ``INCOMPLETE`` marker and is redone by the next run.
     """
 
-    from .tiles import DEFAULT_BUFFER_M
-
     config = config or PlotConfig()
     tiling = (
         None
@@ -210,8 +215,6 @@ def _writing(target: Path) -> Iterator[None]:
     """Mark ``target`` incomplete (and drop an older ``run.json``) while its outputs are made;
     the mark is removed when they all are written, ``run.json`` last, or when an input that
     failed left nothing else in the folder."""
-    from ._atomic import atomic_write_text
-
     marker = target / INCOMPLETE_MARKER
     atomic_write_text(marker, _INCOMPLETE_TEXT)
     (target / "run.json").unlink(missing_ok=True)
@@ -235,11 +238,7 @@ def _run_one(
     progress: Callable[[int, int], None] | None,
 ) -> Any:
     """Process one input (whole or tiled) and write its outputs; the result, for the summary."""
-    from .parallel import ProcessMap, make_map, peak_memory_mb
-
     if tiling is not None:
-        from .tiles import process_tiled, write_tiled_outputs
-
         with _writing(target):  # the tiles' tables are written into target as they come
             tiled = process_tiled(
                 path,
@@ -252,8 +251,6 @@ def _run_one(
             )
             write_tiled_outputs(tiled, target)
         return tiled
-    from .outputs import write_outputs
-    from .pipeline import process_plot
 
     # local workers are kept past the stem fits: one draws the figures while the clouds are written
     pool = (
@@ -279,17 +276,11 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
 
     Run as the workers start, while the main process reads the cloud and finds the trees.
     """
-    import numpy as np
-
-    from .pipeline import measure_tree
-
     rng = np.random.default_rng(0)
     angle = rng.uniform(0.0, 2 * np.pi, 200)
     xy = 0.15 * np.c_[np.cos(angle), np.sin(angle)] + rng.normal(0.0, 0.003, (200, 2))
     measure_tree(xy, rng.uniform(0.0, 2.0, 200), 0, config)
     if figures:
-        from .report import import_matplotlib
-
         import_matplotlib()
 
 
@@ -297,8 +288,6 @@ def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:
     """Concatenate the inputs' ``trees.csv`` files into one, with a leading ``source`` column."""
     import csv
     import io
-
-    from ._atomic import atomic_write_text
 
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")

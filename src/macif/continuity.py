@@ -1,7 +1,7 @@
 """MACiF's stem-continuity correction over the sections of one stem.
 
 Stems change gradually in diameter and in centre position, so a good group of adjacent section
-circles can correct the bad ones (MACiF paper, section 3.4; ALGORITHMS.md 1.1-1.4):
+circles can correct the bad ones (MACiF paper, section 3.4; ``docs/algorithms.md`` §3):
 
 1. **Reference group.** A window of ``window`` (10) consecutive sections slides along the stem;
    each window is scored by the RelMSE of its centres and radii against straight-line models of
@@ -15,16 +15,16 @@ circles can correct the bad ones (MACiF paper, section 3.4; ALGORITHMS.md 1.1-1.
    candidates the one with the highest IoU wins. With no usable candidate the last reference
    circle is carried.
 
-Where the paper leaves a choice, :class:`MacifParams` names it, with ALGORITHMS.md's recommended
-default and its source. Three guards that the paper does not have are on by default (``guards``):
+Where the paper leaves a choice, :class:`MacifParams` names it, with the default chosen and its
+source (``docs/algorithms.md`` §3). Three guards that the paper does not have are on by default (``guards``):
 the literal "lowest MSE, then highest IoU" rule picks small circles fitted to the dense base of a
 branch inside the crop and shrinks the stem section by section, and HyperRLTS alone can lock onto
 a sub-arc with a tiny MSE on a clean stem. :meth:`MacifParams.paper` is the paper's rule.
 
 References
 ----------
-MACiF paper: "Tree stem diameter estimation using inexpensive UAV photogrammetric data and Monte
-Carlo methods", sections 3.4-3.5 (text in ``paper/MACiF-paper.md``).
+Prendes, C., et al. "Tree stem diameter estimation using inexpensive UAV photogrammetric data and
+Monte Carlo methods" (the MACiF paper), sections 3.4-3.5.
 Nurunnabi, A., West, G., Belton, D. (2015). Outlier detection and robust normal-curvature
 estimation in mobile laser scanning 3D point cloud data. Pattern Recognition 48(4), 1404-1419.
 https://doi.org/10.1016/j.patcog.2014.10.014
@@ -43,13 +43,13 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ._scalar import disc_iou_scalar
 from ._typing import FloatArray
-from ._validation import check_choice
+from ._validation import check_choice, check_in_range, check_number, check_positive_int
 from .errors import InvalidInputError
 from .fit import CircleFit
 from .fit.hyper_rlts import hyper_rlts_runs
 from .fit.quality import section_quality
-from .geometry import _disc_iou
 from .robust import robust_z
 
 logger = logging.getLogger(__name__)
@@ -71,13 +71,13 @@ class MacifParams:
         Sections per reference window, moved one section at a time [paper 3.4].
     relmse : {"literal", "ratio"}, default="literal"
         RelMSE of a window: paper Eq. 2 with per-sample denominators ``(y - mean_window)^2``
-        guarded by ``relmse_eps_m2``, or ``sum (y - yhat)^2 / sum (y - mean)^2`` [ALGORITHMS 1.2].
+        guarded by ``relmse_eps_m2``, or ``sum (y - yhat)^2 / sum (y - mean)^2`` [docs/algorithms.md §3.2].
     relmse_eps_m2 : float, default=1e-12
-        Floor of the RelMSE denominators, m^2 [ALGORITHMS 1.2].
+        Floor of the RelMSE denominators, m^2 [docs/algorithms.md §3.2].
     regression : {"global", "window"}, default="global"
         Straight-line models of ``x``, ``y``, ``R`` over height fitted once on all eligible
         sections ("adjusted from the circles fitted across the entire stem", paper 3.4), or inside
-        each window [ALGORITHMS 1.2].
+        each window [docs/algorithms.md §3.2].
     ref_min_arc_coverage : float, default=0.3
         A section is eligible for the reference window only when its initial circle has at least
         this arc coverage (FSCT CCI, 0-1, :func:`macif.fit.quality.section_quality`) [not in the
@@ -100,21 +100,21 @@ class MacifParams:
         IoU with the last reference circle at or above which a circle is accepted [paper 3.4].
     crop_factors : tuple of float, default=(1.1, 1.3, 1.5)
         Crop radii as multiples of the last reference radius ("three cropping radii ... between
-        1.1 and 1.5 times", paper 3.4) [ALGORITHMS 1.2].
+        1.1 and 1.5 times", paper 3.4) [docs/algorithms.md §3.2].
     n_mc : int, default=10
-        HyperRLTS refits per crop radius (Monte Carlo repetitions; not stated) [ALGORITHMS 1.2].
+        HyperRLTS refits per crop radius (Monte Carlo repetitions; not stated) [docs/algorithms.md §3.2].
     top_k : int, default=5
         Lowest-MSE candidates among which the highest IoU wins [paper 3.4].
     min_points : int, default=10
         Fewer points in a section make it "empty"; fewer in a crop, no candidate
-        [ALGORITHMS 1.2].
+        [docs/algorithms.md §3.2].
     n_iter : int or None, default=None
-        HyperRLTS random triples (None: 69) [paper 3.4; ALGORITHMS 2.2].
+        HyperRLTS random triples (None: 69) [paper 3.4; docs/algorithms.md §2.3].
     h_frac : float, default=0.5
         HyperRLTS h-subset share [paper 3.4].
     r_max_m : float, default=1.0
         HyperRLTS rejects refits with a larger radius (a straight branch fits a huge circle)
-        [ALGORITHMS 2.1, optional guard].
+        [docs/algorithms.md §2.3, optional guard].
     max_fit_points : int or None, default=1000
         HyperRLTS searches on at most this many points of a section or crop (a seeded random
         sample; its reweighting step and the refinement use every point). Bounds the cost of the
@@ -149,7 +149,7 @@ class MacifParams:
         paper; bounds the run time and keeps extrapolated circles out of the profile].
     refine : bool, default=True
         Refit every final circle with the Hyper fit on the section points within
-        ``refine_band_m`` of it (the reweighting step of reweighted LTS, ALGORITHMS 2.6; not in
+        ``refine_band_m`` of it (the reweighting step of reweighted LTS, docs/algorithms.md §3.6; not in
         the paper). HyperRLTS keeps half of the points, so its radius is noisy; the refit uses the
         whole perimeter. A refit is kept only when its IoU with the circle is at least
         ``refine_min_iou``.
@@ -198,10 +198,7 @@ class MacifParams:
         for guard in self.guards:
             check_choice(guard, GUARDS, "each of guards")
         for name in ("window", "n_mc", "top_k", "min_points", "max_carried"):
-            if int(getattr(self, name)) < 1:
-                raise InvalidInputError(
-                    f"{name} must be a positive integer, got {getattr(self, name)!r}"
-                )
+            check_positive_int(getattr(self, name), name)
         if not self.crop_factors or min(self.crop_factors) <= 0:
             raise InvalidInputError(
                 f"crop_factors must be positive numbers, got {self.crop_factors!r}"
@@ -210,8 +207,33 @@ class MacifParams:
             raise InvalidInputError(
                 f"max_radius_slope must be >= 0 or None, got {self.max_radius_slope!r}"
             )
-        if not 0 < self.iou_threshold <= 1:
-            raise InvalidInputError(f"iou_threshold must be in (0, 1], got {self.iou_threshold!r}")
+        check_in_range(self.iou_threshold, "iou_threshold", 0, 1)
+        self._check_numbers()
+
+    def _check_numbers(self) -> None:
+        """Types and ranges of the remaining fields (the values are kept as given)."""
+        for name in ("ref_min_arc_coverage", "min_arc_coverage", "refine_min_iou"):
+            check_number(getattr(self, name), name, minimum=0, maximum=1)
+        check_in_range(self.h_frac, "h_frac", 0, 1)
+        for name in ("relmse_eps_m2", "rz_cutoff", "prediction_span_m", "refine_band_m"):
+            check_number(getattr(self, name), name, minimum=0, above_minimum=True)
+        check_number(self.r_max_m, "r_max_m", minimum=0, above_minimum=True, allow_inf=True)
+        for name in ("radius_tolerance", "radius_tolerance_m"):
+            check_number(getattr(self, name), name, minimum=0)
+        check_number(self.ref_max_radius_spread, "ref_max_radius_spread", minimum=0, allow_inf=True)
+        if self.ref_max_height_m is not None:
+            check_number(self.ref_max_height_m, "ref_max_height_m", minimum=0, above_minimum=True)
+        check_positive_int(self.refine_rounds, "refine_rounds")
+        if self.n_iter is not None:
+            check_positive_int(self.n_iter, "n_iter")
+        if self.max_fit_points is not None and check_positive_int(
+            self.max_fit_points, "max_fit_points"
+        ) < 3:
+            raise InvalidInputError(
+                f"max_fit_points must be at least 3, got {self.max_fit_points!r}"
+            )
+        if not isinstance(self.refine, bool | np.bool_):
+            raise InvalidInputError(f"refine must be True or False, got {self.refine!r}")
 
     @classmethod
     def paper(cls, **overrides: Any) -> MacifParams:
@@ -436,7 +458,7 @@ class _Chain:
 
 def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:
     """:func:`macif.geometry.circle_iou` of two (x, y, r) circles."""
-    return _disc_iou(
+    return disc_iou_scalar(
         float(c1[0]), float(c1[1]), float(c1[2]), float(c2[0]), float(c2[1]), float(c2[2])
     )
 

@@ -33,10 +33,18 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
+from ._atomic import atomic_path, atomic_write_text
+from ._plotting import pyplot
 from ._typing import FloatArray, IntArray
+from ._validation import check_choice
 from ._version import __version__
 from .errors import InvalidInputError, MacifError
+from .io import read_cloud
+from .isolation import ISOLATE_CHOICES
+from .outputs import dumps_json
+from .parallel import make_map
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M
+from .stem import fit_stem, stem_method
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -255,8 +263,6 @@ def reference_samples(
         Only these clouds, in this order; each must be in the CSV (matched by resolved path, or
         else by file name). All rows of the CSV by default.
     """
-    from .io import read_cloud
-
     rows = read_reference_csv(reference_csv)
     if files is not None:
         by_path = {p.resolve(): (p, d, n) for p, d, n in rows}
@@ -287,8 +293,6 @@ def pine_profile_sample(path: str | Path, field_csv: str | Path) -> ReferenceSam
 
     The reference DBH is the profile's diameter at 1.3 m (linear interpolation).
     """
-    from .io import read_cloud
-
     field_csv = Path(field_csv)
     rows = _read_csv_rows(field_csv)
     if not rows or not {"height_m", "diameter_m"} <= set(rows[0]):
@@ -355,8 +359,6 @@ def _fit_one(
     xyz: FloatArray, method: str, seed: int, breast_height: float, isolate: str
 ) -> dict[str, Any]:
     """Fit one stem with one method; a macif error becomes a failed row (logged)."""
-    from .stem import fit_stem
-
     start = time.perf_counter()
     try:
         res = fit_stem(
@@ -531,11 +533,6 @@ def evaluate_datasets(
     -------
     EvaluationResult
     """
-    from ._validation import check_choice
-    from .isolation import ISOLATE_CHOICES
-    from .parallel import make_map
-    from .stem import stem_method
-
     methods = tuple(stem_method(m) for m in methods)
     if not methods:
         raise InvalidInputError("methods must name at least one method")
@@ -694,18 +691,9 @@ def markdown_tables(result: EvaluationResult) -> str:
     return "\n".join(parts)
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_abs_error(result: EvaluationResult, *, ax: Any = None) -> Any:
     """Bar chart of the mean absolute DBH error (cm, with its std) by method and dataset."""
-    plt = _pyplot()
+    plt = pyplot()
     if ax is None:
         _, ax = plt.subplots(figsize=(9, 4.5))
     methods, datasets = result.params["methods"], result.datasets
@@ -735,7 +723,7 @@ def plot_abs_error(result: EvaluationResult, *, ax: Any = None) -> Any:
 
 def plot_estimates(result: EvaluationResult, *, fig: Any = None) -> Any:
     """Estimated against reference DBH (cm), one panel per method, colour by dataset."""
-    plt = _pyplot()
+    plt = pyplot()
     methods = result.params["methods"]
     if fig is None:
         fig = plt.figure(figsize=(3.2 * len(methods), 3.9))
@@ -760,7 +748,7 @@ def plot_estimates(result: EvaluationResult, *, fig: Any = None) -> Any:
 
 def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
     """Mean absolute diameter error (cm) by height band, one panel per dataset with profiles."""
-    plt = _pyplot()
+    plt = pyplot()
     bands = result.bands
     datasets = [d for d in result.datasets if (bands["dataset"] == d).any()]
     n_cols = min(len(datasets), 3) or 1
@@ -791,9 +779,7 @@ def plot_profile_error(result: EvaluationResult, *, fig: Any = None) -> Any:
 
 
 def _save(fig: Any, path: Path) -> Path:
-    from ._atomic import atomic_path
-
-    plt = _pyplot()
+    plt = pyplot()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
@@ -810,9 +796,6 @@ def write_evaluation(
     (parameters: methods, seed, version), and with ``figures``: ``abs_error.png``,
     ``estimates.png``, ``profile_error.png`` (with profiles). Returns ``{name: path}``.
     """
-    from ._atomic import atomic_write_text
-    from .outputs import dumps_json
-
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}

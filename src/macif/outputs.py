@@ -8,7 +8,8 @@ Files in ``OUTDIR`` (``<name>`` is the input's file stem):
 ``trees.csv``, ``sections.csv``
     The tree table and the long section table (UTF-8 CSV, metres).
 ``trees.geojson`` (always) and ``trees.gpkg`` (when ``pyogrio`` is installed: ``macif[gis]``)
-    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member.
+    Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member (the
+    EPSG code of an ``EPSG:n`` string or of the WKT's identifier) or else its WKT as ``crs_wkt``.
 ``<name>_trees.laz``
     The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions, in the input's
     CRS, scale and offset.
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import struct
 import warnings
 from pathlib import Path
@@ -35,6 +37,8 @@ import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
 from .cloud import PointCloud
+from .io import epsg_code, write_cloud
+from .report import write_figures, write_report
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -93,7 +97,7 @@ def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> Non
             }
         )
     doc: dict[str, Any] = {"type": "FeatureCollection", "features": features}
-    epsg = _epsg_code(crs_wkt)
+    epsg = _crs_epsg(crs_wkt)
     if epsg is not None:
         doc["crs"] = {"type": "name", "properties": {"name": f"urn:ogc:def:crs:EPSG::{epsg}"}}
     elif crs_wkt:
@@ -101,17 +105,14 @@ def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> Non
     atomic_write_text(path, dumps_json(doc))
 
 
-def _epsg_code(crs_wkt: str | None) -> int | None:
-    """The EPSG code of a CRS given as ``EPSG:n`` or as WKT whose last ID/AUTHORITY is EPSG."""
-    if not crs_wkt:
-        return None
-    import re
-
-    text = crs_wkt.strip()
-    m = re.fullmatch(r"EPSG:(\d+)", text, flags=re.IGNORECASE)
-    if m:
-        return int(m.group(1))
-    ids = re.findall(r'(?:AUTHORITY|ID)\["EPSG",\s*"?(\d+)"?\]', text)
+def _crs_epsg(crs_wkt: str | None) -> int | None:
+    """The EPSG code of a CRS: an ``EPSG:n`` string (:func:`macif.io.epsg_code`, the one parser
+    of such strings), else the code of the last ``ID``/``AUTHORITY["EPSG", n]`` of a WKT (in
+    WKT1 and WKT2 the top-level CRS's own identifier comes last)."""
+    code = epsg_code(crs_wkt)
+    if code is not None or not crs_wkt:
+        return code
+    ids = re.findall(r'(?:AUTHORITY|ID)\["EPSG",\s*"?(\d+)"?\]', crs_wkt)
     return int(ids[-1]) if ids else None
 
 
@@ -135,7 +136,7 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
         else np.asarray(sel[c])
         for c in names
     ]
-    epsg = _epsg_code(crs_wkt)
+    epsg = _crs_epsg(crs_wkt)
     crs = f"EPSG:{epsg}" if epsg else crs_wkt
     with atomic_path(path) as tmp, warnings.catch_warnings():
         # a cloud without a CRS gives a layer without one: say nothing, as for the other outputs
@@ -156,7 +157,6 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
 
 def write_tree_cloud(result: Any, path: str | Path) -> None:
     """The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions."""
-    from .io import write_cloud
 
     extra = {
         "treeID": np.asarray(result.tree_id, dtype=np.int32),
@@ -230,9 +230,6 @@ def write_outputs(
     :class:`macif.parallel.ProcessMap`), the figures are drawn there while this process writes
     the tables and point clouds. ``run.json`` comes last. Returns the written files by kind.
     """
-    from .io import write_cloud
-    from .report import write_figures, write_report
-
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     name = result.cloud.name

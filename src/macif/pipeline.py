@@ -13,22 +13,28 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from ._seeds import POSITION_CELL_M as POSITION_CELL_M  # the grid of position_key
+from ._seeds import position_cell
 from ._typing import FloatArray
+from ._validation import check_choice, check_positive, check_seed
 from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
+from .fit import fit_circle
+from .io import crs_is_geographic, read_cloud
+from .isolation import ISOLATE_CHOICES
+from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
+from .stem import GOOD_STATUSES, fit_stem, stem_method
 from .table import Table
-
-if TYPE_CHECKING:
-    from .segmentation import Dtm
 
 logger = logging.getLogger(__name__)
 
-#: Columns of ``trees.csv`` in order (DESIGN.md contract plus quality and bookkeeping columns).
+#: Columns of ``trees.csv`` in order: the tree table's contract (position, ground, DBH, height,
+#: lean, taper, volume) plus quality and bookkeeping columns (the outputs table of the README).
 TREE_COLUMNS: tuple[str, ...] = (
     "tree_id",
     "x_m",
@@ -50,9 +56,6 @@ TREE_COLUMNS: tuple[str, ...] = (
 )
 
 ProgressCallback = Callable[[int, int], None]
-
-#: Cell size of the position grid that seeds detected trees (:func:`position_key`), metres.
-POSITION_CELL_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -97,14 +100,7 @@ class PlotConfig:
 
     def __post_init__(self) -> None:
         """Check and normalise every setting (method name, numbers as floats): one-line errors."""
-        from ._validation import check_choice, check_positive
-        from .isolation import ISOLATE_CHOICES
-        from .stem import stem_method
-
-        seed = self.seed
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-            raise InvalidInputError(f"seed must be a non-negative integer, got {seed!r}")
-        values: dict[str, Any] = {"method": stem_method(self.method), "seed": int(seed)}
+        values: dict[str, Any] = {"method": stem_method(self.method), "seed": check_seed(self.seed, allow_none=False)}
         values["isolate"] = check_choice(self.isolate, ISOLATE_CHOICES, "isolate")
         for name in ("breast_height_m", "stem_radius_m", "cloth_resolution_m",
                      "class_threshold_m", "max_height_m"):  # fmt: skip
@@ -213,22 +209,57 @@ class PlotResult:
 
     def run_record(self) -> dict[str, Any]:
         """The run record written as ``run.json``: configuration, seed, version, timings, failures."""
-        return {
-            "macif_version": self.version,
-            "input": self.cloud.source,
-            "n_points": len(self.cloud),
-            "crs_wkt": self.cloud.crs_wkt,
-            "offset_m": [float(v) for v in self.cloud.offset],
-            "config": self.config.to_dict(),
-            "seed": self.config.seed,
-            "n_trees": self.n_trees,
-            "n_dbh_measured": int(np.isfinite(np.asarray(self.trees["dbh_m"], dtype=float)).sum())
-            if self.n_trees
-            else 0,
-            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
-            "failures": [asdict(f) for f in self.failures],
-            **dict(self.extra),
-        }
+        return make_run_record(
+            version=self.version,
+            source=self.cloud.source,
+            n_points=len(self.cloud),
+            crs_wkt=self.cloud.crs_wkt,
+            frame={"offset_m": [float(v) for v in self.cloud.offset]},
+            config=self.config,
+            trees=self.trees,
+            timings_s=self.timings_s,
+            failures=self.failures,
+            extra=self.extra,
+        )
+
+
+def make_run_record(
+    *,
+    version: str,
+    source: str | None,
+    n_points: int,
+    crs_wkt: str | None,
+    config: PlotConfig,
+    trees: Table,
+    timings_s: Mapping[str, float],
+    failures: tuple[TreeFailure, ...],
+    extra: Mapping[str, Any],
+    frame: Mapping[str, Any] | None = None,
+    tiling: Mapping[str, Any] | None = None,
+    resources: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The run record (``run.json``) of a plot run, whole (:class:`PlotResult`) or tiled
+    (:class:`macif.tiles.TiledResult`): input, configuration, seed, version, counts, timings
+    and failures. ``frame`` (the local frame's offset), ``tiling`` and ``resources`` (memory,
+    tiles) add the keys only one kind of run has; ``extra`` comes last."""
+    n_trees = len(trees)
+    dbh = np.asarray(trees["dbh_m"], dtype=float) if n_trees else np.zeros(0)
+    return {
+        "macif_version": version,
+        "input": source,
+        "n_points": n_points,
+        "crs_wkt": crs_wkt,
+        **dict(frame or {}),
+        "config": config.to_dict(),
+        "seed": config.seed,
+        **dict(tiling or {}),
+        "n_trees": n_trees,
+        "n_dbh_measured": int(np.isfinite(dbh).sum()),
+        "timings_s": {k: round(v, 4) for k, v in timings_s.items()},
+        **dict(resources or {}),
+        "failures": [asdict(f) for f in failures],
+        **dict(extra),
+    }
 
 
 def _number(value: Any, name: str) -> float:
@@ -249,8 +280,6 @@ def tree_seed(seed: int, tree_id: int) -> int:
 
 
 def _check_projected(cloud: PointCloud) -> None:
-    from .io import crs_is_geographic
-
     if crs_is_geographic(cloud.crs_wkt):
         raise InvalidInputError(
             f"{cloud.source or 'cloud'}: coordinates are in a geographic CRS (degrees); "
@@ -284,8 +313,6 @@ def _heights(
             raise InvalidInputError(f"{cloud.source}: no attribute named {name!r} for heights")
         logger.info("using the existing height field %r", name)
         return np.asarray(cloud.attributes[name], dtype=np.float64), None
-    from .segmentation import height_above_ground
-
     t0 = time.perf_counter()
     hag, dtm = height_above_ground(cloud.xyz, dtm=dtm, **config.ground_options())
     timings["ground"] = time.perf_counter() - t0
@@ -298,7 +325,7 @@ def position_key(x_m: float, y_m: float) -> int:
     Detected trees are seeded by position, not by their id, so a tree gets the same random
     numbers whether the whole plot or one tile of it is processed (ids differ between the two).
     """
-    ix, iy = (int(np.floor(v / POSITION_CELL_M)) % 2**31 for v in (x_m, y_m))
+    ix, iy = (c % 2**31 for c in position_cell([x_m, y_m]))
     return ix * 2**31 + iy
 
 
@@ -318,8 +345,6 @@ def _segment(
             stems[int(t)] = members[_near_stem_axis(cloud.xyz[members], hag[members], config)]
             heights[int(t)] = float(np.max(hag[members]))
         return ids, stems, heights, {t: t for t in stems}
-    from .segmentation import detect_stems, individualize_trees
-
     t0 = time.perf_counter()
     axes = detect_stems(cloud.xyz, hag, stripe_m=config.stripe_m, rng=config.seed)
     timings["stem_detection"] = time.perf_counter() - t0
@@ -342,8 +367,6 @@ def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.
     The stem centre is a HyperRLTS circle through the points 1.0-1.6 m above ground (within
     1.5 m of their median); a tree without such points keeps all its points.
     """
-    from .fit import fit_circle
-
     band = (hag > config.breast_height_m - 0.3) & (hag < config.breast_height_m + 0.3)
     if band.sum() < 10:
         return np.ones(len(xyz), dtype=bool)
@@ -368,8 +391,6 @@ def measure_tree(
     to workers; it depends only on its arguments. The tree's seed comes from ``config.seed`` and
     ``seed_key`` (default: the tree id).
     """
-    from .stem import fit_stem
-
     pts = np.column_stack([xyz_local[:, 0], xyz_local[:, 1], hag])
     return fit_stem(
         pts,
@@ -405,7 +426,7 @@ def _tree_row(
     config: PlotConfig,
 ) -> dict[str, Any]:
     status = np.asarray(stem.sections["status"]) if len(stem.sections) else np.array([])
-    ok = np.isin(status, ["reference", "accepted", "corrected", "fitted"])
+    ok = np.isin(status, GOOD_STATUSES)
     return {
         "tree_id": tree_id,
         "x_m": xy[0] + offset[0],
@@ -507,8 +528,6 @@ def _process(
     if isinstance(path_or_cloud, PointCloud):
         cloud = path_or_cloud
     else:
-        from .io import read_cloud
-
         t0 = time.perf_counter()
         cloud = read_cloud(path_or_cloud)
         timings["read"] = time.perf_counter() - t0

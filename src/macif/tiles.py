@@ -20,7 +20,7 @@ Tree ids of a tiled run are ``tile.index * TILE_ID_STRIDE + local id`` (the loca
 the plot pipeline gave the tree inside its buffered tile, and seeds its random choices): unique,
 deterministic for a given tiling, and known to the worker without any coordination, so per-tile
 outputs are final as soon as the tile is done. A tiled and an untiled run of one plot number
-their trees differently; match them by position (:func:`match_trees`).
+their trees differently; match them by position (:func:`pair_trees_by_position`).
 
 Tiles, not trees, are the unit of parallel work: stem detection and tree individualisation take
 much of a plot's time and run inside one tile, so only a map over tiles keeps every core busy, and
@@ -36,23 +36,31 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_path
+from ._atomic import atomic_path, atomic_write_text
 from ._typing import FloatArray
+from ._validation import check_nonnegative, check_positive
 from ._version import __version__
+from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
-from .parallel import peak_memory_mb
-from .pipeline import TREE_COLUMNS, PlotConfig, PlotResult, TreeFailure
+from .io import in_window, read_bounds, read_cloud
+from .outputs import dumps_json, write_geojson, write_geopackage
+from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
+from .pipeline import (
+    TREE_COLUMNS,
+    PlotConfig,
+    PlotResult,
+    TreeFailure,
+    make_run_record,
+    process_plot,
+)
+from .segmentation import Dtm, dtm_from_file
 from .table import Table
-
-if TYPE_CHECKING:
-    from .cloud import PointCloud
-    from .segmentation import Dtm
 
 logger = logging.getLogger(__name__)
 
@@ -144,11 +152,8 @@ def plan_tiles(bounds: Sequence[float], *, tile_size_m: float, buffer_m: float) 
         ) from None
     if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmin <= xmax and ymin <= ymax):
         raise InvalidInputError(f"bounds must be finite with min <= max, got {bounds!r}")
-    tile_size_m, buffer_m = float(tile_size_m), float(buffer_m)
-    if not (np.isfinite(tile_size_m) and tile_size_m > 0):
-        raise InvalidInputError(f"tile_size_m must be a positive number, got {tile_size_m!r}")
-    if not (np.isfinite(buffer_m) and buffer_m >= 0):
-        raise InvalidInputError(f"buffer_m must be a number >= 0, got {buffer_m!r}")
+    tile_size_m = check_positive(tile_size_m, "tile_size_m")
+    buffer_m = check_nonnegative(buffer_m, "buffer_m")
     n_cols = _strips(xmax - xmin, tile_size_m, buffer_m)
     n_rows = _strips(ymax - ymin, tile_size_m, buffer_m)
     tiles = []
@@ -247,9 +252,6 @@ def process_tile(
     other failure is returned in ``error``, never raised. With ``outdir``, the tile's
     ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
     """
-    from .io import read_cloud
-    from .pipeline import process_plot
-
     timings: dict[str, float] = {}
     empty = Table.from_rows([], columns=TREE_COLUMNS)
     n_points, crs_wkt = 0, None
@@ -327,18 +329,7 @@ class TiledResult:
 
     def run_record(self) -> dict[str, Any]:
         """The run record (``run.json``): config, tiling, per-stage time, peak memory, failures."""
-        dbh = np.asarray(self.trees["dbh_m"], dtype=float) if self.n_trees else np.zeros(0)
-        return {
-            "macif_version": self.version,
-            "input": self.source,
-            "n_points": int(sum(t.n_points for t in self.tiles)),
-            "crs_wkt": self.crs_wkt,
-            "config": self.config.to_dict(),
-            "seed": self.config.seed,
-            "tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m},
-            "n_trees": self.n_trees,
-            "n_dbh_measured": int(np.isfinite(dbh).sum()),
-            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+        resources = {
             "peak_memory_mb": {
                 "main": round(peak_memory_mb(), 1),
                 "worker_max": round(max((t.peak_memory_mb for t in self.tiles), default=0.0), 1),
@@ -355,9 +346,20 @@ class TiledResult:
                 }
                 for t in self.tiles
             ],
-            "failures": [asdict(f) for f in self.failures],
-            **self.extra,
         }
+        return make_run_record(
+            version=self.version,
+            source=self.source,
+            n_points=int(sum(t.n_points for t in self.tiles)),
+            crs_wkt=self.crs_wkt,
+            config=self.config,
+            trees=self.trees,
+            timings_s=self.timings_s,
+            failures=self.failures,
+            extra=self.extra,
+            tiling={"tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m}},
+            resources=resources,
+        )
 
 
 def process_tiled(
@@ -414,10 +416,6 @@ def process_tiled(
     -------
     TiledResult
     """
-    from .io import read_bounds
-    from .parallel import DaskMap, ProcessMap, make_map
-    from .segmentation import dtm_from_file
-
     config = config or PlotConfig()
     t_start = time.perf_counter()
     bounds = read_bounds(path)
@@ -485,8 +483,6 @@ def _fields_of(path: str | Path, bounds: Sequence[float]) -> PointCloud:
 
     ``bounds`` are the file's (:func:`macif.io.read_bounds`): the window read lies beside them.
     """
-    from .io import read_cloud
-
     xmin, ymin = bounds[0] - 1.0, bounds[1] - 1.0
     return read_cloud(path, bounds=(xmin, ymin, xmin, ymin))
 
@@ -565,8 +561,6 @@ class CutPoints:
 
     def read(self, source: str | Path) -> PointCloud:
         """The tile's cloud: the points ``read_cloud(source, bounds=tile.buffered)`` reads."""
-        from .cloud import PointCloud
-
         xyz = np.empty((self.n_points, 3), dtype="<f8")
         row = 0
         for path in self.paths:
@@ -610,8 +604,6 @@ class _TileCutter:
 
     def __call__(self, xyz: FloatArray, k: int) -> None:
         """Write the points of chunk ``k`` ``(n, 3)``, local frame, to their tiles' files."""
-        from .io._common import in_window
-
         xy = xyz[:, :2]
         for row in self.rows.values():
             _, ymin, _, ymax = row[0].buffered
@@ -642,9 +634,6 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     Per-tile tables are written by the workers (``outdir`` of :func:`process_tiled`);
     ``run.json`` is written last, so its presence means the run is complete.
     """
-    from ._atomic import atomic_write_text
-    from .outputs import dumps_json, write_geojson, write_geopackage
-
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     written = {"trees_csv": out / "trees.csv", "sections_csv": out / "sections.csv"}
@@ -661,10 +650,13 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     return written
 
 
-def match_trees(
+def pair_trees_by_position(
     a: Table, b: Table, *, max_distance_m: float = 0.5
 ) -> tuple[np.ndarray, np.ndarray, FloatArray]:
-    """Pair the trees of two tables by nearest position (file frame), one to one.
+    """Pair the trees of two tables by nearest position (file frame), one to one, greedily.
+
+    Each tree of ``a`` takes its nearest tree of ``b``; a tree of ``b`` claimed twice goes to the
+    nearer claimant (for the optimal one-to-one assignment see :func:`macif.evaluate.match_trees`).
 
     Returns
     -------

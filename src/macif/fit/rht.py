@@ -1,13 +1,13 @@
 """Randomized Hough transform circle fit, as 3D Forest implements it (Trochta et al. 2017).
 
 ``variant="3dforest"`` (default) reproduces 3D Forest's ``HoughTransform.cpp``
-(ALGORITHMS.md 4.2) with its quirks: 200 random triples, indices re-drawn only pairwise, the
+(``docs/algorithms.md`` §2.4) with its quirks: 200 random triples, indices re-drawn only pairwise, the
 circumcentre from the two perpendicular bisectors, the radius truncated to integer millimetres,
 collinear triples kept as a ``(0, 0, 0)`` candidate that still votes, and three *independent*
 1-D windowed vote counts - on ``|x|`` (window 5 mm), ``|y|`` (4.9 mm) and the radius (< 5 mm) -
 so the centre may combine the x of one candidate with the y of another.
 
-``variant="corrected"`` fixes the bugs (ALGORITHMS.md 4.3): three distinct indices, degenerate
+``variant="corrected"`` fixes the bugs (``docs/algorithms.md`` §2.4): three distinct indices, degenerate
 triples excluded, signed values, the radius unquantised, and a joint mode: the densest 5 mm bin
 of ``(x, y, r)``, estimated by the mean of its members.
 
@@ -33,8 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .._typing import FloatArray, IntArray, RNGLike
-from .._validation import check_choice, check_rng, check_xy
-from ..errors import InvalidInputError
+from .._validation import check_choice, check_positive_int, check_rng, check_xy
 from ..geometry import circumcircle
 from ._result import CircleFit, geometric_residuals
 
@@ -175,8 +174,7 @@ def fit_circle_rht(
     0.2
     """
     check_choice(variant, RHT_VARIANTS, "variant")
-    if int(n_iter) < 1:
-        raise InvalidInputError(f"n_iter must be a positive integer, got {n_iter!r}")
+    check_positive_int(n_iter, "n_iter")
     pts = check_xy(xy)
     n = len(pts)
     if n < 3:

@@ -1,6 +1,6 @@
 """Stem detection in a height stripe: voxels, verticality, clusters, axes.
 
-The steps follow 3DFin's stripe detection (Laino et al. 2024; spec §3.6) re-implemented from its
+The steps follow 3DFin's stripe detection (Laino et al. 2024; ``docs/algorithms.md`` §7) re-implemented from its
 description, with every size derived from the measured point spacing instead of fixed numbers, so
 a 1 cm TLS cloud and a noisy 3 cm UAV photogrammetry cloud run with the same defaults:
 
@@ -32,11 +32,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .._seeds import POSITION_CELL_M, position_cell
 from .._typing import FloatArray, RNGLike
-from .._validation import check_positive, check_xyz
+from .._validation import check_in_range, check_per_point, check_positive, check_xyz
 from ..errors import InvalidInputError, NoTreesFoundError
 from ..fit import fit_circle
 from ..isolation import isolate_stem
+from ..robust import MAD_NORMAL_SCALE
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +71,7 @@ MAX_FIT_POINTS = 3000
 #: Candidates with at least this many points are placed by stem isolation.
 ISOLATE_MIN_POINTS = 500
 #: Cell of the position grid that seeds each candidate's circle fit, metres.
-POSITION_SEED_CELL_M = 0.5
+POSITION_SEED_CELL_M = POSITION_CELL_M
 
 
 @dataclass(frozen=True)
@@ -120,19 +122,6 @@ class StemAxis:
         z = np.asarray(z_m, dtype=np.float64).reshape(-1)
         step = (z - self.z_m) / self.direction[2]
         return np.c_[self.x_m + step * self.direction[0], self.y_m + step * self.direction[1]]
-
-
-def _check_hag(hag: npt.ArrayLike, n_points: int) -> FloatArray:
-    values = np.array(hag, dtype=np.float64, copy=True).reshape(-1)
-    if values.shape != (n_points,):
-        raise InvalidInputError(
-            f"hag must have one height per point, shape ({n_points},), got {np.shape(hag)}"
-        )
-    if not np.isfinite(values).all():
-        raise InvalidInputError(
-            f"hag holds {int((~np.isfinite(values)).sum())} NaN or infinite value(s)"
-        )
-    return values
 
 
 def _check_stripe(stripe_m: tuple[float, float]) -> tuple[float, float]:
@@ -194,7 +183,7 @@ def estimate_density(
         stripe, NaN with fewer than 2 points).
     """
     xyz = check_xyz(xyz)
-    hag = _check_hag(hag, len(xyz))
+    hag = check_per_point(hag, len(xyz), "hag", "height")
     low, high = _check_stripe(stripe_m)
     footprint = _footprint_m2(xyz[:, :2])
     n_ground = int((np.abs(hag) <= GROUND_BAND_M).sum())
@@ -281,7 +270,7 @@ def _line(points: FloatArray) -> tuple[FloatArray, FloatArray]:
     offsets = points - centroid
     distance = np.linalg.norm(offsets - np.outer(offsets @ direction, direction), axis=1)
     median = np.median(distance)
-    keep = distance <= median + 3 * 1.4826 * np.median(np.abs(distance - median)) + 1e-9
+    keep = distance <= median + 3 * MAD_NORMAL_SCALE * np.median(np.abs(distance - median)) + 1e-9
     if keep.sum() >= 3:
         centroid = points[keep].mean(axis=0)
         direction = np.linalg.svd(points[keep] - centroid, full_matrices=False)[2][0]
@@ -377,8 +366,8 @@ class _StripeStems:
         idx = self.points_of(candidate.voxels)
         # the candidate's own generator, seeded by where it is: the same stem gets the same
         # circle whatever else the cloud (or a tile of it) holds
-        cell = np.floor(candidate.centre[:2] / POSITION_SEED_CELL_M).astype(np.int64)
-        rng = np.random.default_rng([self.entropy, *(int(c) + 2**40 for c in cell)])
+        cell = position_cell(candidate.centre[:2])
+        rng = np.random.default_rng([self.entropy, *(c + 2**40 for c in cell)])
         if len(idx) >= ISOLATE_MIN_POINTS and self._place_isolated(candidate, idx, target_z, rng):
             return
         pts = self.points[idx]
@@ -485,12 +474,10 @@ def detect_stems(
         they were rejected, and which parameter to change.
     """
     xyz = check_xyz(xyz)
-    hag = _check_hag(hag, len(xyz))
+    hag = check_per_point(hag, len(xyz), "hag", "height")
     low, high = _check_stripe(stripe_m)
-    if not 0 < verticality_min < 1:
-        raise InvalidInputError(f"verticality_min must be in (0, 1), got {verticality_min}")
-    if not 0 < min_height_fraction <= 1:
-        raise InvalidInputError(f"min_height_fraction must be in (0, 1], got {min_height_fraction}")
+    check_in_range(verticality_min, "verticality_min", 0, 1, include_high=False)
+    check_in_range(min_height_fraction, "min_height_fraction", 0, 1)
     max_tilt_deg = check_positive(max_tilt_deg, "max_tilt_deg")
     rng = np.random.default_rng(rng)
 
@@ -532,15 +519,7 @@ def detect_stems(
         len(pieces),
     )
 
-    described = [stripe.describe(vertical[p], with_circle=False) for p in pieces]
-    candidates = [c for c in described if c is not None]
-    # pieces of one stem one above the other: axes within a few centimetres
-    candidates = _regroup(stripe, candidates, _merge(candidates, max(0.1, 3 * voxel_m)))
-    # sides of one stem (two arcs): circle centres within half the larger radius
-    radii = np.array([c.radius_m if np.isfinite(c.radius_m) else 0.0 for c in candidates])
-    candidates = _regroup(
-        stripe, candidates, _merge(candidates, 0.5 * np.maximum.outer(radii, radii))
-    )
+    candidates = _merged_candidates(stripe, [vertical[p] for p in pieces], voxel_m)
 
     reasons: Counter[str] = Counter()
     kept = []
@@ -561,21 +540,36 @@ def detect_stems(
         )
     kept.sort(key=lambda c: -c.n_points)
     logger.info("stems: %d found; rejected: %s", len(kept), dict(reasons))
-    return [
-        StemAxis(
-            stem_id=i,
-            x_m=float(c.centre[0]),
-            y_m=float(c.centre[1]),
-            direction=c.direction.copy(),
-            n_points=c.n_points,
-            z_min_m=c.z_min_m,
-            z_max_m=c.z_max_m,
-            radius_hint_m=float(c.radius_m),
-            tilt_deg=c.tilt_deg,
-            z_m=float(c.centre[2]),
-        )
-        for i, c in enumerate(kept, start=1)
-    ]
+    return [_stem_axis(i, c) for i, c in enumerate(kept, start=1)]
+
+
+def _stem_axis(stem_id: int, c: _Candidate) -> StemAxis:
+    """The detected stem ``stem_id`` of a kept candidate."""
+    return StemAxis(
+        stem_id=stem_id,
+        x_m=float(c.centre[0]),
+        y_m=float(c.centre[1]),
+        direction=c.direction.copy(),
+        n_points=c.n_points,
+        z_min_m=c.z_min_m,
+        z_max_m=c.z_max_m,
+        radius_hint_m=float(c.radius_m),
+        tilt_deg=c.tilt_deg,
+        z_m=float(c.centre[2]),
+    )
+
+
+def _merged_candidates(
+    stripe: _StripeStems, pieces: list[np.ndarray], voxel_m: float
+) -> list[_Candidate]:
+    """Candidates of the vertical pieces (voxel indices), merged where they are one stem."""
+    described = [stripe.describe(piece, with_circle=False) for piece in pieces]
+    candidates = [c for c in described if c is not None]
+    # pieces of one stem one above the other: axes within a few centimetres
+    candidates = _regroup(stripe, candidates, _merge(candidates, max(0.1, 3 * voxel_m)))
+    # sides of one stem (two arcs): circle centres within half the larger radius
+    radii = np.array([c.radius_m if np.isfinite(c.radius_m) else 0.0 for c in candidates])
+    return _regroup(stripe, candidates, _merge(candidates, 0.5 * np.maximum.outer(radii, radii)))
 
 
 def _pieces(points: FloatArray, link_m: float, min_size: int) -> list[np.ndarray]:

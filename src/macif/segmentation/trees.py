@@ -1,6 +1,6 @@
 """Tree individualisation: every point above ground to the nearest stem axis.
 
-As in 3DFin (Laino et al. 2024; spec §3.6), points go to the stem axis nearest in horizontal
+As in 3DFin (Laino et al. 2024; ``docs/algorithms.md`` §8), points go to the stem axis nearest in horizontal
 distance (measured at the point's own elevation, so leaning axes are followed), a tree's stem is
 the points close to its axis from the ground up to where the stem enters the crown, and its
 height is a robust top of the points near the axis.
@@ -21,9 +21,9 @@ import numpy as np
 import numpy.typing as npt
 
 from .._typing import FloatArray
-from .._validation import check_positive, check_xyz
+from .._validation import check_per_point, check_positive, check_xyz
 from ..errors import InvalidInputError
-from .stems import GROUND_BAND_M, StemAxis, _check_hag
+from .stems import GROUND_BAND_M, StemAxis
 
 logger = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ def individualize_trees(
     TreeSegmentation
     """
     xyz = check_xyz(xyz)
-    hag = _check_hag(hag, len(xyz))
+    hag = check_per_point(hag, len(xyz), "hag", "height")
     stem_radius_m = check_positive(stem_radius_m, "stem_radius_m")
     limit = np.inf if max_distance_m is None else check_positive(max_distance_m, "max_distance_m")
     if not stems:
