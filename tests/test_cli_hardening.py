@@ -77,7 +77,7 @@ def test_stem_lists_each_method_once_and_takes_both_spellings(tmp_path):
         ("macif = 3\n", "[macif] must be a table"),
         ('macif = ["a", "b"]\n', "[macif] must be a table"),
         ('breast_height_m = "abc"\n', "breast_height_m must be a number"),
-        ("seed = -1\n", "seed must be a non-negative integer"),
+        ("seed = -1\n", "seed must be an integer >= 0"),
         ("stripe = [0.5, 3.0]\n", "unknown configuration key(s) stripe"),
         ("method = 'nope'\n", "unknown method 'nope'"),
         ("not toml at all [\n", "config file"),

@@ -68,7 +68,7 @@ def test_params_are_checked_where_made():
                 {"rz_cutoff": math.nan}, {"min_arc_coverage": 2}, {"n_iter": 0}):  # fmt: skip
         with pytest.raises(InvalidInputError):
             MacifParams(**bad)
-    with pytest.raises(InvalidInputError, match="seed must be a non-negative integer"):
+    with pytest.raises(InvalidInputError, match="seed must be an integer >= 0"):
         PlotConfig(seed=-1)
 
 
