@@ -68,8 +68,12 @@ MAX_RELATIVE_RMSE = 0.35
 MAX_PIECE_TILT_DEG = 60.0
 #: Points given to the circle fit of one stem, at most (random subsample beyond).
 MAX_FIT_POINTS = 3000
-#: Candidates with at least this many points are placed by stem isolation.
+#: Candidates with at least this many points whose circle is not clean are placed by stem
+#: isolation; clean means an RMSE of at most this share of the radius and an axis within this
+#: many degrees of the vertical.
 ISOLATE_MIN_POINTS = 500
+CLEAN_RELATIVE_RMSE = 0.1
+CLEAN_TILT_DEG = 8.0
 #: Cell of the position grid that seeds each candidate's circle fit, metres.
 POSITION_SEED_CELL_M = POSITION_CELL_M
 
@@ -357,19 +361,30 @@ class _StripeStems:
     def _fit_circle(self, candidate: _Candidate, target_z: float) -> None:
         """Place ``candidate`` on its stem: centre (and, when isolated, axis) at 1.3 m.
 
-        A candidate with at least ``ISOLATE_MIN_POINTS`` points is isolated first
-        (:func:`macif.isolation.isolate_stem`): where its surface normals meet, slab after slab,
-        is the stem even when whorls of branches hold most of its voxels, and the isolated
-        centre line replaces the voxels' principal axis (which branches tip over). Otherwise, or
-        when no stem is isolated, a HyperRLTS circle through its points near 1.3 m.
+        First a HyperRLTS circle through its points near 1.3 m. When that circle is not clean
+        (RMSE above ``CLEAN_RELATIVE_RMSE`` of its radius, or the voxels' axis tilted more than
+        ``CLEAN_TILT_DEG``: what whorls of branches do to a stem's voxels) and the candidate has
+        at least ``ISOLATE_MIN_POINTS`` points, it is isolated (:func:`macif.isolation.isolate_stem`):
+        where its surface normals meet, slab after slab, is the stem, and the isolated centre
+        line replaces the voxels' principal axis. A clean stem skips that cost.
         """
         idx = self.points_of(candidate.voxels)
         # the candidate's own generator, seeded by where it is: the same stem gets the same
         # circle whatever else the cloud (or a tile of it) holds
         cell = position_cell(candidate.centre[:2])
         rng = np.random.default_rng([self.entropy, *(c + 2**40 for c in cell)])
-        if len(idx) >= ISOLATE_MIN_POINTS and self._place_isolated(candidate, idx, target_z, rng):
-            return
+        self._place_by_circle(candidate, idx, target_z, rng)
+        clean = (
+            candidate.rmse_m <= CLEAN_RELATIVE_RMSE * candidate.radius_m
+            and candidate.tilt_deg <= CLEAN_TILT_DEG
+        )
+        if not clean and len(idx) >= ISOLATE_MIN_POINTS:
+            self._place_isolated(candidate, idx, target_z, rng)
+
+    def _place_by_circle(
+        self, candidate: _Candidate, idx: np.ndarray, target_z: float, rng: np.random.Generator
+    ) -> None:
+        """Centre, radius and RMSE of ``candidate`` from a HyperRLTS circle near 1.3 m."""
         pts = self.points[idx]
         d = candidate.direction
         along = (pts - candidate.centre) @ d
