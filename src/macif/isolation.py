@@ -73,7 +73,7 @@ MAX_SURFACE_VARIATION = 0.15
 #: Smallest stem radius voted for, metres (thinner are branches).
 MIN_RADIUS_M = 0.03
 #: Cell of the centre accumulator, metres (coarser when the cloud is wide).
-CELL_M = 0.01
+CELL_M = 0.015
 #: Most cells of the accumulator (bounds memory: 8 bytes a cell).
 MAX_CELLS = 2_000_000
 #: Voxel centroids per slab whose normals are estimated and vote, at most (a seeded sample).
@@ -239,12 +239,15 @@ def _slab_peaks(
     is the median distance of the points whose normal passes within two cells of it.
     """
     nx, ny = grid.shape
+    # in cell units and float32 (a vote only needs its cell): half the memory traffic
+    at = ((xy - grid.origin) / grid.cell_m).astype(np.float32)
+    along = (normal_xy[:, None, :] * (grid.steps_m / grid.cell_m)[None, :, None]).astype(np.float32)
     acc = np.zeros(nx * ny, dtype=np.float64)
     for sign in (1.0, -1.0):
-        centres = xy[:, None, :] + sign * normal_xy[:, None, :] * grid.steps_m[None, :, None]
-        cell = np.floor((centres - grid.origin) / grid.cell_m).astype(np.int64)
-        inside = (cell[..., 0] >= 0) & (cell[..., 0] < nx) & (cell[..., 1] >= 0) & (cell[..., 1] < ny)
-        acc += np.bincount(cell[..., 0][inside] * ny + cell[..., 1][inside], minlength=acc.size)
+        cells = np.floor(at[:, None, :] + np.float32(sign) * along).astype(np.int32)
+        ix, iy = cells[..., 0], cells[..., 1]
+        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        acc += np.bincount(ix[inside] * ny + iy[inside], minlength=acc.size)
     acc2 = uniform_filter(acc.reshape(nx, ny), size=3, mode="constant") * 9
     peaks = (acc2 == maximum_filter(acc2, size=7, mode="constant")) & (acc2 > 0)
     where = np.flatnonzero(peaks.ravel())
