@@ -98,3 +98,23 @@ def test_failed_stem_prints_no_profile_it_cannot_know(tmp_path):
     data = json.loads(CliRunner().invoke(cli, ["stem", str(path), "--json"]).output)
     assert data["dbh_m"] is None and data["dbh_quality"] == "none"
     assert data["taper_m_per_m"] is None and data["volume_m3"] is None
+
+
+def test_first_run_says_it_compiles_the_kernels(stem_file, monkeypatch, tmp_path):
+    # a package folder without a numba cache index: the command says it compiles, once
+    import macif
+
+    fake = tmp_path / "macif"
+    (fake / "__pycache__").mkdir(parents=True)
+    (fake / "__init__.py").write_text("")
+    monkeypatch.setattr(macif, "__file__", str(fake / "__init__.py"))
+    calls = []
+    monkeypatch.setattr("macif.batch.warm_up_worker", lambda config: calls.append(config))
+    path, _ = stem_file
+    out = CliRunner().invoke(cli, ["stem", str(path)])
+    assert out.exit_code == 0, out.output
+    assert "compiling its kernels once" in out.output and "kernels ready in" in out.output
+    assert len(calls) == 1
+    (fake / "__pycache__" / "_hyper_rlts_kernel.lts_search-1.py311.nbi").write_bytes(b"")
+    again = CliRunner().invoke(cli, ["stem", str(path)])
+    assert "compiling" not in again.output and len(calls) == 1

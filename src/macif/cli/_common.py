@@ -58,6 +58,27 @@ def friendly_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def prepare_kernels() -> None:
+    """Compile macif's numba kernels now, with one line that says so, when this install has not
+    compiled them yet (no cache index in the package's ``__pycache__`` folders): the first run
+    after installing then says why it waits instead of sitting at 0 %. Later runs load the cache
+    and print nothing."""
+    import time
+
+    import macif
+
+    package = Path(macif.__file__).parent
+    if any(package.glob("**/__pycache__/*kernel*.nbi")):
+        return
+    click.echo("macif: compiling its kernels once after installing (10-30 s) ...", err=True)
+    start = time.perf_counter()
+    from ..batch import warm_up_worker
+    from ..pipeline import PlotConfig
+
+    warm_up_worker(PlotConfig())
+    click.echo(f"macif: kernels ready in {time.perf_counter() - start:.0f} s", err=True)
+
+
 def isolate_option(func: F) -> F:
     """``--isolate``: stem isolation before the section fits (``none``: the paper's setting)."""
     from ..isolation import ISOLATE_CHOICES

@@ -8,7 +8,13 @@ import sys
 import click
 import numpy as np
 
-from ._common import friendly_errors, outdir_option, seed_option, verbosity_options
+from ._common import (
+    friendly_errors,
+    outdir_option,
+    prepare_kernels,
+    seed_option,
+    verbosity_options,
+)
 
 #: The embedded example: a small TLS-like plot, generated on the fly (nothing is downloaded).
 DEMO_PLOT = {"size_m": (20.0, 20.0), "n_trees": 10, "preset": "tls"}
@@ -32,6 +38,7 @@ def demo(outdir: str | None, seed: int) -> None:
     plot = simulate_plot(rng=seed, **DEMO_PLOT)
     cloud = dataclasses.replace(plot.cloud, source="demo_plot.laz")  # names the output files
     click.echo(f"{len(plot.cloud):,} points; measuring ...")
+    prepare_kernels()
     with click.progressbar(length=DEMO_PLOT["n_trees"], label="trees", file=sys.stderr) as bar:
         last = [0]
 

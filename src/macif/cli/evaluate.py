@@ -14,6 +14,7 @@ from ._common import (
     friendly_errors,
     isolate_option,
     outdir_option,
+    prepare_kernels,
     seed_option,
     verbosity_options,
     workers_option,
@@ -94,6 +95,7 @@ def evaluate(
         datasets.update(paper_datasets(n_stems=n_simulate, seed=seed, kinds=_split(kinds)))
     method_names = _split(methods) if methods else ev.DEFAULT_METHODS
     total = sum(map(len, datasets.values())) * len(method_names)
+    prepare_kernels()
     start = time.perf_counter()
     with click.progressbar(length=total, label="fits", file=sys.stderr) as bar:
         last = [0]

@@ -16,6 +16,7 @@ from ._common import (
     isolate_option,
     method_option,
     outdir_option,
+    prepare_kernels,
     seed_option,
     verbosity_options,
     workers_option,
@@ -195,6 +196,7 @@ def run(
         )
     if not paths:
         raise click.UsageError("no point-cloud files found in the inputs given")
+    prepare_kernels()
     outcome = run_batch(
         paths,
         outdir,

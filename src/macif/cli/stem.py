@@ -16,6 +16,7 @@ from ._common import (
     isolate_option,
     method_option,
     outdir_option,
+    prepare_kernels,
     seed_option,
     verbosity_options,
 )
@@ -112,6 +113,7 @@ def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
     from .. import fit_stem, read_cloud
 
     cloud, heights = _with_heights(read_cloud(file), z0_field)
+    prepare_kernels()
     result = fit_stem(cloud, method, seed=seed, breast_height=breast_height, isolate=isolate)  # type: ignore[arg-type]
     payload = json.dumps({**result.to_dict(), "heights_from": heights}, allow_nan=False)
     folder = None if outdir is None else Path(outdir)
