@@ -153,7 +153,26 @@ def _reported(result: EvaluationResult, dataset: str) -> str:
     )
 
 
-def conifer_checks(result: EvaluationResult) -> list[str]:
+def time_conifer_ratio(original: list, conifer: list, *, seed: int, rounds: int = 2) -> dict:
+    """Seconds of MACiF's ``fit_stem`` on each stem and on the same stem in its conifer crown,
+    taking turns in this process (stem i clean, stem i conifer, ...; ``rounds`` times) so that
+    a change of the machine's load hits both alike; the ratio of the summed times."""
+    times = {"original": 0.0, "conifer": 0.0}
+    for _ in range(rounds):
+        for clean, crowned in zip(original, conifer):
+            for kind, stem in (("original", clean), ("conifer", crowned)):
+                start = time.perf_counter()
+                macif.fit_stem(stem.xyz, seed=seed)
+                times[kind] += time.perf_counter() - start
+    n = rounds * len(original)
+    return {
+        "original_s": times["original"] / n,
+        "conifer_s": times["conifer"] / n,
+        "ratio": times["conifer"] / times["original"],
+    }
+
+
+def conifer_checks(result: EvaluationResult, timing: dict | None) -> list[str]:
     """The conifer acceptance lines: MACiF's error, failures and gross errors, and its cost."""
     lines = []
     for dataset in ("conifer", ONE_SIDED_CONIFER):
@@ -170,13 +189,12 @@ def conifer_checks(result: EvaluationResult) -> list[str]:
             f"- MACiF on {dataset}, {r['n_gross_good']} errors over 5 cm graded good (none allowed), "
             f"{r['n_gross_reported']} reported at all: {_check(r['n_gross_good'] == 0)}",
         ]
-    rc, ro = _row(result, "conifer", "macif"), _row(result, "original", "macif")
-    if rc and ro:
-        ratio = rc["seconds_per_stem"] / ro["seconds_per_stem"]
+    if timing is not None:
         lines.append(
-            f"- A conifer stem costs {ratio:.2f}x the same stem without its crown "
-            f"({rc['seconds_per_stem']:.2f} vs {ro['seconds_per_stem']:.2f} s per stem, MACiF; limit "
-            f"{MAX_CONIFER_TIME_RATIO:g}x): {_check(ratio <= MAX_CONIFER_TIME_RATIO)}"
+            f"- A conifer stem costs {timing['ratio']:.2f}x the same stem without its crown "
+            f"({timing['conifer_s']:.2f} vs {timing['original_s']:.2f} s per stem, MACiF, the two "
+            f"taking turns in one process; limit {MAX_CONIFER_TIME_RATIO:g}x): "
+            f"{_check(timing['ratio'] <= MAX_CONIFER_TIME_RATIO)}"
         )
     return lines
 
@@ -185,6 +203,7 @@ def findings(
     result: EvaluationResult,
     *,
     paper: EvaluationResult | None,
+    timing: dict | None,
     cli_seconds: float | None,
     cli_workers: int,
 ) -> list[str]:
@@ -234,7 +253,7 @@ def findings(
                 f"centimetres on branches (smallest mean absolute error {best:.2f} cm, at least "
                 f"{MIN_BASELINE_BRANCH_ERROR_CM:g} cm): {_check(best >= MIN_BASELINE_BRANCH_ERROR_CM)}"
             )
-        lines += conifer_checks(result)
+        lines += conifer_checks(result, timing)
     if cli_seconds is not None:
         lines.append(
             f"- `macif evaluate --simulate 18 --kinds original,branches --workers {cli_workers}` (all five methods) "
@@ -300,6 +319,7 @@ def write_readme(
     *,
     argv: list[str],
     paper: EvaluationResult | None,
+    timing: dict | None,
     cli_seconds: float | None,
     cli_workers: int,
     seconds: float,
@@ -329,7 +349,9 @@ def write_readme(
             "",
             "## Headline findings",
             "",
-            *findings(result, paper=paper, cli_seconds=cli_seconds, cli_workers=cli_workers),
+            *findings(
+                result, paper=paper, timing=timing, cli_seconds=cli_seconds, cli_workers=cli_workers
+            ),
             "",
             *failing_stems(result),
             "",
@@ -414,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
         workers=args.workers,
     )
     write_evaluation(paper, args.outdir / "paper_setting")
+    print("timing conifer stems against the same stems without their crowns ...", file=sys.stderr)
+    timing = time_conifer_ratio(datasets["original"], datasets["conifer"], seed=args.seed)
     cli_seconds = None
     if not args.skip_cli_timing:
         print("timing macif evaluate --simulate 18 --kinds original,branches ...", file=sys.stderr)
@@ -423,6 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         args.outdir,
         argv=list(argv if argv is not None else sys.argv[1:]),
         paper=paper,
+        timing=timing,
         cli_seconds=cli_seconds,
         cli_workers=args.workers,
         seconds=seconds,
