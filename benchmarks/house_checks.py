@@ -40,7 +40,9 @@ LAYERS: dict[str, int] = {
     **dict.fromkeys(["geometry", "_geometry_kernel", "fit", "io"], 1),
     **dict.fromkeys(["isolation", "continuity", "_continuity_kernel"], 2),
     **dict.fromkeys(["stem", "segmentation", "simulate"], 3),
-    **dict.fromkeys(["pipeline", "outputs", "report", "figures", "evaluate"], 4),
+    **dict.fromkeys(
+        ["inventory", "pipeline", "outputs", "report", "figures", "evaluate", "comparison"], 4
+    ),
     **dict.fromkeys(["tiles", "batch"], 5),
     **dict.fromkeys(["", "cli"], 6),
 }

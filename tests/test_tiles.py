@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from macif.errors import InvalidInputError
+from macif.inventory import ground_cells, merge_cells, stand_table
 from macif.io import read_bounds, read_cloud, write_cloud
 from macif.pipeline import PlotConfig, process_plot
 from macif.tiles import TILE_ID_STRIDE, pair_trees_by_position, plan_tiles, process_tiled
@@ -79,7 +80,7 @@ def test_plan_rejects_bad_sizes(kwargs):
 def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, method):
     # the tiles measure heights above the plot's DTM, the one the untiled run builds, and trees
     # are seeded by position: every tree is measured as untiled, MACiF's random refits too
-    config = PlotConfig(method=method)
+    config = PlotConfig(method=method, plot_radius_m=5.0)
     whole = process_plot(small_plot, config=config)
     xmin = read_bounds(small_plot)[0]
     # cut the plot through the stem of a tree (not its centre): it straddles two tiles
@@ -97,6 +98,20 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     np.testing.assert_allclose(
         np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], rtol=0,
         atol=1e-9,
+    )
+    # the plot, in_plot and the stand are the untiled run's (the same functions, merged trees)
+    assert tiled.plot.area_ha == whole.plot.area_ha
+    assert tiled.plot.center_m == pytest.approx(whole.plot.center_m, abs=1e-6)
+    np.testing.assert_array_equal(
+        np.asarray(tiled.trees["in_plot"])[ib], np.asarray(whole.trees["in_plot"])[ia]
+    )
+    assert 0 < np.sum(whole.trees["in_plot"]) < len(whole.trees)  # the circle leaves trees out
+    stands = [stand_table(t.trees, t.plot.area_ha, area_source="circle") for t in (whole, tiled)]
+    assert stands[0].rows()[0] == pytest.approx(stands[1].rows()[0])
+    xy = whole.cloud.xyz[:, :2] + whole.cloud.offset[:2]
+    np.testing.assert_array_equal(
+        merge_cells([t.ground_cells for t in tiled.tiles]),
+        ground_cells(xy, whole.height_above_ground_m),
     )
     # the straddling tree belongs to the tile left of the cut (its centre is there), once
     near = np.abs(np.asarray(tiled.trees["x_m"]) - x_tree) < 0.05

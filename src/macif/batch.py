@@ -114,7 +114,8 @@ def run_batch(
     """Process and write every input; one failing input is reported and the rest complete.
 
     With one input, outputs go into ``outdir``; with several, into ``outdir/<input stem>/`` and the
-    tree tables are also merged into ``outdir/trees.csv`` (with a ``source`` column). With
+    tree tables and stand rows are also merged into ``outdir/trees.csv`` (with a ``source`` column)
+    and ``outdir/stand.csv``. With
     ``tile_size_m``, each input is processed in tiles (:func:`macif.tiles.process_tiled`, the
     tiles being the parallel work units); otherwise whole, with its trees as the work units.
     ``run.json`` records each stage's time and the peak memory.
@@ -207,7 +208,8 @@ def _run_all(
         if echo:
             echo(f"{path.name}: {result.n_trees} trees -> {target}")
     if several:
-        merge_tree_tables(outcome.inputs, out / "trees.csv")
+        merge_tables(outcome.inputs, "trees.csv", out / "trees.csv", source_column=True)
+        merge_tables(outcome.inputs, "stand.csv", out / "stand.csv", source_column=False)
 
 
 @contextlib.contextmanager
@@ -284,8 +286,12 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
         import_matplotlib()
 
 
-def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:
-    """Concatenate the inputs' ``trees.csv`` files into one, with a leading ``source`` column."""
+def merge_tables(
+    outcomes: Sequence[InputOutcome], name: str, path: Path, *, source_column: bool
+) -> None:
+    """Concatenate the inputs' ``name`` files (``trees.csv``, ``stand.csv``) into ``path``, with
+    a leading ``source`` column (the input's file name) if ``source_column`` (``stand.csv``
+    names its input in its own ``input`` column)."""
     import csv
     import io
 
@@ -293,7 +299,7 @@ def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:
     writer = csv.writer(buf, lineterminator="\n")
     header_written = False
     for item in outcomes:
-        table_path = item.outdir / "trees.csv"
+        table_path = item.outdir / name
         if item.status == "failed" or not table_path.exists():
             continue
         with table_path.open(encoding="utf-8", newline="") as fh:
@@ -301,10 +307,11 @@ def merge_tree_tables(outcomes: Sequence[InputOutcome], path: Path) -> None:
             header = next(reader, None)
             if header is None:
                 continue
+            lead = [item.path.name] if source_column else []
             if not header_written:
-                writer.writerow(["source", *header])
+                writer.writerow(["source", *header] if source_column else header)
                 header_written = True
             for row in reader:
-                writer.writerow([item.path.name, *row])
+                writer.writerow([*lead, *row])
     if header_written:
         atomic_write_text(path, buf.getvalue())

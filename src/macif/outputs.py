@@ -7,6 +7,9 @@ Files in ``OUTDIR`` (``<name>`` is the input's file stem):
 
 ``trees.csv``, ``sections.csv``
     The tree table and the long section table (UTF-8 CSV, metres).
+``stand.csv``, ``dbh_classes.csv``
+    The stand per hectare of the trees in the plot and its DBH classes
+    (:mod:`macif.inventory`).
 ``trees.geojson`` (always) and ``trees.gpkg`` (when ``pyogrio`` is installed: ``macif[gis]``)
     Tree positions with DBH; the GeoJSON carries the input's CRS as a ``crs`` member (the
     EPSG code of an ``EPSG:n`` string or of the WKT's identifier) or else its WKT as ``crs_wkt``.
@@ -37,6 +40,7 @@ import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
 from .cloud import PointCloud
+from .inventory import PlotArea, dbh_classes, stand_table
 from .io import epsg_code, write_cloud
 from .report import write_figures, write_report
 from .table import Table
@@ -80,6 +84,28 @@ def dumps_json(obj: Any) -> str:
         return v
 
     return json.dumps(clean(obj), indent=2, default=_json_default, allow_nan=False)
+
+
+def write_inventory(
+    trees: Table,
+    plot: PlotArea,
+    outdir: str | Path,
+    *,
+    input_name: str,
+    class_width_m: float,
+) -> tuple[dict[str, Path], dict[str, Any]]:
+    """``stand.csv`` and ``dbh_classes.csv`` of the trees in ``plot`` (:mod:`macif.inventory`).
+
+    Returns the written files by kind and the stand row (for ``run.json``).
+    """
+    out = Path(outdir)
+    stand = stand_table(trees, plot.area_ha, area_source=plot.area_source, input_name=input_name)
+    written = {"stand_csv": out / "stand.csv", "dbh_classes_csv": out / "dbh_classes.csv"}
+    stand.to_csv(written["stand_csv"])
+    dbh_classes(trees, plot.area_ha, class_width_m=class_width_m).to_csv(
+        written["dbh_classes_csv"]
+    )
+    return written, stand.rows()[0]
 
 
 def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> None:
@@ -248,6 +274,11 @@ def write_outputs(
     result.trees.to_csv(written["trees_csv"])
     written["sections_csv"] = out / "sections.csv"
     result.sections.to_csv(written["sections_csv"])
+    files, stand = write_inventory(
+        result.trees, result.plot, out, input_name=Path(result.cloud.source or name).name,
+        class_width_m=result.config.dbh_class_width_m,
+    )  # fmt: skip
+    written.update(files)
     written["geojson"] = out / "trees.geojson"
     write_geojson(result.trees, written["geojson"], crs_wkt=result.cloud.crs_wkt)
     if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.cloud.crs_wkt):
@@ -268,6 +299,7 @@ def write_outputs(
         )
     written["run_json"] = out / "run.json"
     record = result.run_record()
+    record["stand"] = stand
     record["outputs"] = {k: str(v.relative_to(out)) for k, v in written.items()}
     atomic_write_text(written["run_json"], dumps_json(record))
     return written

@@ -20,11 +20,12 @@ import numpy as np
 from ._seeds import POSITION_CELL_M as POSITION_CELL_M  # the grid of position_key
 from ._seeds import position_cell
 from ._typing import FloatArray
-from ._validation import check_choice, check_positive, check_seed
+from ._validation import check_choice, check_finite, check_positive, check_seed
 from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
 from .fit import fit_circle
+from .inventory import PlotArea, ground_cells, mark_in_plot, plot_area, read_plot_boundary
 from .io import crs_is_geographic, read_cloud
 from .isolation import ISOLATE_CHOICES
 from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
@@ -34,7 +35,8 @@ from .table import Table
 logger = logging.getLogger(__name__)
 
 #: Columns of ``trees.csv`` in order: the tree table's contract (position, ground, DBH, height,
-#: lean, taper, volume) plus quality and bookkeeping columns (the outputs table of the README).
+#: lean, taper, volume), whether the tree stands in the plot, plus quality and bookkeeping
+#: columns (the outputs table of the README).
 TREE_COLUMNS: tuple[str, ...] = (
     "tree_id",
     "x_m",
@@ -47,6 +49,7 @@ TREE_COLUMNS: tuple[str, ...] = (
     "lean_deg",
     "taper_m_per_m",
     "volume_m3",
+    "in_plot",
     "n_points",
     "n_sections",
     "n_sections_ok",
@@ -84,6 +87,17 @@ class PlotConfig:
         CSF ground-filter settings (class threshold 0.1 m as in the paper).
     max_height_m : float, default=60.0
         Points higher than this above ground are ignored as noise.
+    plot_radius_m : float or None, default=None
+        A circular plot of this radius, metres (:func:`macif.inventory.plot_area`); trees are in
+        it by their stem position at breast height (``in_plot`` of the tree table).
+    plot_center_m : (float, float) or None, default=None
+        The circle's centre in the input's CRS (file frame), metres; default the centre of the
+        cloud's x/y extent. Needs ``plot_radius_m``.
+    plot_boundary : str or None, default=None
+        A polygon plot from a file (GeoJSON; GeoPackage with pyogrio). Without a circle or a
+        boundary, the plot is the ground's footprint.
+    dbh_class_width_m : float, default=0.05
+        Width of the DBH classes of ``dbh_classes.csv``, metres.
     """
 
     method: str = "macif"
@@ -97,14 +111,19 @@ class PlotConfig:
     cloth_resolution_m: float = 0.5
     class_threshold_m: float = 0.1
     max_height_m: float = 60.0
+    plot_radius_m: float | None = None
+    plot_center_m: tuple[float, float] | None = None
+    plot_boundary: str | None = None
+    dbh_class_width_m: float = 0.05
 
     def __post_init__(self) -> None:
         """Check and normalise every setting (method name, numbers as floats): one-line errors."""
         values: dict[str, Any] = {"method": stem_method(self.method), "seed": check_seed(self.seed, allow_none=False)}
         values["isolate"] = check_choice(self.isolate, ISOLATE_CHOICES, "isolate")
         for name in ("breast_height_m", "stem_radius_m", "cloth_resolution_m",
-                     "class_threshold_m", "max_height_m"):  # fmt: skip
+                     "class_threshold_m", "max_height_m", "dbh_class_width_m"):  # fmt: skip
             values[name] = check_positive(_number(getattr(self, name), name), name)
+        values.update(self._plot_settings())
         for name in ("height_field", "tree_id_field"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, str) and value):
@@ -128,6 +147,35 @@ class PlotConfig:
         for name, value in values.items():
             object.__setattr__(self, name, value)
 
+    def _plot_settings(self) -> dict[str, Any]:
+        """The plot's shape checked: a positive radius, a centre of two finite numbers that
+        needs a radius, a boundary file that exists, not both a circle and a boundary."""
+        values: dict[str, Any] = {}
+        if self.plot_radius_m is not None:
+            values["plot_radius_m"] = check_positive(
+                _number(self.plot_radius_m, "plot_radius_m"), "plot_radius_m"
+            )
+        center = self.plot_center_m
+        if center is not None:
+            if self.plot_radius_m is None:
+                raise InvalidInputError("plot_center_m needs plot_radius_m (the circle's radius)")
+            if isinstance(center, str | bytes) or not hasattr(center, "__len__") or len(center) != 2:
+                raise InvalidInputError(f"plot_center_m must be two coordinates [x, y], got {center!r}")
+            values["plot_center_m"] = tuple(
+                check_finite(_number(v, "plot_center_m"), "plot_center_m", "metres") for v in center
+            )
+        if self.plot_boundary is not None:
+            if self.plot_radius_m is not None:
+                raise InvalidInputError(
+                    "give either plot_radius_m (a circle) or plot_boundary (a polygon), not both"
+                )
+            if not isinstance(self.plot_boundary, str | Path) or not Path(self.plot_boundary).is_file():
+                raise InvalidInputError(
+                    f"plot_boundary {self.plot_boundary!r} is not a file; give a GeoJSON or GeoPackage polygon"
+                )
+            values["plot_boundary"] = str(self.plot_boundary)
+        return values
+
     def ground_options(self) -> dict[str, float]:
         """The settings of the ground filter (:func:`macif.segmentation.ground_dtm`)."""
         return {
@@ -139,6 +187,8 @@ class PlotConfig:
         """Plain dictionary for JSON."""
         out = asdict(self)
         out["stripe_m"] = list(self.stripe_m)
+        if self.plot_center_m is not None:
+            out["plot_center_m"] = list(self.plot_center_m)
         return out
 
     @classmethod
@@ -187,6 +237,8 @@ class PlotResult:
     failures : tuple of TreeFailure
     timings_s : mapping of stage name to seconds
     config : PlotConfig
+    plot : PlotArea
+        The plot (area, shape) the ``in_plot`` column and the stand table are about.
     version : str
     """
 
@@ -199,6 +251,7 @@ class PlotResult:
     failures: tuple[TreeFailure, ...]
     timings_s: Mapping[str, float]
     config: PlotConfig
+    plot: PlotArea
     version: str = __version__
     extra: Mapping[str, Any] = field(default_factory=dict)
 
@@ -220,6 +273,7 @@ class PlotResult:
             timings_s=self.timings_s,
             failures=self.failures,
             extra=self.extra,
+            plot=self.plot,
         )
 
 
@@ -237,11 +291,13 @@ def make_run_record(
     frame: Mapping[str, Any] | None = None,
     tiling: Mapping[str, Any] | None = None,
     resources: Mapping[str, Any] | None = None,
+    plot: PlotArea | None = None,
 ) -> dict[str, Any]:
     """The run record (``run.json``) of a plot run, whole (:class:`PlotResult`) or tiled
     (:class:`macif.tiles.TiledResult`): input, configuration, seed, version, counts, timings
     and failures. ``frame`` (the local frame's offset), ``tiling`` and ``resources`` (memory,
-    tiles) add the keys only one kind of run has; ``extra`` comes last."""
+    tiles) add the keys only one kind of run has; ``plot`` (the plot's area and shape, with any
+    warning about it) adds ``plot``; ``extra`` comes last."""
     n_trees = len(trees)
     dbh = np.asarray(trees["dbh_m"], dtype=float) if n_trees else np.zeros(0)
     return {
@@ -255,11 +311,27 @@ def make_run_record(
         **dict(tiling or {}),
         "n_trees": n_trees,
         "n_dbh_measured": int(np.isfinite(dbh).sum()),
+        **({"plot": plot.to_dict()} if plot is not None else {}),
         "timings_s": {k: round(v, 4) for k, v in timings_s.items()},
         **dict(resources or {}),
         "failures": [asdict(f) for f in failures],
         **dict(extra),
     }
+
+
+def plot_area_of(config: PlotConfig, extent_m: Any, cells: np.ndarray) -> PlotArea:
+    """The plot of a run's settings (:func:`macif.inventory.plot_area`): the circle or boundary
+    of ``config``, else the footprint of the ground's ``cells``; ``extent_m`` is the cloud's
+    ``(xmin, ymin, xmax, ymax)`` in the file frame (the centre of a circle by default)."""
+    boundary = None if config.plot_boundary is None else read_plot_boundary(config.plot_boundary)
+    return plot_area(
+        extent_m=extent_m,
+        radius_m=config.plot_radius_m,
+        center_m=config.plot_center_m,
+        boundary_m=boundary,
+        boundary_name=Path(config.plot_boundary).name if config.plot_boundary else "",
+        cells=cells,
+    )
 
 
 def _number(value: Any, name: str) -> float:
@@ -581,8 +653,12 @@ def _process(
                     initial_y_m=np.asarray(sec["initial_y_m"]) + cloud.offset[1],
                 )
             )
+    xy = cloud.xyz[:, :2] + cloud.offset[:2]
+    extent = (*xy.min(axis=0), *xy.max(axis=0))
+    plot = plot_area_of(cfg, extent, ground_cells(xy, hag))
     timings["total"] = time.perf_counter() - t_start
-    trees = Table.from_rows(rows, columns=TREE_COLUMNS)
+    # in_plot, a placeholder of from_rows, is set from the trees' positions
+    trees = mark_in_plot(Table.from_rows(rows, columns=TREE_COLUMNS), plot)
     logger.info("%s: %d trees, %d failures", cloud.name, len(trees), len(failures))
     return PlotResult(
         trees=trees,
@@ -594,6 +670,7 @@ def _process(
         failures=tuple(failures),
         timings_s=timings,
         config=cfg,
+        plot=plot,
     )
 
 

@@ -48,8 +48,9 @@ from ._validation import check_nonnegative, check_positive
 from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
+from .inventory import PlotArea, ground_cells, mark_in_plot, merge_cells
 from .io import in_window, read_bounds, read_cloud
-from .outputs import dumps_json, write_geojson, write_geopackage
+from .outputs import dumps_json, write_geojson, write_geopackage, write_inventory
 from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
 from .pipeline import (
     TREE_COLUMNS,
@@ -57,6 +58,7 @@ from .pipeline import (
     PlotResult,
     TreeFailure,
     make_run_record,
+    plot_area_of,
     process_plot,
 )
 from .segmentation import Dtm, dtm_from_file
@@ -191,6 +193,15 @@ class TileOutcome:
     peak_memory_mb: float
     crs_wkt: str | None = None
     error: str = ""
+    ground_cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+
+
+def _core_ground_cells(result: PlotResult, tile: Tile) -> np.ndarray:
+    """The ground's footprint cells (:func:`macif.inventory.ground_cells`) of the tile's core
+    points: the cores tile the plane, so the tiles' cells together are the whole plot's."""
+    xy = result.cloud.xyz[:, :2] + result.cloud.offset[:2]
+    core = tile.in_core(xy[:, 0], xy[:, 1])
+    return ground_cells(xy[core], result.height_above_ground_m[core])
 
 
 def _base_xy(result: PlotResult) -> dict[int, tuple[float, float]]:
@@ -254,14 +265,16 @@ def process_tile(
     """
     timings: dict[str, float] = {}
     empty = Table.from_rows([], columns=TREE_COLUMNS)
-    n_points, crs_wkt = 0, None
+    n_points, crs_wkt, cells = 0, None, np.zeros((0, 2), np.int64)
+    # the plot's shape is the whole plot's, applied to the merged trees (process_tiled)
+    tile_config = replace(config, plot_radius_m=None, plot_center_m=None, plot_boundary=None)
     try:
         t0 = time.perf_counter()
         cloud = read_cloud(path, bounds=tile.buffered) if points is None else points.read(path)
         timings["read"] = time.perf_counter() - t0
         n_points, crs_wkt = len(cloud), cloud.crs_wkt
         try:
-            result = process_plot(cloud, config=config, dtm=dtm)
+            result = process_plot(cloud, config=tile_config, dtm=dtm)
         except (NoTreesFoundError, InvalidInputError) as exc:
             if n_points >= 100 and not isinstance(exc, NoTreesFoundError):
                 raise
@@ -270,6 +283,7 @@ def process_tile(
         else:
             timings.update(result.timings_s)
             trees, sections, failures = _core_only(result, tile)
+            cells = _core_ground_cells(result, tile)
             del result
         del cloud
         if outdir is not None:
@@ -285,8 +299,9 @@ def process_tile(
         )  # fmt: skip
     logger.info("%s: %d points, %d core trees", tile.name, n_points, len(trees))
     return TileOutcome(
-        tile, trees, sections, failures, n_points, timings, peak_memory_mb(), crs_wkt
-    )
+        tile, trees, sections, failures, n_points, timings, peak_memory_mb(), crs_wkt,
+        ground_cells=cells,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -307,6 +322,9 @@ class TiledResult:
     config : PlotConfig
     source : str
     tile_size_m, buffer_m : float
+    plot : PlotArea
+        The plot of the whole file (its extent, the tiles' ground cells together), as an
+        untiled run's; ``trees`` carry ``in_plot`` from it.
     """
 
     trees: Table
@@ -318,6 +336,7 @@ class TiledResult:
     source: str
     tile_size_m: float
     buffer_m: float
+    plot: PlotArea
     crs_wkt: str | None = None
     version: str = __version__
     extra: dict[str, Any] = field(default_factory=dict)
@@ -359,6 +378,7 @@ class TiledResult:
             extra=self.extra,
             tiling={"tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m}},
             resources=resources,
+            plot=self.plot,
         )
 
 
@@ -462,10 +482,12 @@ def process_tiled(
         for k, v in o.timings_s.items():
             if k != "total":
                 timings[k] = timings.get(k, 0.0) + v
-    timings["total"] = time.perf_counter() - t_start
     trees = Table.concat([o.trees for o in outcomes if len(o.trees)])
+    plot = plot_area_of(config, bounds[:4], merge_cells([o.ground_cells for o in outcomes]))
+    trees = mark_in_plot(trees if len(trees) else Table.from_rows([], columns=TREE_COLUMNS), plot)
+    timings["total"] = time.perf_counter() - t_start
     return TiledResult(
-        trees=trees if len(trees) else Table.from_rows([], columns=TREE_COLUMNS),
+        trees=trees,
         sections=Table.concat([o.sections for o in outcomes if len(o.sections)]),
         tiles=tuple(outcomes),
         failures=tuple(failures),
@@ -474,6 +496,7 @@ def process_tiled(
         source=str(path),
         tile_size_m=float(tile_size_m),
         buffer_m=float(buffer_m),
+        plot=plot,
         crs_wkt=next((o.crs_wkt for o in outcomes if o.crs_wkt), None),
     )
 
@@ -629,7 +652,8 @@ class _TileCutter:
 
 
 def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:
-    """Merged ``trees.csv``, ``sections.csv``, ``trees.geojson`` (+ ``.gpkg``) and ``run.json``.
+    """Merged ``trees.csv``, ``sections.csv``, ``stand.csv``, ``dbh_classes.csv``,
+    ``trees.geojson`` (+ ``.gpkg``) and ``run.json``.
 
     Per-tile tables are written by the workers (``outdir`` of :func:`process_tiled`);
     ``run.json`` is written last, so its presence means the run is complete.
@@ -639,12 +663,18 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     written = {"trees_csv": out / "trees.csv", "sections_csv": out / "sections.csv"}
     result.trees.to_csv(written["trees_csv"])
     result.sections.to_csv(written["sections_csv"])
+    files, stand = write_inventory(
+        result.trees, result.plot, out, input_name=Path(result.source).name,
+        class_width_m=result.config.dbh_class_width_m,
+    )  # fmt: skip
+    written.update(files)
     written["geojson"] = out / "trees.geojson"
     write_geojson(result.trees, written["geojson"], crs_wkt=result.crs_wkt)
     if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.crs_wkt):
         written["gpkg"] = out / "trees.gpkg"
     written["run_json"] = out / "run.json"
     record = result.run_record()
+    record["stand"] = stand
     record["outputs"] = {k: str(v.relative_to(out)) for k, v in written.items()}
     atomic_write_text(written["run_json"], dumps_json(record))
     return written

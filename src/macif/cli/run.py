@@ -37,6 +37,10 @@ _OPTION_OF_SETTING = {
     "stripe_m": "stripe_m",
     "height_field": "z0_field",
     "tree_id_field": "tree_id_field",
+    "plot_radius_m": "plot_radius",
+    "plot_center_m": "plot_center",
+    "plot_boundary": "plot_boundary",
+    "dbh_class_width_m": "dbh_class_width",
 }
 
 
@@ -118,6 +122,37 @@ def load_config(path: str | None) -> dict[str, Any]:
     help="Height band above ground searched for stems, metres (config key stripe_m; default "
     "0.7 2.7); it must contain the breast height.",
 )
+@click.option(
+    "--plot-radius",
+    type=float,
+    default=None,
+    metavar="R",
+    help="A circular plot of radius R (m): trees get in_plot, stand.csv is per its area "
+    "(config key plot_radius_m). Default plot: the ground's footprint.",
+)
+@click.option(
+    "--plot-center",
+    type=(float, float),
+    default=None,
+    metavar="X Y",
+    help="The circle's centre in the input's CRS (config key plot_center_m); default the "
+    "centre of the cloud's x/y extent.",
+)
+@click.option(
+    "--plot-boundary",
+    type=click.Path(dir_okay=False),
+    default=None,
+    metavar="FILE",
+    help="A polygon plot from a GeoJSON file (GeoPackage with pyogrio) in the input's CRS "
+    "(config key plot_boundary).",
+)
+@click.option(
+    "--dbh-class-width",
+    type=float,
+    default=None,
+    help="Width of the DBH classes of dbh_classes.csv, metres (config key dbh_class_width_m; "
+    "default 0.05).",
+)
 @click.option("--z0-field", default=None, help="Use this attribute as height above ground.")
 @click.option("--tree-id-field", default=None, help="Use this attribute as tree ids.")
 @workers_option
@@ -156,6 +191,10 @@ def run(
     seed: int,
     breast_height: float,
     stripe_m: tuple[float, float] | None,
+    plot_radius: float | None,
+    plot_center: tuple[float, float] | None,
+    plot_boundary: str | None,
+    dbh_class_width: float | None,
     z0_field: str | None,
     tree_id_field: str | None,
     workers: int,
@@ -169,7 +208,9 @@ def run(
     """Process plot clouds INPUTS (files or folders) into OUTDIR.
 
     With one input the outputs go straight into OUTDIR; with several, into OUTDIR/<input name>/
-    plus merged OUTDIR/trees.csv. A folder's point-cloud files are taken; the *_truth.csv that
+    plus merged OUTDIR/trees.csv and OUTDIR/stand.csv. The stand table (stand.csv,
+    dbh_classes.csv) is per hectare of the plot: --plot-radius, --plot-boundary, else the
+    ground's footprint. A folder's point-cloud files are taken; the *_truth.csv that
     'macif simulate' writes and macif's own outputs are skipped. With --tile-size, each input is
     cut into buffered tiles that the workers process in turn (memory follows the tile, not the
     file); per-tile tables go to OUTDIR/tiles/. An input's folder holds an INCOMPLETE file until

@@ -1,0 +1,197 @@
+"""The inventory: plot area and in_plot, the stand table and DBH classes, by hand and on a run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from macif.cli import cli
+from macif.errors import InvalidInputError
+from macif.inventory import (
+    dbh_classes,
+    ground_cells,
+    plot_area,
+    polygon_area_m2,
+    read_plot_boundary,
+    stand_table,
+)
+from macif.pipeline import PlotConfig
+from macif.table import Table
+
+EXTENT = (0.0, 0.0, 30.0, 20.0)
+
+
+def _trees(**extra):
+    """Four trees by hand: DBH 0.2, 0.4 m, one failed DBH, one outside the plot."""
+    return Table(
+        {
+            "x_m": [1.0, 2.0, 3.0, 50.0],
+            "y_m": [1.0, 2.0, 3.0, 50.0],
+            "in_plot": [True, True, True, False],
+            "dbh_m": [0.2, 0.4, np.nan, 0.3],
+            "dbh_status": ["measured", "measured", "failed", "measured"],
+            "height_m": [10.0, 20.0, 15.0, 30.0],
+            "volume_m3": [0.2, 1.0, np.nan, 0.5],
+            **extra,
+        }
+    )
+
+
+def test_stand_table_by_hand():
+    row = stand_table(_trees(), 0.01, area_source="circle", input_name="p.laz").rows()[0]
+    g1, g2 = math.pi * 0.2**2 / 4, math.pi * 0.4**2 / 4
+    assert row["n_trees"] == 3 and row["n_trees_without_dbh"] == 1
+    assert row["stems_per_ha"] == pytest.approx(300.0)  # the failed DBH counts
+    assert row["basal_area_m2_per_ha"] == pytest.approx((g1 + g2) * 100)
+    assert row["qmd_m"] == pytest.approx(math.sqrt((0.04 + 0.16) / 2))
+    assert row["mean_dbh_m"] == pytest.approx(0.3)
+    assert row["mean_height_m"] == pytest.approx(15.0)
+    assert row["lorey_height_m"] == pytest.approx((g1 * 10 + g2 * 20) / (g1 + g2))
+    assert row["volume_m3_per_ha"] == pytest.approx(120.0)
+    assert (row["input"], row["area_source"]) == ("p.laz", "circle")
+
+
+def test_stand_of_no_tree_and_zero_area():
+    empty = _trees().select(np.zeros(4, bool))
+    row = stand_table(empty, 0.01, area_source="circle").rows()[0]
+    assert row["n_trees"] == 0 and row["stems_per_ha"] == 0 and row["qmd_m"] is None
+    assert stand_table(_trees(), 0.0, area_source="x").rows()[0]["stems_per_ha"] is None
+    assert len(dbh_classes(empty, 0.01)) == 0
+
+
+def test_dbh_classes_from_zero_half_open():
+    trees = _trees(dbh_m=[0.25, 0.049, np.nan, 0.3])  # 0.3 m is outside the plot
+    classes = dbh_classes(trees, 0.01, class_width_m=0.05)
+    assert classes["class_low_m"].tolist() == pytest.approx([0, 0.05, 0.1, 0.15, 0.2, 0.25])
+    assert classes["n_trees"].tolist() == [1, 0, 0, 0, 0, 1]  # 0.25 m is in [0.25, 0.30)
+    assert classes["stems_per_ha"].sum() == pytest.approx(200.0)
+    assert classes["basal_area_m2_per_ha"][-1] == pytest.approx(math.pi * 0.25**2 / 4 * 100)
+
+
+def test_circle_area_is_exact_centred_on_the_extent_by_default():
+    plot = plot_area(extent_m=EXTENT, radius_m=8.0)
+    assert plot.area_ha == math.pi * 64 / 10_000
+    assert plot.center_m == (15.0, 10.0) and plot.area_source == "circle"
+    assert plot.contains([15.0, 23.0, 23.01, np.nan], [10.0, 10.0, 10.0, 0.0]).tolist() == [
+        True, True, False, False,
+    ]  # fmt: skip
+    assert not plot.warnings
+
+
+def test_circle_partly_outside_the_cloud_warns(caplog):
+    plot = plot_area(extent_m=EXTENT, radius_m=12.0)  # y reaches -2 .. 22
+    assert len(plot.warnings) == 1 and "reaches past the cloud's extent" in plot.warnings[0]
+    assert plot.area_ha == math.pi * 144 / 10_000  # the stated area all the same
+    assert "reaches past" in caplog.text
+
+
+def test_polygon_area_contains_and_ground_footprint():
+    ring = [[0, 0], [10, 0], [10, 10], [5, 15], [0, 10]]
+    assert polygon_area_m2(ring) == pytest.approx(125.0)
+    plot = plot_area(extent_m=EXTENT, boundary_m=ring, boundary_name="b.geojson")
+    assert plot.area_ha == pytest.approx(0.0125) and plot.area_source == "boundary b.geojson"
+    assert plot.contains([5, 5, 9, 11], [5, 14, 14, 5]).tolist() == [True, True, False, False]
+    xy = np.array([[0.5, 0.5], [0.7, 0.2], [1.5, 0.5], [3.5, 3.5], [2.5, 2.5]])
+    cells = ground_cells(xy, [0.0, 0.1, -0.2, 0.0, 5.0])  # the last point is no ground
+    assert cells.tolist() == [[0, 0], [1, 0], [3, 3]]
+    foot = plot_area(extent_m=EXTENT, cells=cells)
+    assert foot.area_ha == pytest.approx(3e-4) and foot.area_source == "ground footprint"
+    assert foot.contains([100.0], [100.0]).all()
+
+
+def test_read_geojson_boundary(tmp_path):
+    path = tmp_path / "plot.geojson"
+    ring = [[0, 0], [4, 0], [4, 3], [0, 3], [0, 0]]
+    feature = {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]}}
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [feature]}))
+    assert read_plot_boundary(path).tolist() == ring[:-1]
+    path.write_text(json.dumps({"type": "Polygon", "coordinates": [ring, ring]}))
+    with pytest.raises(InvalidInputError, match="hole"):
+        read_plot_boundary(path)
+    path.write_text(json.dumps({"type": "Point", "coordinates": [0, 0]}))
+    with pytest.raises(InvalidInputError, match="expected one Polygon, got Point"):
+        read_plot_boundary(path)
+    with pytest.raises(InvalidInputError, match=r"give a \.geojson or \.gpkg"):
+        read_plot_boundary(tmp_path / "plot.shp")
+
+
+def test_read_geopackage_boundary(tmp_path):
+    raw = pytest.importorskip("pyogrio.raw")
+    import struct
+
+    ring = [(0.0, 0.0), (6.0, 0.0), (6.0, 2.0), (0.0, 0.0)]
+    wkb = struct.pack("<BIII", 1, 3, 1, len(ring)) + b"".join(struct.pack("<dd", *p) for p in ring)
+    path = tmp_path / "plot.gpkg"
+    raw.write(str(path), np.array([wkb], dtype=object), [], [], driver="GPKG",
+              geometry_type="Polygon", layer="plot", crs="EPSG:25830")  # fmt: skip
+    assert polygon_area_m2(read_plot_boundary(path)) == pytest.approx(6.0)
+
+
+def test_geopackage_without_pyogrio_is_a_one_line_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyogrio.raw", None)
+    with pytest.raises(InvalidInputError, match=r"needs pyogrio .*or give the boundary as GeoJSON"):
+        read_plot_boundary(tmp_path / "plot.gpkg")
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"plot_radius_m": -1.0}, "plot_radius_m must be a positive number"),
+        ({"plot_center_m": (1.0, 2.0)}, "plot_center_m needs plot_radius_m"),
+        ({"plot_radius_m": 5.0, "plot_center_m": (1.0,)}, "two coordinates"),
+        ({"plot_radius_m": 5.0, "plot_boundary": __file__}, "not both"),
+        ({"plot_boundary": "missing.geojson"}, "is not a file"),
+        ({"dbh_class_width_m": 0.0}, "dbh_class_width_m must be a positive number"),
+    ],
+)
+def test_plot_settings_are_checked(settings, message):
+    with pytest.raises(InvalidInputError, match=message):
+        PlotConfig(**settings)
+
+
+def _csv(path):
+    with open(path, newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_run_on_a_circle_matches_the_truth(tmp_path):
+    """A 12 m x 12 m synthetic plot (4 trees), a 5 m circle: stems and basal area per hectare
+    against the truth's trees inside the circle."""
+    from macif.io import write_cloud
+    from macif.simulate import simulate_plot
+
+    sim = simulate_plot(rng=1, size_m=(12, 12), n_trees=4)
+    write_cloud(sim.cloud, tmp_path / "p.laz")
+    cx, cy = (float(v) for v in sim.cloud.offset[:2] + np.array([7.0, 5.0]))
+    out = tmp_path / "out"
+    result = CliRunner().invoke(
+        cli,
+        ["run", str(tmp_path / "p.laz"), "-o", str(out), "--no-figures", "--plot-radius", "4",
+         "--plot-center", str(cx), str(cy)],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    truth = sim.truth
+    inside = np.hypot(np.asarray(truth["x_m"]) - cx, np.asarray(truth["y_m"]) - cy) <= 4
+    assert 0 < inside.sum() < len(truth)  # the circle leaves a tree out
+    area_ha = math.pi * 16 / 10_000
+    stand = _csv(out / "stand.csv")
+    assert len(stand) == 1 and float(stand[0]["area_ha"]) == pytest.approx(area_ha, rel=1e-12)
+    assert stand[0]["area_source"] == "circle" and stand[0]["input"] == "p.laz"
+    assert float(stand[0]["stems_per_ha"]) == pytest.approx(inside.sum() / area_ha)
+    basal_truth = np.sum(math.pi * np.asarray(truth["dbh_m"])[inside] ** 2 / 4) / area_ha
+    assert float(stand[0]["basal_area_m2_per_ha"]) == pytest.approx(basal_truth, rel=0.05)
+    trees = _csv(out / "trees.csv")
+    assert sum(t["in_plot"] == "True" for t in trees) == inside.sum()
+    assert len(trees) == len(truth)  # the trees outside are measured and listed too
+    classes = _csv(out / "dbh_classes.csv")
+    assert sum(int(c["n_trees"]) for c in classes) == inside.sum()
+    record = json.loads((out / "run.json").read_text())
+    assert record["plot"]["area_ha"] == pytest.approx(area_ha)
+    assert record["stand"]["n_trees"] == inside.sum()
+    assert {"stand_csv", "dbh_classes_csv"} <= set(record["outputs"])
