@@ -8,7 +8,9 @@ LAZ + truth CSV outside the repository, runs
 ``macif run PLOT.laz -o OUT --workers N`` on each exactly as a user would (plus ``--workers 1`` on
 the TLS plot), then 3DFin 0.6.0 (``3DFin cli PLOT OUT 3DFinconfig.ini --normalize
 --export_txt``, its shipped defaults) on the same files in the same run. Trees are matched to the
-truth with :func:`macif.evaluate.match_trees` (0.5 m) in the file frame. Prints one summary table
+truth with :func:`macif.comparison.compare_trees` (the one-to-one matching of
+:func:`macif.evaluate.match_trees`, 0.5 m; ``macif compare`` gives the same figures) in the file
+frame. Prints one summary table
 and the acceptance checks, and writes ``benchmarks/results/bench_plot.md`` and ``.json``.
 """
 
@@ -30,8 +32,9 @@ import numpy as np
 from _peers import THREEDFIN_EXE, first_error_line, read_3dfin_trees, run_3dfin, run_measured
 
 import macif
-from macif.evaluate import match_trees
+from macif.comparison import compare_trees
 from macif.simulate import simulate_plot, write_plot
+from macif.table import Table
 
 HERE = Path(__file__).resolve().parent
 #: DBH tolerance of the acceptance checks per preset, metres.
@@ -91,32 +94,34 @@ def score(
     ``failed``; 3DFin: DBH > 0). DBH metrics are over matched trees with a usable DBH; the share
     within ``tol_m`` is given of the trees found and of all truth trees.
     """
-    t_xy = np.array([[num(r["x_m"]), num(r["y_m"])] for r in truth])
-    t_dbh = np.array([num(r["dbh_m"]) for r in truth])
-    i_det, i_ref = match_trees(det_xy, t_xy, max_distance_m=MATCH_M)
-    pos_cm = np.linalg.norm(det_xy[i_det] - t_xy[i_ref], axis=1) * 100
-    err_cm = (det_dbh[i_det] - t_dbh[i_ref]) * 100
-    usable = det_ok[i_det] & np.isfinite(err_cm)
+    reference = Table({k: [num(r[k]) for r in truth] for k in ("x_m", "y_m", "dbh_m")})
+    detected = Table(
+        {"x_m": det_xy[:, 0], "y_m": det_xy[:, 1], "dbh_m": det_dbh, "has_dbh": det_ok}
+    )
+    result = compare_trees(detected, reference, max_distance_m=MATCH_M)
+    s = result.summary
+    i_det, i_ref = result.detected_index, result.reference_index
+    n_found = s["matched"]
+    pairs = result.matches.select(np.arange(n_found))
+    pos_cm = np.asarray(pairs["distance_m"], dtype=float) * 100
+    err_cm = np.asarray(pairs["dbh_error_m"], dtype=float) * 100  # NaN without a usable DBH
+    usable = np.isfinite(err_cm)
     within = usable & (np.abs(err_cm) <= tol_m * 100 + 1e-9)
-    n_found = len(i_det)
-
-    def stat(f: Any, v: np.ndarray) -> float:
-        return float(f(v)) if len(v) else float("nan")
 
     return {
-        "n_truth": len(truth),
-        "n_detected": len(det_xy),
+        "n_truth": s["n_reference"],
+        "n_detected": s["n_detected"],
         "found": n_found,
-        "false_or_unmatched": len(det_xy) - n_found,
-        "dbh_reliable": int(usable.sum()),
+        "false_or_unmatched": s["commission"],
+        "dbh_reliable": s["n_dbh_compared"],
         "dbh_within": int(within.sum()),
         "dbh_within_share_of_found": within.sum() / n_found if n_found else float("nan"),
         "dbh_within_share_of_truth": within.sum() / len(truth),
-        "pos_median_cm": stat(np.median, pos_cm),
-        "pos_max_cm": stat(np.max, pos_cm),
-        "dbh_median_abs_cm": stat(np.median, np.abs(err_cm[usable])),
-        "dbh_mean_abs_cm": stat(np.mean, np.abs(err_cm[usable])),
-        "dbh_bias_cm": stat(np.mean, err_cm[usable]),
+        "pos_median_cm": s["position_median_m"] * 100,
+        "pos_max_cm": s["position_max_m"] * 100,
+        "dbh_median_abs_cm": float(np.median(np.abs(err_cm[usable]))) if usable.any() else float("nan"),
+        "dbh_mean_abs_cm": s["dbh_mae_m"] * 100,
+        "dbh_bias_cm": s["dbh_bias_m"] * 100,
         "pairs": [
             {
                 "truth_row": int(r),

@@ -21,6 +21,7 @@ _COMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("demo", "demo", "Run the whole job on an embedded synthetic plot with known truth."),
     "simulate": ("simulate", "simulate", "Write synthetic stems or plots with known truth."),
     "evaluate": ("evaluate", "evaluate", "Compare every method against reference diameters."),
+    "compare": ("compare", "compare", "Match a run's trees to a reference tree list: detection, DBH, height errors."),
 }
 
 

@@ -1,0 +1,142 @@
+"""macif compare: matching a run's trees to a reference list, by hand and against bench_plot."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from macif.cli import cli
+from macif.comparison import compare_trees, read_tree_list
+
+DETECTED = """tree_id,x_m,y_m,dbh_m,dbh_status,height_m
+1,0,0,0.31,measured,20
+2,10,0,0.22,corrected,15
+3,20,0,,failed,18
+4,50,50,0.30,measured,12
+"""
+# upper-case names, DBH in cm, an empty height, a tree not detected
+REFERENCE = """ID,X,Y,DBH_cm,Height
+a,0.1,0,30,21
+b,10,0.2,20,14
+c,20,0.3,25,
+d,30,30,40,25
+"""
+
+
+@pytest.fixture
+def lists(tmp_path):
+    (tmp_path / "trees.csv").write_text(DETECTED)
+    (tmp_path / "ref.csv").write_text(REFERENCE)
+    return tmp_path / "trees.csv", tmp_path / "ref.csv"
+
+
+def test_figures_by_hand(lists, tmp_path):
+    out = tmp_path / "cmp"
+    result = CliRunner().invoke(cli, ["compare", *map(str, lists), "--json", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    s = json.loads(result.output)
+    assert (s["n_reference"], s["n_detected"], s["matched"], s["commission"]) == (4, 4, 3, 1)
+    assert s["detection_rate"] == 0.75 and s["commission_rate"] == 0.25
+    assert (s["n_dbh_compared"], s["n_dbh_failed"]) == (2, 1)  # tree 3 has no DBH
+    assert s["dbh_bias_m"] == pytest.approx(0.015)  # +1 cm and +2 cm
+    assert s["dbh_rmse_m"] == pytest.approx(math.sqrt((0.01**2 + 0.02**2) / 2))
+    assert s["dbh_mae_m"] == pytest.approx(0.015)
+    assert s["position_median_m"] == pytest.approx(0.2) and s["position_max_m"] == pytest.approx(0.3)
+    assert s["n_height_compared"] == 2  # c has no height
+    assert s["height_bias_m"] == pytest.approx(0.0) and s["height_rmse_m"] == pytest.approx(1.0)
+    assert json.loads((out / "compare.json").read_text())["matched"] == 3
+    with open(out / "matches.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["status"] for r in rows] == ["matched"] * 3 + ["omitted", "commission"]
+    assert [(r["reference_id"], r["detected_id"]) for r in rows[:3]] == [("a", "1"), ("b", "2"), ("c", "3")]
+    assert float(rows[1]["dbh_error_m"]) == pytest.approx(0.02) and rows[2]["dbh_error_m"] == ""
+
+
+def test_printout_in_cm(lists):
+    result = CliRunner().invoke(cli, ["compare", *map(str, lists)])
+    assert result.exit_code == 0, result.output
+    assert "detection rate 75.0 %, commission 1 (25.0 %)" in result.output
+    assert "bias +1.50 cm, RMSE 1.58 cm, MAE 1.50 cm" in result.output
+    assert "position error: median 20.00 cm, max 30.00 cm" in result.output
+
+
+def test_columns_named_and_units(lists, tmp_path):
+    ref = tmp_path / "field.csv"
+    ref.write_text("nr;e;n;d\n".replace(";", ",") + "a,0.1,0,30\n")
+    args = ["compare", str(lists[0]), str(ref), "--json"]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 2
+    assert "no x column (looked for x_m, x); the columns are nr, e, n, d" in result.output
+    result = CliRunner().invoke(cli, [*args, "--ref-x", "E", "--ref-y", "n", "--ref-dbh", "d",
+                                      "--ref-dbh-unit", "cm", "--ref-id", "nr"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.output)["dbh_bias_m"] == pytest.approx(0.01)
+    result = CliRunner().invoke(cli, [*args, "--ref-x", "nope"])
+    assert result.exit_code == 2 and "no column 'nope'; the columns are nr, e, n, d" in result.output
+    ref.write_text("x,y,dbh\n0.1,0,30\n")  # a plain dbh of 30: centimetres, not metres
+    result = CliRunner().invoke(cli, ["compare", str(lists[0]), str(ref)])
+    assert result.exit_code == 2 and "--ref-dbh-unit cm" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def _bench_plot():
+    here = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(here))  # bench_plot imports its sibling _peers
+    try:
+        spec = importlib.util.spec_from_file_location("bench_plot", here / "bench_plot.py")
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(here))
+    return module
+
+
+def test_compare_gives_bench_plot_figures(tmp_path):
+    """macif compare on a run's trees.csv and a simulated truth = bench_plot's scoring."""
+    from macif.io import write_cloud
+    from macif.simulate import simulate_plot
+
+    sim = simulate_plot(rng=1, size_m=(12, 12), n_trees=4)
+    write_cloud(sim.cloud, tmp_path / "p.laz")
+    sim.truth.to_csv(tmp_path / "p_truth.csv")
+    out = tmp_path / "out"
+    run = CliRunner().invoke(cli, ["run", str(tmp_path / "p.laz"), "-o", str(out), "--no-figures"])
+    assert run.exit_code == 0, run.output
+    result = CliRunner().invoke(
+        cli, ["compare", str(out / "trees.csv"), str(tmp_path / "p_truth.csv"), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    s = json.loads(result.output)
+    bench = _bench_plot()
+    truth = bench.read_csv(tmp_path / "p_truth.csv")
+    scored = bench.score_macif(out, truth, 0.02)
+    assert (s["n_reference"], s["n_detected"], s["matched"]) == (
+        scored["n_truth"], scored["n_detected"], scored["found"]
+    )  # fmt: skip
+    assert s["n_dbh_compared"] == scored["dbh_reliable"]
+    assert 100 * s["dbh_bias_m"] == pytest.approx(scored["dbh_bias_cm"])
+    assert 100 * s["position_max_m"] == pytest.approx(scored["pos_max_cm"])
+    assert s["matched"] == 4 and abs(s["dbh_bias_m"]) < 0.01  # the run finds the 4 trees
+    assert s["n_height_compared"] == 4 and np.isfinite(s["height_rmse_m"])
+
+
+def test_library_matches_one_to_one(lists):
+    from macif.table import Table
+
+    ref = read_tree_list(lists[1])
+    assert ref["dbh_m"].tolist() == pytest.approx([0.3, 0.2, 0.25, 0.4])  # cm converted
+    assert ref["tree_id"].tolist() == ["a", "b", "c", "d"]
+    # two detections near one reference tree: one match, one commission
+    d = Table({"x_m": [0.0, 0.3], "y_m": [0.0, 0.0], "dbh_m": [0.3, 0.3]})
+    r = Table({"x_m": [0.1], "y_m": [0.0], "dbh_m": [0.3]})
+    s = compare_trees(d, r).summary
+    assert (s["matched"], s["commission"], s["position_max_m"]) == (1, 1, pytest.approx(0.1))
