@@ -14,8 +14,13 @@ from click.testing import CliRunner
 from macif.cli import cli
 from macif.errors import InvalidInputError
 from macif.inventory import (
+    MIN_TOP_POINTS,
     dbh_classes,
+    fit_naslund,
     ground_cells,
+    height_status,
+    model_heights,
+    naslund_height,
     plot_area,
     polygon_area_m2,
     read_plot_boundary,
@@ -195,3 +200,40 @@ def test_run_on_a_circle_matches_the_truth(tmp_path):
     assert record["plot"]["area_ha"] == pytest.approx(area_ha)
     assert record["stand"]["n_trees"] == inside.sum()
     assert {"stand_csv", "dbh_classes_csv"} <= set(record["outputs"])
+    assert {t["height_status"] for t in trees} <= {"measured", "short", "modelled"}
+    assert record["height_curve"]["model"] == "naslund"
+
+
+def test_height_status_rules():
+    extent = (0.0, 0.0, 20.0, 20.0)
+    n = [MIN_TOP_POINTS, MIN_TOP_POINTS - 1, 50, 50, 50]
+    xy = [[10, 10], [10, 10], [0.5, 10], [10, 19.5], [np.nan, np.nan]]
+    assert height_status(n, xy, extent).tolist() == ["measured", "short", "short", "short", "short"]
+
+
+def test_naslund_fit_recovers_the_curve_and_models_short_heights():
+    a, b = 0.05, 0.25
+    d = np.array([0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.3, 0.3, 0.3, 0.2])
+    h_true = naslund_height(d, a, b)
+    assert fit_naslund(d[:6], h_true[:6]) == pytest.approx((a, b))
+    measured = h_true.copy()
+    measured[6] = h_true[6] - 5  # probably short, and short: modelled
+    measured[7] = h_true[7] + 3  # probably short, but above the curve: a lower bound, kept
+    measured[8] = np.nan  # no height: modelled
+    status = ["measured"] * 6 + ["short", "short", "measured", "short"]
+    dbh_status = ["measured"] * 9 + ["failed"]  # no DBH: nothing to model it from
+    trees = Table({"dbh_m": d, "dbh_status": dbh_status, "height_measured_m": measured,
+                   "height_m": measured, "height_status": status, "volume_m3": np.ones(10)})  # fmt: skip
+    modelled, curve = model_heights(trees)
+    assert (curve["a"], curve["b"]) == pytest.approx((a, b)) and curve["n_trees"] == 6
+    assert curve["rmse_m"] == pytest.approx(0, abs=1e-9) and curve["n_modelled"] == 2
+    assert modelled["height_status"].tolist()[6:] == ["modelled", "short", "modelled", "short"]
+    assert modelled["height_m"][[6, 8]] == pytest.approx(h_true[[6, 8]])
+    assert modelled["height_m"][7] == measured[7]
+    assert modelled["height_measured_m"][6] == measured[6]
+    again, _ = model_heights(modelled)  # as on a tiled run's merged trees
+    np.testing.assert_array_equal(again["height_m"], modelled["height_m"])
+    assert again["height_status"].tolist() == modelled["height_status"].tolist()
+    row = stand_table(modelled, 0.1, area_source="circle", height_curve=curve).rows()[0]
+    assert row["n_heights_modelled"] == 2 and row["naslund_a"] == pytest.approx(a)
+    assert fit_naslund(d[:4], h_true[:4]) is None  # too few trees

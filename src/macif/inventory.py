@@ -10,6 +10,9 @@ Pure functions on :class:`macif.table.Table` (the tree table of :data:`macif.pip
 * :func:`stand_table` — stems, basal area, quadratic mean diameter, mean and Lorey height and
   stem volume per hectare of the trees in the plot.
 * :func:`dbh_classes` — stems and basal area per hectare by DBH class.
+* :func:`height_status` and :func:`model_heights` — heights that are probably short (a sparse
+  top, a top at the cloud's edge) and a Näslund height-diameter curve fitted on the others
+  (:func:`fit_naslund`) that replaces them.
 
 Coordinates are the input file's frame, metres; areas are hectares. The stand figures follow
 the definitions of Husch, Beers & Kershaw, *Forest Mensuration* (4th ed., Wiley, 2003): basal
@@ -23,7 +26,7 @@ import json
 import logging
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,6 +64,9 @@ STAND_COLUMNS: tuple[str, ...] = (
     "lorey_height_m",
     "volume_m3_per_ha",
     "volume_method",
+    "n_heights_modelled",
+    "naslund_a",
+    "naslund_b",
 )
 #: Columns of ``dbh_classes.csv`` (:func:`dbh_classes`).
 DBH_CLASS_COLUMNS: tuple[str, ...] = (
@@ -70,6 +76,15 @@ DBH_CLASS_COLUMNS: tuple[str, ...] = (
     "stems_per_ha",
     "basal_area_m2_per_ha",
 )
+#: A tree's top is judged on its points this far below its highest point, metres ...
+TOP_BAND_M = 1.0
+#: ... and is sparse (the top probably not seen: the height probably short) with fewer points.
+MIN_TOP_POINTS = 10
+#: A top closer than this to the cloud's x/y extent may be cut by it (the crown goes on
+#: outside the cloud), metres.
+TOP_EDGE_M = 1.0
+#: Trees with a DBH and a measured height needed to fit the Näslund curve (two parameters).
+MIN_NASLUND_TREES = 5
 #: Slack of the DBH class limits, metres: a DBH of exactly 0.25 m falls in [0.25, 0.30).
 _CLASS_SLACK_M = 1e-9
 
@@ -347,6 +362,132 @@ def _wkb_polygon_rings(wkb: bytes, path: Path) -> list[list[tuple[float, ...]]]:
     return rings
 
 
+def height_status(
+    n_top_points: npt.ArrayLike, top_xy_m: npt.ArrayLike, extent_m: Sequence[float]
+) -> np.ndarray:
+    """``"measured"``, or ``"short"`` where a tree's height (the top of its points above ground)
+    is probably short.
+
+    A height is probably short when the tree's top is sparse — fewer than
+    :data:`MIN_TOP_POINTS` of its points at most :data:`TOP_BAND_M` below its height, so the
+    top was probably not seen (occluded by crowns below it, beyond the scanner's range) — or
+    when its top (the median position of those points) is within :data:`TOP_EDGE_M` of the
+    cloud's x/y extent, where the crown may go on outside the cloud. A crown cut by a
+    neighbour's is not detected by these rules. A tiled run judges the edge by the tile's
+    buffered window, which a buffer wider than the crowns keeps away from its core trees' tops.
+
+    Parameters
+    ----------
+    n_top_points : array-like of shape (n_trees,)
+        Points of each tree at most :data:`TOP_BAND_M` below its height.
+    top_xy_m : array-like of shape (n_trees, 2)
+        Position of each tree's top, file frame, metres (NaN: no points, short).
+    extent_m : (xmin, ymin, xmax, ymax)
+        The cloud's x/y extent, file frame, metres.
+    """
+    n = np.asarray(n_top_points, dtype=np.float64).reshape(-1)
+    xy = np.asarray(top_xy_m, dtype=np.float64).reshape(-1, 2)
+    xmin, ymin, xmax, ymax = (float(v) for v in extent_m)
+    with np.errstate(invalid="ignore"):
+        inside = (
+            (xy[:, 0] >= xmin + TOP_EDGE_M) & (xy[:, 0] <= xmax - TOP_EDGE_M)
+            & (xy[:, 1] >= ymin + TOP_EDGE_M) & (xy[:, 1] <= ymax - TOP_EDGE_M)
+        )  # fmt: skip
+    return np.where(inside & (n >= MIN_TOP_POINTS), "measured", "short").astype(object)
+
+
+def naslund_height(dbh_m: npt.ArrayLike, a: float, b: float) -> FloatArray:
+    """Näslund's height curve ``h = 1.3 + d^2 / (a + b d)^2`` (Näslund 1936), metres.
+
+    Parameters
+    ----------
+    dbh_m : array-like
+        Diameters at breast height, metres.
+    a, b : float
+        The curve's parameters (:func:`fit_naslund`), for ``d`` in metres.
+
+    Examples
+    --------
+    >>> round(float(naslund_height(0.3, 0.02, 0.2)[0]), 2)  # 1.3 + 0.09 / 0.08^2
+    15.36
+    """
+    d = np.asarray(dbh_m, dtype=np.float64).reshape(-1)
+    return 1.3 + d**2 / (a + b * d) ** 2  # type: ignore[no-any-return]
+
+
+def fit_naslund(dbh_m: npt.ArrayLike, height_m: npt.ArrayLike) -> tuple[float, float] | None:
+    """Fit Näslund's curve (:func:`naslund_height`) by least squares on its linear form
+    ``d / sqrt(h - 1.3) = a + b d`` (Näslund 1936; the usual way to fit it, e.g. Mehtätalo,
+    *Forest Ecology and Management* 2004).
+
+    Only trees with a finite positive DBH and a height above 1.3 m are used; with fewer than
+    :data:`MIN_NASLUND_TREES`, or a fit whose curve is not increasing (``b <= 0``) or has a
+    pole (``a + b d <= 0`` at some fitted DBH), there is no curve (``None``).
+
+    Returns
+    -------
+    (a, b) or None
+    """
+    d = np.asarray(dbh_m, dtype=np.float64).reshape(-1)
+    h = np.asarray(height_m, dtype=np.float64).reshape(-1)
+    ok = np.isfinite(d) & np.isfinite(h) & (d > 0) & (h > 1.3)
+    if ok.sum() < MIN_NASLUND_TREES or np.ptp(d[ok]) <= 0:
+        return None
+    y = d[ok] / np.sqrt(h[ok] - 1.3)
+    design = np.c_[np.ones(ok.sum()), d[ok]]
+    (a, b), *_ = np.linalg.lstsq(design, y, rcond=None)
+    if b <= 0 or np.any(a + b * d[ok] <= 0):
+        return None
+    return float(a), float(b)
+
+
+def model_heights(trees: Table) -> tuple[Table, dict[str, Any]]:
+    """Heights modelled where they are missing or probably short.
+
+    The Näslund curve (:func:`fit_naslund`) is fitted on the trees with a DBH whose
+    ``height_status`` is ``"measured"``; a tree with a DBH whose height is missing or
+    ``"short"`` gets the curve's height (``height_status = "modelled"``), unless its measured
+    height, a lower bound, is higher (it stays ``"short"``). Without a curve nothing changes.
+    The measured heights are read from ``height_measured_m`` and stay there; the result
+    depends only on them and on which trees are ``"measured"``, so modelling a modelled table
+    again (a tiled run's merged trees) gives the same heights.
+
+    Parameters
+    ----------
+    trees : Table
+        The tree table (``dbh_m``, ``dbh_status``, ``height_measured_m``, ``height_status``).
+
+    Returns
+    -------
+    (Table, dict)
+        The tree table with ``height_m`` and ``height_status`` set, and the curve: ``{"model": "naslund", "a", "b", "n_trees", "rmse_m", "n_modelled"}`` (``a``, ``b``
+        None without a curve).
+    """
+    if not len(trees):
+        return trees, _curve(None, 0, math.nan, 0)
+    measured = np.asarray(trees["height_measured_m"], dtype=np.float64)
+    status = np.asarray(trees["height_status"]).astype(str)
+    reliable = (status == "measured") & np.isfinite(measured)
+    has = _with_dbh(trees)
+    d = np.asarray(trees["dbh_m"], dtype=np.float64)
+    curve = fit_naslund(d[has & reliable], measured[has & reliable])
+    height, new_status = measured.copy(), np.where(reliable, "measured", "short").astype(object)
+    n_modelled, rmse = 0, math.nan
+    if curve is not None:
+        fitted = naslund_height(d, *curve)
+        rmse = float(np.sqrt(np.mean((fitted - measured)[has & reliable] ** 2)))
+        use = has & ~reliable & ~(measured > fitted)
+        height[use], new_status[use] = fitted[use], "modelled"
+        n_modelled = int(use.sum())
+    return trees.with_columns(height_m=height, height_status=new_status), _curve(curve, int((has & reliable).sum()), rmse, n_modelled)
+
+
+def _curve(curve: tuple[float, float] | None, n: int, rmse: float, n_modelled: int) -> dict[str, Any]:
+    """The height curve's record (``run.json``)."""
+    a, b = curve if curve is not None else (None, None)
+    return {"model": "naslund", "a": a, "b": b, "n_trees": n, "rmse_m": rmse, "n_modelled": n_modelled}
+
+
 def mark_in_plot(trees: Table, plot: PlotArea) -> Table:
     """The tree table with its ``in_plot`` column (bool) set from the trees' ``x_m, y_m``."""
     if not len(trees):
@@ -376,6 +517,7 @@ def stand_table(
     area_source: str,
     input_name: str = "",
     volume_method: str = VOLUME_METHOD,
+    height_curve: Mapping[str, Any] | None = None,
 ) -> Table:
     """One row of stand figures per hectare over the trees in the plot (``in_plot``).
 
@@ -384,8 +526,10 @@ def stand_table(
     number is ``n_trees_without_dbh``. The basal area, the quadratic mean diameter ``qmd_m``
     (``sqrt(mean d^2)``) and ``mean_dbh_m`` are over the trees with a DBH; ``mean_height_m``
     and ``lorey_height_m`` (``sum(g h) / sum(g)``, ``g = pi d^2 / 4``; Husch et al., *Forest
-    Mensuration*) over those with a DBH and a height; ``volume_m3_per_ha`` sums the trees'
-    ``volume_m3`` where it is known (``volume_method`` says how it was computed).
+    Mensuration*) over those with a DBH and a height (modelled heights included:
+    ``n_heights_modelled`` of them, from the Näslund curve ``naslund_a``, ``naslund_b`` of
+    :func:`model_heights`); ``volume_m3_per_ha`` sums the trees' ``volume_m3`` where it is
+    known (``volume_method`` says how it was computed).
 
     Parameters
     ----------
@@ -395,6 +539,8 @@ def stand_table(
         The plot's area, hectares (:func:`plot_area`).
     area_source, input_name, volume_method : str
         Written in the row.
+    height_curve : mapping, optional
+        The height curve of :func:`model_heights` (its ``a`` and ``b``).
 
     Returns
     -------
@@ -424,6 +570,10 @@ def stand_table(
         "lorey_height_m": float(np.sum(g[tall] * h[tall]) / np.sum(g[tall])) if tall.any() else math.nan,
         "volume_m3_per_ha": float(np.nansum(v)) * per_ha,
         "volume_method": volume_method,
+        "n_heights_modelled": int(np.sum(np.asarray(sel["height_status"]).astype(str) == "modelled"))
+        if n and "height_status" in sel else 0,
+        "naslund_a": (height_curve or {}).get("a"),
+        "naslund_b": (height_curve or {}).get("b"),
     }
     return Table.from_rows([row], columns=STAND_COLUMNS)
 

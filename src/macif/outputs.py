@@ -33,6 +33,7 @@ import logging
 import re
 import struct
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -93,19 +94,22 @@ def write_inventory(
     *,
     input_name: str,
     class_width_m: float,
-) -> tuple[dict[str, Path], dict[str, Any]]:
-    """``stand.csv`` and ``dbh_classes.csv`` of the trees in ``plot`` (:mod:`macif.inventory`).
+    height_curve: Mapping[str, Any],
+) -> tuple[dict[str, Path], dict[str, Any], Table]:
+    """``stand.csv`` and ``dbh_classes.csv`` of the trees in ``plot`` (:mod:`macif.inventory`),
+    with the Näslund ``height_curve`` of the run.
 
-    Returns the written files by kind and the stand row (for ``run.json``).
+    Returns the written files by kind, the stand row (for ``run.json``) and the DBH classes
+    (for the report).
     """
     out = Path(outdir)
-    stand = stand_table(trees, plot.area_ha, area_source=plot.area_source, input_name=input_name)
+    stand = stand_table(trees, plot.area_ha, area_source=plot.area_source, input_name=input_name,
+                        height_curve=height_curve)  # fmt: skip
     written = {"stand_csv": out / "stand.csv", "dbh_classes_csv": out / "dbh_classes.csv"}
     stand.to_csv(written["stand_csv"])
-    dbh_classes(trees, plot.area_ha, class_width_m=class_width_m).to_csv(
-        written["dbh_classes_csv"]
-    )
-    return written, stand.rows()[0]
+    classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m)
+    classes.to_csv(written["dbh_classes_csv"])
+    return written, stand.rows()[0], classes
 
 
 def write_geojson(trees: Table, path: str | Path, *, crs_wkt: str | None) -> None:
@@ -274,9 +278,9 @@ def write_outputs(
     result.trees.to_csv(written["trees_csv"])
     written["sections_csv"] = out / "sections.csv"
     result.sections.to_csv(written["sections_csv"])
-    files, stand = write_inventory(
+    files, stand, classes = write_inventory(
         result.trees, result.plot, out, input_name=Path(result.cloud.source or name).name,
-        class_width_m=result.config.dbh_class_width_m,
+        class_width_m=result.config.dbh_class_width_m, height_curve=result.height_curve,
     )  # fmt: skip
     written.update(files)
     written["geojson"] = out / "trees.geojson"
@@ -296,6 +300,8 @@ def write_outputs(
             result,
             written["report"],
             figures={k: v for k, v in written.items() if k.startswith("fig_")},
+            stand=stand,
+            classes=classes,
         )
     written["run_json"] = out / "run.json"
     record = result.run_record()

@@ -25,7 +25,16 @@ from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
 from .fit import fit_circle
-from .inventory import PlotArea, ground_cells, mark_in_plot, plot_area, read_plot_boundary
+from .inventory import (
+    TOP_BAND_M,
+    PlotArea,
+    ground_cells,
+    height_status,
+    mark_in_plot,
+    model_heights,
+    plot_area,
+    read_plot_boundary,
+)
 from .io import crs_is_geographic, read_cloud
 from .isolation import ISOLATE_CHOICES
 from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
@@ -46,6 +55,8 @@ TREE_COLUMNS: tuple[str, ...] = (
     "dbh_status",
     "dbh_quality",
     "height_m",
+    "height_status",
+    "height_measured_m",
     "lean_deg",
     "taper_m_per_m",
     "volume_m3",
@@ -239,6 +250,8 @@ class PlotResult:
     config : PlotConfig
     plot : PlotArea
         The plot (area, shape) the ``in_plot`` column and the stand table are about.
+    height_curve : mapping
+        The Näslund height curve fitted on the trees (:func:`macif.inventory.model_heights`).
     version : str
     """
 
@@ -252,6 +265,7 @@ class PlotResult:
     timings_s: Mapping[str, float]
     config: PlotConfig
     plot: PlotArea
+    height_curve: Mapping[str, Any]
     version: str = __version__
     extra: Mapping[str, Any] = field(default_factory=dict)
 
@@ -274,6 +288,7 @@ class PlotResult:
             failures=self.failures,
             extra=self.extra,
             plot=self.plot,
+            height_curve=self.height_curve,
         )
 
 
@@ -292,12 +307,13 @@ def make_run_record(
     tiling: Mapping[str, Any] | None = None,
     resources: Mapping[str, Any] | None = None,
     plot: PlotArea | None = None,
+    height_curve: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The run record (``run.json``) of a plot run, whole (:class:`PlotResult`) or tiled
     (:class:`macif.tiles.TiledResult`): input, configuration, seed, version, counts, timings
     and failures. ``frame`` (the local frame's offset), ``tiling`` and ``resources`` (memory,
     tiles) add the keys only one kind of run has; ``plot`` (the plot's area and shape, with any
-    warning about it) adds ``plot``; ``extra`` comes last."""
+    warning about it) adds ``plot``, ``height_curve`` the Näslund curve; ``extra`` comes last."""
     n_trees = len(trees)
     dbh = np.asarray(trees["dbh_m"], dtype=float) if n_trees else np.zeros(0)
     return {
@@ -312,6 +328,7 @@ def make_run_record(
         "n_trees": n_trees,
         "n_dbh_measured": int(np.isfinite(dbh).sum()),
         **({"plot": plot.to_dict()} if plot is not None else {}),
+        **({"height_curve": dict(height_curve)} if height_curve is not None else {}),
         "timings_s": {k: round(v, 4) for k, v in timings_s.items()},
         **dict(resources or {}),
         "failures": [asdict(f) for f in failures],
@@ -487,12 +504,30 @@ def _tree_position(stem: Any, xyz: FloatArray, hag: FloatArray, breast_height_m:
     return np.median(xyz[near, :2], axis=0) if near.any() else np.full(2, np.nan)  # type: ignore[no-any-return]
 
 
+def _tree_tops(
+    cloud: PointCloud, hag: FloatArray, ids: np.ndarray, heights: Mapping[int, float]
+) -> dict[int, tuple[int, FloatArray]]:
+    """Per tree: its points at most ``TOP_BAND_M`` below its height, and their median position
+    (file frame), for :func:`macif.inventory.height_status`."""
+    order = np.argsort(ids, kind="stable")
+    found, start = np.unique(ids[order], return_index=True)
+    tops: dict[int, tuple[int, FloatArray]] = {}
+    for t, a, b in zip(found.tolist(), start, [*start[1:], len(order)]):
+        if t not in heights:
+            continue
+        members = order[a:b]
+        top = members[hag[members] >= heights[t] - TOP_BAND_M]
+        xy = np.median(cloud.xyz[top, :2], axis=0) + cloud.offset[:2] if len(top) else np.full(2, np.nan)
+        tops[t] = (len(top), xy)
+    return tops
+
+
 def _tree_row(
     tree_id: int,
     stem: Any,
     xy: FloatArray,
     offset: FloatArray,
-    height_m: float,
+    height: tuple[float, str],
     n_points: int,
     z_ground: float,
     config: PlotConfig,
@@ -507,7 +542,9 @@ def _tree_row(
         "dbh_m": stem.dbh_m,
         "dbh_status": stem.dbh_status,
         "dbh_quality": stem.dbh_quality,
-        "height_m": height_m,
+        "height_m": height[0],  # (measured height in metres, its status)
+        "height_status": height[1],
+        "height_measured_m": height[0],  # height_m may be modelled (inventory.model_heights)
         "lean_deg": stem.lean_deg,
         "taper_m_per_m": stem.taper_m_per_m,
         "volume_m3": stem.volume_m3,
@@ -623,6 +660,11 @@ def _process(
     section_tables: list[Table] = []
     failures: list[TreeFailure] = []
     ground_at = dtm.height_at if dtm is not None else None
+    xy_all = cloud.xyz[:, :2] + cloud.offset[:2]
+    extent = (*xy_all.min(axis=0), *xy_all.max(axis=0))
+    tops = _tree_tops(cloud, hag, np.asarray(ids), heights)
+    top_status = dict(zip(tops, height_status([n for n, _ in tops.values()],
+                                              [xy for _, xy in tops.values()], extent)))  # fmt: skip
     for t, outcome in zip(tree_ids, results):
         if isinstance(outcome, BaseException):
             failures.append(TreeFailure(t, "stem_fitting", f"{type(outcome).__name__}: {outcome}"))
@@ -634,11 +676,8 @@ def _process(
         else:  # heights came from a field: the ground is where z - height is
             idx = stems[t]
             z_ground = float(np.median(cloud.xyz[idx, 2] - hag[idx])) if len(idx) else float("nan")
-        rows.append(
-            _tree_row(
-                t, stem, xy, cloud.offset, heights.get(t, float("nan")), len(stems[t]), z_ground, cfg
-            )
-        )
+        height = (heights.get(t, float("nan")), top_status.get(t, "short"))
+        rows.append(_tree_row(t, stem, xy, cloud.offset, height, len(stems[t]), z_ground, cfg))
         if stem.dbh_status == "failed":
             failures.append(TreeFailure(t, "dbh", stem.message or "no DBH"))
         if len(stem.sections):
@@ -653,12 +692,10 @@ def _process(
                     initial_y_m=np.asarray(sec["initial_y_m"]) + cloud.offset[1],
                 )
             )
-    xy = cloud.xyz[:, :2] + cloud.offset[:2]
-    extent = (*xy.min(axis=0), *xy.max(axis=0))
-    plot = plot_area_of(cfg, extent, ground_cells(xy, hag))
+    plot = plot_area_of(cfg, extent, ground_cells(xy_all, hag))
     timings["total"] = time.perf_counter() - t_start
     # in_plot, a placeholder of from_rows, is set from the trees' positions
-    trees = mark_in_plot(Table.from_rows(rows, columns=TREE_COLUMNS), plot)
+    trees, curve = model_heights(mark_in_plot(Table.from_rows(rows, columns=TREE_COLUMNS), plot))
     logger.info("%s: %d trees, %d failures", cloud.name, len(trees), len(failures))
     return PlotResult(
         trees=trees,
@@ -671,6 +708,7 @@ def _process(
         timings_s=timings,
         config=cfg,
         plot=plot,
+        height_curve=curve,
     )
 
 

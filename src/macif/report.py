@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import html
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -133,8 +134,10 @@ _REPORT_COLUMNS = (
     "dbh_status",
     "dbh_quality",
     "height_m",
+    "height_status",
     "lean_deg",
     "volume_m3",
+    "in_plot",
     "n_sections_ok",
     "message",
 )
@@ -144,11 +147,56 @@ body{font-family:system-ui,sans-serif;margin:2em;max-width:1100px;color:#222}
 table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}
 th{background:#eef}td.s{text-align:left}.fail{color:#a00}img{max-width:100%;border:1px solid #ddd}
 .kv td{text-align:left}
+.bar{background:#6a9;height:11px}td.h{text-align:left;width:320px}
 """
 
 
-def write_report(result: Any, path: str | Path, *, figures: dict[str, Path]) -> None:
-    """A self-contained HTML page: summary, tree table, figures (linked), failures."""
+def _fmt(value: Any, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    """A stand value (None when undefined) as text."""
+    return "–" if value is None else f"{scale * value:{spec}}{unit}"
+
+
+def _stand_html(stand: Mapping[str, Any], classes: Any) -> str:
+    """The stand per hectare (``stand.csv``'s row) and a DBH histogram of ``dbh_classes.csv``
+    as bars (stems per hectare by class)."""
+    rows = [
+        ("Plot area", f"{_fmt(stand['area_ha'], '.4f', unit=' ha')} ({stand['area_source']})"),
+        ("Trees in the plot", f"{stand['n_trees']} ({stand['n_trees_without_dbh']} without a DBH)"),
+        ("Stems", _fmt(stand["stems_per_ha"], ".0f", unit=" /ha")),
+        ("Basal area", _fmt(stand["basal_area_m2_per_ha"], ".2f", unit=" m²/ha")),
+        ("Quadratic mean DBH", _fmt(stand["qmd_m"], ".1f", 100, " cm")),
+        ("Mean DBH", _fmt(stand["mean_dbh_m"], ".1f", 100, " cm")),
+        ("Mean height", _fmt(stand["mean_height_m"], ".1f", unit=" m")),
+        ("Lorey height", _fmt(stand["lorey_height_m"], ".1f", unit=" m")),
+        ("Stem volume", f"{_fmt(stand['volume_m3_per_ha'], '.1f', unit=' m³/ha')} ({stand['volume_method']})"),
+        ("Heights modelled", f"{stand['n_heights_modelled']} (Näslund curve)"),
+    ]
+    kv = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
+    per_ha = np.asarray(classes["stems_per_ha"], dtype=float) if len(classes) else np.zeros(0)
+    top = float(np.nanmax(per_ha)) if len(per_ha) and np.nanmax(per_ha) > 0 else 1.0
+    bars = "".join(
+        f"<tr><td>{100 * lo:.0f}–{100 * hi:.0f}</td><td>{n}</td><td>{_fmt(f, '.0f')}</td>"
+        f'<td class=h><div class=bar style="width:{100 * np.nan_to_num(f) / top:.1f}%"></div></td></tr>'
+        for lo, hi, n, f in zip(classes["class_low_m"], classes["class_high_m"], classes["n_trees"], per_ha)
+    ) if len(classes) else ""
+    return (
+        f'<h2>Stand per hectare</h2><table class="kv">{kv}</table>'
+        "<h3>DBH classes</h3><table><tr><th>DBH (cm)</th><th>trees</th><th>stems/ha</th><th></th>"
+        f"</tr>{bars or '<tr><td colspan=4>no tree with a DBH in the plot</td></tr>'}</table>"
+    )
+
+
+def write_report(
+    result: Any,
+    path: str | Path,
+    *,
+    figures: dict[str, Path],
+    stand: Mapping[str, Any] | None = None,
+    classes: Any = None,
+) -> None:
+    """A self-contained HTML page: summary, the stand per hectare and its DBH classes (the row
+    of ``stand.csv`` and the table of ``dbh_classes.csv``, when given), tree table, figures
+    (linked), failures."""
     path = Path(path)
     trees = result.trees
     dbh = np.asarray(trees["dbh_m"], dtype=float) if len(trees) else np.array([])
@@ -190,12 +238,13 @@ def write_report(result: Any, path: str | Path, *, figures: dict[str, Path]) -> 
 <style>{_STYLE}</style></head><body>
 <h1>macif report: {html.escape(result.cloud.name)}</h1>
 <table class="kv">{"".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary)}</table>
+{_stand_html(stand, classes) if stand is not None else ""}
 <h2>Trees</h2>
 <p>Positions in the input's coordinate frame (metres); DBH at {result.config.breast_height_m} m above ground.</p>
 <table><tr>{"".join(f"<th>{html.escape(c)}</th>" for c in _REPORT_COLUMNS)}</tr>{"".join(rows_html)}</table>
 <h2>Failures</h2><ul>{failures}</ul>
 <h2>Figures</h2>{imgs}
-<p style="font-size:11px;color:#777">Files: trees.csv, sections.csv, trees.geojson, LAZ clouds, run.json
+<p style="font-size:11px;color:#777">Files: trees.csv, sections.csv, stand.csv, dbh_classes.csv, trees.geojson, LAZ clouds, run.json
 (config and timings). Seed {record["seed"]}.</p>
 </body></html>
 """

@@ -48,7 +48,7 @@ from ._validation import check_nonnegative, check_positive
 from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
-from .inventory import PlotArea, ground_cells, mark_in_plot, merge_cells
+from .inventory import PlotArea, ground_cells, mark_in_plot, merge_cells, model_heights
 from .io import in_window, read_bounds, read_cloud
 from .outputs import dumps_json, write_geojson, write_geopackage, write_inventory
 from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
@@ -325,6 +325,8 @@ class TiledResult:
     plot : PlotArea
         The plot of the whole file (its extent, the tiles' ground cells together), as an
         untiled run's; ``trees`` carry ``in_plot`` from it.
+    height_curve : dict
+        The Näslund height curve fitted on the merged trees (:func:`macif.inventory.model_heights`).
     """
 
     trees: Table
@@ -337,6 +339,7 @@ class TiledResult:
     tile_size_m: float
     buffer_m: float
     plot: PlotArea
+    height_curve: dict[str, Any]
     crs_wkt: str | None = None
     version: str = __version__
     extra: dict[str, Any] = field(default_factory=dict)
@@ -379,6 +382,7 @@ class TiledResult:
             tiling={"tiling": {"tile_size_m": self.tile_size_m, "buffer_m": self.buffer_m}},
             resources=resources,
             plot=self.plot,
+            height_curve=self.height_curve,
         )
 
 
@@ -484,7 +488,10 @@ def process_tiled(
                 timings[k] = timings.get(k, 0.0) + v
     trees = Table.concat([o.trees for o in outcomes if len(o.trees)])
     plot = plot_area_of(config, bounds[:4], merge_cells([o.ground_cells for o in outcomes]))
-    trees = mark_in_plot(trees if len(trees) else Table.from_rows([], columns=TREE_COLUMNS), plot)
+    # the plot and the height curve of the whole plot, as untiled: on the merged trees
+    trees, curve = model_heights(
+        mark_in_plot(trees if len(trees) else Table.from_rows([], columns=TREE_COLUMNS), plot)
+    )
     timings["total"] = time.perf_counter() - t_start
     return TiledResult(
         trees=trees,
@@ -497,6 +504,7 @@ def process_tiled(
         tile_size_m=float(tile_size_m),
         buffer_m=float(buffer_m),
         plot=plot,
+        height_curve=curve,
         crs_wkt=next((o.crs_wkt for o in outcomes if o.crs_wkt), None),
     )
 
@@ -663,9 +671,9 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     written = {"trees_csv": out / "trees.csv", "sections_csv": out / "sections.csv"}
     result.trees.to_csv(written["trees_csv"])
     result.sections.to_csv(written["sections_csv"])
-    files, stand = write_inventory(
+    files, stand, _ = write_inventory(
         result.trees, result.plot, out, input_name=Path(result.source).name,
-        class_width_m=result.config.dbh_class_width_m,
+        class_width_m=result.config.dbh_class_width_m, height_curve=result.height_curve,
     )  # fmt: skip
     written.update(files)
     written["geojson"] = out / "trees.geojson"
