@@ -48,6 +48,10 @@ def test_interrupted_batch_resumes(two_plots, tmp_path, monkeypatch):
     assert again.inputs[0].n_trees == first.inputs[0].n_trees == 4
     merged = (out / "trees.csv").read_text().splitlines()
     assert len(merged) == 1 + 8 and merged[0].startswith("source,tree_id")
+    stands = (out / "stand.csv").read_text().splitlines()  # one stand row per input
+    assert len(stands) == 3 and stands[0].startswith("input,area_ha,area_source")
+    assert [line.split(",")[0] for line in stands[1:]] == ["a.laz", "b.laz"]
+    assert (out / "a" / "dbh_classes.csv").exists() and (out / "b" / "dbh_classes.csv").exists()
 
     forced = run_batch(two_plots[:1], out / "a", config=CONFIG, figures=False, force=True)
     assert forced.inputs[0].status == "done"
@@ -105,6 +109,9 @@ def test_cli_tiled_run(two_plots, tmp_path):
     ]
     res = CliRunner().invoke(cli, args)
     assert res.exit_code == 0, res.output
-    assert json.loads((out / "run.json").read_text())["tiling"]["buffer_m"] == 4.0
+    record = json.loads((out / "run.json").read_text())
+    assert record["tiling"]["buffer_m"] == 4.0
+    assert record["stand"]["area_source"] == "ground footprint" and record["stand"]["n_trees"] == 4
+    assert (out / "stand.csv").exists() and (out / "dbh_classes.csv").exists()
     bad = CliRunner().invoke(cli, ["run", str(two_plots[0]), "-o", str(out), "--buffer", "4"])
     assert bad.exit_code != 0 and "--tile-size" in bad.output

@@ -237,3 +237,23 @@ def test_naslund_fit_recovers_the_curve_and_models_short_heights():
     row = stand_table(modelled, 0.1, area_source="circle", height_curve=curve).rows()[0]
     assert row["n_heights_modelled"] == 2 and row["naslund_a"] == pytest.approx(a)
     assert fit_naslund(d[:4], h_true[:4]) is None  # too few trees
+
+
+def test_a_boundary_plot_and_the_ground_footprint_of_a_run(tmp_path):
+    """A polygon plot through the pipeline; the footprint of the same cloud is about its area."""
+    from macif.pipeline import process_plot
+    from macif.simulate import simulate_plot
+
+    sim = simulate_plot(rng=1, size_m=(12, 12), n_trees=4)
+    x0, y0 = (float(v) for v in sim.cloud.offset[:2])
+    ring = [[x0, y0], [x0 + 6, y0], [x0 + 6, y0 + 12], [x0, y0 + 12]]  # the west half
+    path = tmp_path / "half.geojson"
+    path.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
+    result = process_plot(sim.cloud, config=PlotConfig(method="lsq", plot_boundary=str(path)))
+    assert result.plot.area_ha == pytest.approx(0.0072)
+    assert result.plot.area_source == "boundary half.geojson"
+    west = np.asarray(result.trees["x_m"]) < x0 + 6
+    np.testing.assert_array_equal(np.asarray(result.trees["in_plot"]), west)
+    xy = result.cloud.xyz[:, :2] + result.cloud.offset[:2]
+    footprint = plot_area(extent_m=(0, 0, 1, 1), cells=ground_cells(xy, result.height_above_ground_m))
+    assert 0.0125 < footprint.area_ha <= 0.0169  # 144 m² of ground, up to 13 x 13 cells of 1 m
