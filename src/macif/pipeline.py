@@ -160,7 +160,8 @@ class PlotConfig:
 
     def _plot_settings(self) -> dict[str, Any]:
         """The plot's shape checked: a positive radius, a centre of two finite numbers that
-        needs a radius, a boundary file that exists, not both a circle and a boundary."""
+        needs a radius, a boundary file that holds one polygon, not both a circle and a
+        boundary."""
         values: dict[str, Any] = {}
         if self.plot_radius_m is not None:
             values["plot_radius_m"] = check_positive(
@@ -184,6 +185,7 @@ class PlotConfig:
                 raise InvalidInputError(
                     f"plot_boundary {self.plot_boundary!r} is not a file; give a GeoJSON or GeoPackage polygon"
                 )
+            read_plot_boundary(self.plot_boundary)  # a bad file fails here, before any work
             values["plot_boundary"] = str(self.plot_boundary)
         return values
 

@@ -159,6 +159,10 @@ def _fmt(value: Any, spec: str, scale: float = 1.0, unit: str = "") -> str:
 def _stand_html(stand: Mapping[str, Any], classes: Any) -> str:
     """The stand per hectare (``stand.csv``'s row) and a DBH histogram of ``dbh_classes.csv``
     as bars (stems per hectare by class)."""
+    a, b = stand["naslund_a"], stand["naslund_b"]
+    curve = "no height curve: too few measured trees" if a is None else (
+        f"Näslund curve h = 1.3 + d² / ({a:.4f} + {b:.4f} d)², d in m"
+    )
     rows = [
         ("Plot area", f"{_fmt(stand['area_ha'], '.4f', unit=' ha')} ({stand['area_source']})"),
         ("Trees in the plot", f"{stand['n_trees']} ({stand['n_trees_without_dbh']} without a DBH)"),
@@ -169,7 +173,7 @@ def _stand_html(stand: Mapping[str, Any], classes: Any) -> str:
         ("Mean height", _fmt(stand["mean_height_m"], ".1f", unit=" m")),
         ("Lorey height", _fmt(stand["lorey_height_m"], ".1f", unit=" m")),
         ("Stem volume", f"{_fmt(stand['volume_m3_per_ha'], '.1f', unit=' m³/ha')} ({stand['volume_method']})"),
-        ("Heights modelled", f"{stand['n_heights_modelled']} (Näslund curve)"),
+        ("Heights modelled", f"{stand['n_heights_modelled']} ({curve})"),
     ]
     kv = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
     per_ha = np.asarray(classes["stems_per_ha"], dtype=float) if len(classes) else np.zeros(0)
