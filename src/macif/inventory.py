@@ -17,7 +17,8 @@ Pure functions on :class:`macif.table.Table` (the tree table of :data:`macif.pip
 Coordinates are the input file's frame, metres; areas are hectares. The stand figures follow
 the definitions of Husch, Beers & Kershaw, *Forest Mensuration* (4th ed., Wiley, 2003): basal
 area ``g = pi d^2 / 4`` per tree, quadratic mean diameter ``sqrt(mean d^2)``, Lorey's height the
-basal-area-weighted mean height ``sum(g h) / sum(g)``.
+basal-area-weighted mean height ``sum(g h) / sum(g)``. The rules are described in
+``docs/algorithms.md`` §9.
 """
 
 from __future__ import annotations
@@ -417,8 +418,7 @@ def naslund_height(dbh_m: npt.ArrayLike, a: float, b: float) -> FloatArray:
 
 def fit_naslund(dbh_m: npt.ArrayLike, height_m: npt.ArrayLike) -> tuple[float, float] | None:
     """Fit Näslund's curve (:func:`naslund_height`) by least squares on its linear form
-    ``d / sqrt(h - 1.3) = a + b d`` (Näslund 1936; the usual way to fit it, e.g. Mehtätalo,
-    *Forest Ecology and Management* 2004).
+    ``d / sqrt(h - 1.3) = a + b d`` (Näslund 1936; ``docs/algorithms.md`` §9).
 
     Only trees with a finite positive DBH and a height above 1.3 m are used; with fewer than
     :data:`MIN_NASLUND_TREES`, or a fit whose curve is not increasing (``b <= 0``) or has a
