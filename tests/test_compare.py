@@ -16,11 +16,11 @@ from click.testing import CliRunner
 from macif.cli import cli
 from macif.comparison import compare_trees, read_tree_list
 
-DETECTED = """tree_id,x_m,y_m,dbh_m,dbh_status,height_m
-1,0,0,0.31,measured,20
-2,10,0,0.22,corrected,15
-3,20,0,,failed,18
-4,50,50,0.30,measured,12
+DETECTED = """tree_id,x_m,y_m,dbh_m,dbh_status,height_m,in_plot
+1,0,0,0.31,measured,20,True
+2,10,0,0.22,corrected,15,True
+3,20,0,,failed,18,True
+4,50,50,0.30,measured,12,False
 """
 # upper-case names, DBH in cm, an empty height, a tree not detected
 REFERENCE = """ID,X,Y,DBH_cm,Height
@@ -58,6 +58,13 @@ def test_figures_by_hand(lists, tmp_path):
     assert [r["status"] for r in rows] == ["matched"] * 3 + ["omitted", "commission"]
     assert [(r["reference_id"], r["detected_id"]) for r in rows[:3]] == [("a", "1"), ("b", "2"), ("c", "3")]
     assert float(rows[1]["dbh_error_m"]) == pytest.approx(0.02) and rows[2]["dbh_error_m"] == ""
+
+
+def test_only_the_trees_in_the_plot(lists):
+    result = CliRunner().invoke(cli, ["compare", *map(str, lists), "--json", "--in-plot"])
+    assert result.exit_code == 0, result.output
+    s = json.loads(result.output)
+    assert (s["n_detected"], s["matched"], s["commission"]) == (3, 3, 0)
 
 
 def test_printout_in_cm(lists):

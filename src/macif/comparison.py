@@ -116,7 +116,7 @@ def read_tree_list(
     ``y``/``y_m``, ``dbh``/``dbh_m``/``dbh_cm``, ``height``/``height_m``, ``tree_id``/``id``),
     or named by the arguments. ``x`` and ``y`` are required; DBH, height and id are optional.
     A ``dbh_status`` column (``trees.csv`` of ``macif run``) marks the trees without a DBH
-    (``failed``).
+    (``failed``), an ``in_plot`` column the trees in the run's plot.
 
     Parameters
     ----------
@@ -131,7 +131,8 @@ def read_tree_list(
     -------
     Table
         ``tree_id`` (text; the row number when there is no id column), ``x_m``, ``y_m``,
-        ``dbh_m``, ``height_m``, ``has_dbh`` (a finite positive DBH, status not ``failed``).
+        ``dbh_m``, ``height_m``, ``has_dbh`` (a finite positive DBH, status not ``failed``),
+        ``in_plot`` (``True`` where the column is missing).
     """
     path = Path(path)
     try:
@@ -154,8 +155,9 @@ def read_tree_list(
     d = _numbers(rows, columns["dbh"], path)
     if columns["dbh"] is not None:
         d = d * _dbh_scale(columns["dbh"], dbh_unit, d, path)
-    status_column = next((c for c in header if c.strip().lower() == "dbh_status"), None)
-    failed = np.array([(r.get(status_column) or "") == "failed" for r in rows]) if status_column else np.zeros(len(rows), bool)
+    lower = {c.strip().lower(): c for c in header}
+    failed = _flags(rows, lower.get("dbh_status"), "failed", default=False)
+    in_plot = _flags(rows, lower.get("in_plot"), "true", default=True)
     ids = [r.get(columns["tree_id"]) or "" for r in rows] if columns["tree_id"] else [str(i + 1) for i in range(len(rows))]
     return Table(
         {
@@ -165,8 +167,16 @@ def read_tree_list(
             "dbh_m": d,
             "height_m": _numbers(rows, columns["height"], path),
             "has_dbh": np.isfinite(d) & (np.nan_to_num(d) > 0) & ~failed,
+            "in_plot": in_plot,
         }
     )
+
+
+def _flags(rows: list[dict[str, str]], column: str | None, value: str, *, default: bool) -> np.ndarray:
+    """Rows whose ``column`` reads ``value`` (any case); ``default`` for all without the column."""
+    if column is None:
+        return np.full(len(rows), default)
+    return np.array([(r.get(column) or "").strip().lower() == value for r in rows], dtype=bool)
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from ._common import friendly_errors, outdir_option, verbosity_options
 
@@ -55,6 +56,11 @@ def _summary_text(s: dict[str, Any], trees: str, reference: str) -> str:
     show_default=True,
     help="Largest distance between a tree and its reference match, metres.",
 )
+@click.option(
+    "--in-plot",
+    is_flag=True,
+    help="Only the trees of TREES.csv marked in_plot (a run with --plot-radius or --plot-boundary).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON (metres).")
 @outdir_option("Also write compare.json and matches.csv into this folder.")
 @click.option("--ref-x", default=None, help="Reference column of x (default: x, x_m).")
@@ -74,6 +80,7 @@ def compare(
     trees: str,
     reference: str,
     max_distance: float,
+    in_plot: bool,
     as_json: bool,
     outdir: str | None,
     ref_x: str | None,
@@ -93,6 +100,8 @@ def compare(
     from ..outputs import dumps_json
 
     detected = read_tree_list(trees)
+    if in_plot:
+        detected = detected.select(np.asarray(detected["in_plot"], dtype=bool))
     ref = read_tree_list(
         reference, x=ref_x, y=ref_y, dbh=ref_dbh, dbh_unit=ref_dbh_unit, height=ref_height,
         tree_id=ref_id,
