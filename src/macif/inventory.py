@@ -338,7 +338,10 @@ def _gpkg_rings(path: Path) -> list[Any]:
         raise InvalidInputError(
             f"plot boundary {path}: {n} features; give a file with one polygon"
         )
-    return _wkb_polygon_rings(bytes(geometries[0]), path)
+    try:
+        return _wkb_polygon_rings(bytes(geometries[0]), path)
+    except struct.error:
+        raise InvalidInputError(f"plot boundary {path}: a truncated polygon geometry") from None
 
 
 def _wkb_polygon_rings(wkb: bytes, path: Path) -> list[list[tuple[float, ...]]]:
