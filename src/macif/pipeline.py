@@ -54,6 +54,8 @@ TREE_COLUMNS: tuple[str, ...] = (
     "dbh_m",
     "dbh_status",
     "dbh_quality",
+    "dbh_ci_low_m",
+    "dbh_ci_high_m",
     "height_m",
     "height_status",
     "height_measured_m",
@@ -544,6 +546,8 @@ def _tree_row(
         "dbh_m": stem.dbh_m,
         "dbh_status": stem.dbh_status,
         "dbh_quality": stem.dbh_quality,
+        "dbh_ci_low_m": stem.dbh_ci_low_m,
+        "dbh_ci_high_m": stem.dbh_ci_high_m,
         "height_m": height[0],  # (measured height in metres, its status)
         "height_status": height[1],
         "height_measured_m": height[0],  # height_m may be modelled (inventory.model_heights)

@@ -253,6 +253,9 @@ class StemResult:
         The DBH before the evidence check: ``dbh_m``, or the circle the check rejected (for
         comparisons that include every prediction regardless of its quality, as the MACiF
         paper's tables do); NaN when there was no circle at all.
+    dbh_ci_low_m, dbh_ci_high_m : float
+        95 % interval of the tape DBH (girth / pi), metres (:func:`dbh_interval`); NaN when the
+        DBH failed.
     x_m, y_m : float
         Stem centre at breast height, metres, in the frame of the input (the file frame for a
         :class:`~macif.cloud.PointCloud`).
@@ -276,6 +279,8 @@ class StemResult:
     dbh_status: str
     dbh_quality: str
     unchecked_dbh_m: float
+    dbh_ci_low_m: float
+    dbh_ci_high_m: float
     x_m: float
     y_m: float
     lean_deg: float
@@ -325,6 +330,8 @@ class StemResult:
             "dbh_status": self.dbh_status,
             "dbh_quality": self.dbh_quality,
             "unchecked_dbh_m": plain(self.unchecked_dbh_m),
+            "dbh_ci_low_m": plain(self.dbh_ci_low_m),
+            "dbh_ci_high_m": plain(self.dbh_ci_high_m),
             "x_m": plain(self.x_m),
             "y_m": plain(self.y_m),
             "method": self.method,
@@ -382,6 +389,19 @@ DBH_MIN_ISOLATION_IOU = 0.5
 #: first value "low_support", below the second "one_sided".
 DBH_GOOD_NEIGHBOURS = 6
 DBH_COVERAGE_GRADES = (0.25, 0.6)
+
+
+#: The 95 % DBH interval (:func:`dbh_interval`, ``docs/algorithms.md`` section 5.1): the
+#: normal quantile ...
+DBH_CI_Z = 1.959964
+#: ... the model error of a circle for the tape DBH (rough, elliptic bark), a share of the DBH ...
+DBH_CI_MODEL = 0.02
+#: ... the error of a one-sided view, a share of the DBH per unit of missing arc coverage ...
+DBH_CI_SIDE = 0.05
+#: ... the weight of the bark roughness (twice the point RMSE of the breast-height circle) ...
+DBH_CI_ROUGH = 1.0
+#: ... and the factor on the profile's spread for an interpolated DBH.
+DBH_CI_INTERP = 2.0
 
 
 @dataclass(frozen=True)
@@ -506,6 +526,75 @@ def breast_height_estimate(
     return BreastHeight(2 * r, x, y, kind, quality, "", 2 * r)
 
 
+def dbh_interval(
+    sections: Table,
+    breast_height_m: float,
+    dbh_m: float,
+    dbh_status: str,
+    *,
+    model: float = DBH_CI_MODEL,
+    side: float = DBH_CI_SIDE,
+    rough: float = DBH_CI_ROUGH,
+    interp: float = DBH_CI_INTERP,
+) -> tuple[float, float]:
+    """The 95 % interval of the tape DBH (girth / pi) from a stem's section profile, metres.
+
+    ``half_width = z * sqrt((f * s)^2 + (model * dbh)^2 + (side * (1 - c) * dbh)^2
+    + (rough * 2 * rmse)^2)``: ``s`` is the spread of the good sections' diameters within
+    ``DBH_NEIGHBOUR_SPAN_M`` of breast height around their straight line over height (residual
+    standard deviation, inflated by ``sqrt(1 + 1/n)`` for ``n`` sections; the standard deviation
+    of two sections; 0 for one), ``f`` is ``interp`` for an interpolated DBH and 1 otherwise,
+    ``c`` the breast-height circle's arc coverage (the best of the good sections within
+    ``DBH_INTERP_MAX_M`` when interpolated) and ``rmse`` its point RMSE (their median when
+    interpolated). No refit: the section table is all it reads.
+
+    Parameters
+    ----------
+    sections : Table
+        The section table of :func:`fit_stem` (``z_m``, ``diameter_m``, ``status``,
+        ``arc_coverage``, ``rmse_m``; metres).
+    breast_height_m : float
+        Breast height, metres.
+    dbh_m : float
+        The DBH, metres.
+    dbh_status : str
+        The DBH's status; "failed" (or a NaN DBH) gives NaN bounds.
+    model, side, rough, interp : float
+        The constants (defaults ``DBH_CI_MODEL``, ``DBH_CI_SIDE``, ``DBH_CI_ROUGH``,
+        ``DBH_CI_INTERP``, calibrated by ``benchmarks/intervals.py``).
+
+    Returns
+    -------
+    (float, float)
+        Lower and upper bound, metres.
+    """
+    if dbh_status == "failed" or not math.isfinite(dbh_m) or not len(sections):
+        return math.nan, math.nan
+    z = np.asarray(sections["z_m"], dtype=np.float64)
+    d = np.asarray(sections["diameter_m"], dtype=np.float64)
+    good = np.isin(np.asarray(sections["status"]).astype(str), GOOD_STATUSES) & np.isfinite(d)
+    span = good & (np.abs(z - breast_height_m) <= DBH_NEIGHBOUR_SPAN_M)
+    n = int(span.sum())
+    if n >= 3:
+        line = np.polyval(np.polyfit(z[span], d[span], 1), z[span])
+        spread = math.sqrt(float(np.sum((d[span] - line) ** 2)) / (n - 2) * (1 + 1 / n))
+    else:
+        spread = float(np.std(d[span], ddof=1)) if n == 2 else 0.0
+    bh = int(np.argmin(np.abs(z - breast_height_m)))
+    near = good & (np.abs(z - breast_height_m) <= DBH_INTERP_MAX_M)
+    pick = near if dbh_status == "interpolated" else (np.arange(len(z)) == bh)
+    cover = np.asarray(sections["arc_coverage"], dtype=np.float64)[pick]
+    rmse = np.asarray(sections["rmse_m"], dtype=np.float64)[pick]
+    coverage = float(np.nanmax(cover)) if np.isfinite(cover).any() else 0.0
+    roughness = 2 * float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else 0.0
+    f = interp if dbh_status == "interpolated" else 1.0
+    half = DBH_CI_Z * math.sqrt(
+        (f * spread) ** 2 + (model * dbh_m) ** 2
+        + (side * (1 - min(coverage, 1.0)) * dbh_m) ** 2 + (rough * roughness) ** 2
+    )  # fmt: skip
+    return dbh_m - half, dbh_m + half
+
+
 def fit_stem(
     cloud_or_xyz: PointCloud | npt.ArrayLike,
     method: str = "macif",
@@ -622,11 +711,12 @@ def fit_stem(
     if not good.any() and not message:
         message = "no section could be fitted"
     profile = _profile(dbh.status, good, centers, final[:, 2], s.step_m, axis)
+    ci = dbh_interval(sections, s.breast_height, dbh.dbh_m, dbh.status)
     if message:
         logger.info("fit_stem: %s", message)
     return StemResult(
         dbh_m=dbh.dbh_m, dbh_status=dbh.status, dbh_quality=dbh.quality,
-        unchecked_dbh_m=dbh.unchecked_dbh_m, x_m=dbh.x_m, y_m=dbh.y_m, **profile,
+        unchecked_dbh_m=dbh.unchecked_dbh_m, dbh_ci_low_m=ci[0], dbh_ci_high_m=ci[1], x_m=dbh.x_m, y_m=dbh.y_m, **profile,
         method=s.method, seed=s.seed, params=s.all_params, version=__version__, message=message,
         sections=sections, axis=axis, isolation=isolation,
     )  # fmt: skip
@@ -822,6 +912,7 @@ __all__ = [
     "StemFrame",
     "StemResult",
     "breast_height_estimate",
+    "dbh_interval",
     "estimate_axis",
     "fit_stem",
     "stem_method",
