@@ -43,13 +43,13 @@ PLOTS = ("tls", "uav")
 #: Targets: coverage of the true DBH (share) and the largest median width, metres.
 COVERAGE_TARGET = (0.85, 0.99)
 MAX_MEDIAN_WIDTH_M = 0.03
-#: The calibration asks every kind for at least this coverage (a margin over the target's 85 %).
-CALIBRATION_MIN_COVERAGE = 0.9
+#: The calibration asks every kind for at least this coverage (2 misses in 16 TreeScope slices).
+CALIBRATION_MIN_COVERAGE = 0.875
 #: The calibration grid of (model, side, rough, interp).
 GRID = (
-    (0.005, 0.01, 0.015, 0.02, 0.025, 0.03, 0.04),
-    (0.0, 0.02, 0.05, 0.1, 0.15, 0.2),
-    (0.0, 0.5, 1.0, 1.5),
+    (0.005, 0.01, 0.015, 0.02, 0.025, 0.03, 0.035, 0.04),
+    (0.0, 0.02, 0.05, 0.075, 0.1, 0.15),
+    (0.0, 0.25, 0.5, 0.75, 1.0),
     (1.0, 2.0, 3.0),
 )
 
@@ -67,16 +67,20 @@ class Measured:
 
 
 def measure_stems(seed: int) -> list[Measured]:
-    """The paper datasets of ``seed`` and (seed 0 only) the TreeScope slices, by ``fit_stem``."""
+    """The paper datasets of ``seed``, measured by ``fit_stem``."""
     out = []
     for kind, stems in paper_datasets(n_stems=18, seed=seed, kinds=KINDS).items():
         for stem in stems:
             res = macif.fit_stem(stem.xyz, seed=0)
             out.append(Measured(kind, stem.dbh_m, res.dbh_m, res.dbh_status, res.sections, 1.3))
-    if seed == 0:
-        for sample in treescope_samples(TREESCOPE):
-            if sample.note == "suspect":
-                continue
+    return out
+
+
+def measure_treescope() -> list[Measured]:
+    """The 16 clean TreeScope slices (field tape DBH), measured by ``fit_stem``."""
+    out = []
+    for sample in treescope_samples(TREESCOPE):
+        if sample.note != "suspect":
             res = macif.fit_stem(sample.xyz, seed=0)
             out.append(
                 Measured("treescope", sample.dbh_m, res.dbh_m, res.dbh_status, res.sections, 1.3)
@@ -147,6 +151,15 @@ def calibrate(measured: list[Measured]) -> tuple[float, ...]:
     return best  # type: ignore[return-value]
 
 
+def leave_one_out(calibration: list[Measured], held: list[Measured]) -> np.ndarray:
+    """``(n, 2)`` bounds of every ``held`` stem with the constants calibrated on
+    ``calibration`` and the other held stems (metres): out of sample for a set without a
+    second seed."""
+    return np.concatenate([
+        intervals([m], calibrate(calibration + held[:i] + held[i + 1 :])) for i, m in enumerate(held)
+    ]).reshape(-1, 2)  # fmt: skip
+
+
 def table(s: dict[str, tuple[int, int, float, float]]) -> str:
     """The summary as a Markdown table, with the targets each kind misses."""
     lines = [
@@ -155,8 +168,10 @@ def table(s: dict[str, tuple[int, int, float, float]]) -> str:
     ]
     for kind, (n, k, cover, width) in s.items():
         miss = []
-        if not COVERAGE_TARGET[0] <= cover <= COVERAGE_TARGET[1]:
-            miss.append("coverage")
+        if cover < COVERAGE_TARGET[0]:
+            miss.append("coverage low")
+        elif cover > COVERAGE_TARGET[1]:
+            miss.append("coverage high")
         if not width <= MAX_MEDIAN_WIDTH_M:
             miss.append("width")
         lines.append(
@@ -170,15 +185,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--calibrate", action="store_true", help="fit the constants on seed 1")
     args = parser.parse_args(argv)
     constants: tuple[float, ...] = (DBH_CI_MODEL, DBH_CI_SIDE, DBH_CI_ROUGH, DBH_CI_INTERP)
+    report, treescope = measure_stems(0) + measure_plots(0), measure_treescope()
+    ts_bounds = intervals(treescope, constants)
     if args.calibrate:
         calibration = measure_stems(1) + measure_plots(1)
-        constants = calibrate(calibration)
-        print("calibrated on seed 1 (model, side, rough, interp):", constants)
-        print(table(summary(calibration, intervals(calibration, constants))))
-    report = measure_stems(0) + measure_plots(0)
-    print(f"\n{dt.date.today()} macif {macif.__version__}, seed 0 (out of sample), constants "
-          f"(model, side, rough, interp) = {constants}")  # fmt: skip
-    print(table(summary(report, intervals(report, constants))))
+        constants = calibrate(calibration + treescope)
+        print("calibrated on paper_datasets seed 1, plots rng=1 and TreeScope; "
+              f"(model, side, rough, interp) = {constants}")  # fmt: skip
+        print(table(summary(calibration + treescope, intervals(calibration + treescope, constants))))
+        ts_bounds = leave_one_out(calibration, treescope)
+    bounds = np.concatenate([intervals(report, constants), ts_bounds])
+    print(f"\n{dt.date.today()} macif {macif.__version__}, seed 0, constants "
+          f"(model, side, rough, interp) = {constants}; TreeScope "
+          f"{'left out one slice at a time' if args.calibrate else 'in sample'}")  # fmt: skip
+    print(table(summary(report + treescope, bounds)))
 
 
 if __name__ == "__main__":

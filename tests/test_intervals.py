@@ -41,11 +41,12 @@ def test_failed_dbh_has_nan_interval(stem):
 
 
 def test_one_sided_stem_is_less_certain(stem):
-    angle = np.arctan2(stem.xyz[:, 1] - stem.x_m, stem.xyz[:, 0] - stem.x_m)
+    angle = np.arctan2(stem.xyz[:, 1] - stem.y_m, stem.xyz[:, 0] - stem.x_m)
     one_sided = stem.xyz[np.abs(angle) < np.radians(60)]
     whole, half = fit_stem(stem.xyz, seed=0), fit_stem(one_sided, seed=0)
     assert half.dbh_status != "failed"
-    assert _width(half) > 1.5 * _width(whole)
+    assert _width(half) > 2 * _width(whole)
+    assert half.dbh_ci_low_m <= stem.dbh_m <= half.dbh_ci_high_m
 
 
 def test_interpolated_dbh_is_less_certain(stem):

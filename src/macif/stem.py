@@ -395,11 +395,11 @@ DBH_COVERAGE_GRADES = (0.25, 0.6)
 #: normal quantile ...
 DBH_CI_Z = 1.959964
 #: ... the model error of a circle for the tape DBH (rough, elliptic bark), a share of the DBH ...
-DBH_CI_MODEL = 0.02
+DBH_CI_MODEL = 0.005
 #: ... the error of a one-sided view, a share of the DBH per unit of missing arc coverage ...
-DBH_CI_SIDE = 0.05
+DBH_CI_SIDE = 0.02
 #: ... the weight of the bark roughness (twice the point RMSE of the breast-height circle) ...
-DBH_CI_ROUGH = 1.0
+DBH_CI_ROUGH = 0.5
 #: ... and the factor on the profile's spread for an interpolated DBH.
 DBH_CI_INTERP = 2.0
 
