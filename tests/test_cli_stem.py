@@ -29,6 +29,7 @@ def test_json_has_contract_keys(stem_file):
         assert key in data
     assert data["seed"] == 1 and data["method"] == "macif"
     assert abs(data["dbh_m"] - st.dbh_m) < 0.01
+    assert data["dbh_ci_low_m"] < data["dbh_m"] < data["dbh_ci_high_m"]
     assert {"z_m", "x_m", "y_m", "radius_m", "n_points", "status"} <= set(data["sections"][0])
 
 
@@ -36,7 +37,7 @@ def test_summary_and_outputs(stem_file, tmp_path):
     path, _ = stem_file
     out = CliRunner().invoke(cli, ["stem", str(path), "--method", "lsq", "-o", str(tmp_path / "o")])
     assert out.exit_code == 0, out.output
-    assert "DBH" in out.output and "sections:" in out.output
+    assert "DBH" in out.output and "95 % interval" in out.output and "sections:" in out.output
     assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["sections.csv", "stem.json", "stem.png"]
     assert json.loads((tmp_path / "o" / "stem.json").read_text())["method"] == "lsq"
     assert (tmp_path / "o" / "sections.csv").read_text().startswith("z_m,x_m,y_m,radius_m")

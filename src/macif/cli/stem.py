@@ -66,7 +66,8 @@ def _summary(result: object, name: str) -> str:
     res = result  # StemResult; typed loosely so this module does not import the library eagerly
     lines = [
         f"{name}: method {res.method}, seed {res.seed}, macif {res.version}",  # type: ignore[attr-defined]
-        f"  DBH {_cm(res.dbh_m)} ({res.dbh_status}, quality {res.dbh_quality})",  # type: ignore[attr-defined]
+        f"  DBH {_cm(res.dbh_m)} ({res.dbh_status}, quality {res.dbh_quality}; "  # type: ignore[attr-defined]
+        f"95 % interval {_cm(res.dbh_ci_low_m)} - {_cm(res.dbh_ci_high_m)})",  # type: ignore[attr-defined]
         f"  centre x {res.x_m:.3f} m, y {res.y_m:.3f} m",  # type: ignore[attr-defined]
         f"  lean {res.lean_deg:.1f} deg towards {res.lean_azimuth_deg:.0f} deg"  # type: ignore[attr-defined]
         if math.isfinite(res.lean_deg)  # type: ignore[attr-defined]
