@@ -9,10 +9,11 @@ DBH) likewise, and the synthetic TLS and UAV plots of :func:`macif.simulate.simu
 :func:`macif.process_plot`, their trees matched to the truth by :func:`macif.evaluate.match_trees`.
 Per kind it prints the stems with a DBH, the share of them whose interval holds the true (tape)
 DBH and the median width of the intervals. ``--calibrate`` measures the calibration set
-(``paper_datasets`` seed 1 and the plots of ``rng=1``; TreeScope never: it has one set only, so
-it stays out of sample), picks the constants of :func:`macif.stem.dbh_interval` on a grid and
-reports seed 0 with them: the reported coverage is out of sample. Refitting nothing, the grid
-search reads only the section tables.
+(``paper_datasets`` seed 1, the plots of ``rng=1`` and the TreeScope slices), picks the constants
+of :func:`macif.stem.dbh_interval` on a grid and reports seed 0 and the plots of ``rng=0`` with
+them, out of sample; TreeScope has one set only, so each slice is reported with the constants
+calibrated without it (leave one out). Refitting nothing, the grid search reads only the section
+tables. Without ``--calibrate`` the library's constants are reported (TreeScope in sample).
 """
 
 from __future__ import annotations
@@ -182,7 +183,9 @@ def table(s: dict[str, tuple[int, int, float, float]]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--calibrate", action="store_true", help="fit the constants on seed 1")
+    parser.add_argument(
+        "--calibrate", action="store_true", help="fit the constants on seed 1 and TreeScope"
+    )
     args = parser.parse_args(argv)
     constants: tuple[float, ...] = (DBH_CI_MODEL, DBH_CI_SIDE, DBH_CI_ROUGH, DBH_CI_INTERP)
     report, treescope = measure_stems(0) + measure_plots(0), measure_treescope()

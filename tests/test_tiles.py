@@ -95,10 +95,11 @@ def test_straddling_tree_reported_once_with_untiled_dbh(small_plot, tmp_path, me
     ia, ib, dist = pair_trees_by_position(whole.trees, tiled.trees)
     assert len(ia) == len(whole.trees)
     assert dist.max() < 1e-9
-    np.testing.assert_allclose(
-        np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia], rtol=0,
-        atol=1e-9,
-    )
+    for column in ("dbh_m", "dbh_ci_low_m", "dbh_ci_high_m"):
+        np.testing.assert_allclose(
+            np.asarray(tiled.trees[column])[ib], np.asarray(whole.trees[column])[ia], rtol=0,
+            atol=1e-9,
+        )
     # the plot, in_plot and the stand are the untiled run's (the same functions, merged trees)
     assert tiled.plot.area_ha == whole.plot.area_ha
     assert tiled.plot.center_m == pytest.approx(whole.plot.center_m, abs=1e-6)
