@@ -13,7 +13,12 @@ import importlib
 from typing import Any
 
 #: The matplotlib modules the file figures use (:func:`import_matplotlib`).
-_FIGURE_MODULES = ("matplotlib.figure", "matplotlib.patches", "matplotlib.backends.backend_agg")
+_FIGURE_MODULES = (
+    "matplotlib.figure",
+    "matplotlib.patches",
+    "matplotlib.lines",
+    "matplotlib.backends.backend_agg",
+)
 
 
 def new_figure(width_in: float, height_in: float, **options: Any) -> Any:
@@ -21,6 +26,20 @@ def new_figure(width_in: float, height_in: float, **options: Any) -> Any:
     from matplotlib.figure import Figure
 
     return Figure(figsize=(width_in, height_in), **options)
+
+
+def circle_patch(center: tuple[float, float], radius: float, **style: Any) -> Any:
+    """A :class:`matplotlib.patches.Circle` to add to an Axes."""
+    from matplotlib.patches import Circle
+
+    return Circle(center, radius, **style)
+
+
+def legend_handle(**style: Any) -> Any:
+    """An empty :class:`matplotlib.lines.Line2D` of ``style`` for a legend's entry."""
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], **style)
 
 
 def pyplot() -> Any:

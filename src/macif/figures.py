@@ -1,5 +1,7 @@
-"""Figures of a stem fit: section points with the circles before and after correction, and the
-diameter profile over height (like the MACiF paper's Figures 7-8).
+"""Figures of a stem fit (section points with the circles before and after correction, and the
+diameter profile over height, like the MACiF paper's Figures 7-8) and of a plot run (the map
+with the plot's boundary, the DBH histogram per hectare, the height-diameter chart with the
+Näslund curve, the trees' stem profiles).
 
 matplotlib is imported only when a figure is drawn (:mod:`macif._plotting`: a plain Figure
 rendered by Agg, without pyplot); nothing here calls ``plt.show``.
@@ -7,6 +9,8 @@ rendered by Agg, without pyplot); nothing here calls ``plt.show``.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,9 +18,11 @@ import numpy as np
 import numpy.typing as npt
 
 from ._atomic import atomic_path
-from ._plotting import new_figure
+from ._plotting import circle_patch, legend_handle, new_figure
 from .cloud import PointCloud
+from .inventory import PlotArea, dbh_classes, naslund_height
 from .stem import StemResult, input_points
+from .table import Table
 
 #: Section heights drawn in the circle panels, metres (the nearest sections with points).
 PANEL_HEIGHTS_M = (0.5, 1.3, 3.0, 6.0, 9.0, 12.0)
@@ -90,4 +96,276 @@ def plot_stem(
     return fig
 
 
-__all__ = ["PANEL_HEIGHTS_M", "plot_stem"]
+#: Trees per profile sheet (a grid of small diameter-over-height panels).
+PROFILES_PER_SHEET = 30
+#: Resolution of the plot run's figures, dots per inch (small files, readable in a browser).
+PLOT_DPI = 90
+#: Colour of a tree on the map by ``dbh_status`` (any other status, ``failed``: red).
+DBH_STATUS_COLOURS = {"measured": "tab:green", "corrected": "tab:blue", "interpolated": "tab:orange"}
+#: Colour of a section on the profile sheets by its ``status`` (``empty`` sections are not drawn).
+SECTION_STATUS_COLOURS = {
+    "reference": "darkgreen",
+    "accepted": "tab:green",
+    "corrected": "tab:blue",
+    "carried": "tab:orange",
+    "fitted": "tab:purple",
+    "failed": "tab:red",
+}
+#: Marker of a tree on the height-diameter chart by ``height_status``: (marker, filled, label).
+HEIGHT_MARKERS = {
+    "measured": ("o", True, "measured height"),
+    "short": ("v", False, "short (a lower bound)"),
+    "modelled": ("s", False, "modelled (Näslund curve)"),
+}
+
+
+def _draw_boundary(ax: Any, plot: PlotArea | None, offset_m: tuple[float, float]) -> bool:
+    """The plot's circle or polygon on ``ax`` (nothing for the ground's footprint)."""
+    if plot is not None and plot.center_m is not None and plot.radius_m is not None:
+        t = np.linspace(0, 2 * np.pi, 361)
+        x = plot.center_m[0] - offset_m[0] + plot.radius_m * np.cos(t)
+        y = plot.center_m[1] - offset_m[1] + plot.radius_m * np.sin(t)
+    elif plot is not None and plot.boundary_m is not None:
+        ring = np.vstack([plot.boundary_m, plot.boundary_m[:1]])
+        x, y = ring[:, 0] - offset_m[0], ring[:, 1] - offset_m[1]
+    else:
+        return False
+    ax.plot(x, y, "-", color="k", lw=1.2)
+    return True
+
+
+def plot_map(
+    trees: Table, *, ax: Any = None, offset_m: tuple[float, float] = (0.0, 0.0),
+    plot: PlotArea | None = None,
+) -> Any:  # fmt: skip
+    """Tree positions as circles scaled by DBH (x10), labelled with their ids, and the plot.
+
+    Parameters
+    ----------
+    trees : Table
+        The tree table (``tree_id``, ``x_m``, ``y_m``, ``dbh_m``, ``dbh_status``, ``in_plot``).
+    ax : matplotlib Axes, optional
+        Where to draw (a new figure's by default).
+    offset_m : (float, float)
+        Subtracted from x and y (the cloud's local origin).
+    plot : PlotArea, optional
+        Its circle or polygon is drawn; trees outside it (``in_plot`` false) are grey, dashed.
+
+    Returns
+    -------
+    matplotlib Axes
+    """
+    if ax is None:
+        ax = new_figure(7, 7).add_subplot()
+    x = np.asarray(trees["x_m"], dtype=float) - offset_m[0]
+    y = np.asarray(trees["y_m"], dtype=float) - offset_m[1]
+    dbh = np.asarray(trees["dbh_m"], dtype=float)
+    status = np.asarray(trees["dbh_status"]).astype(str)
+    inside = np.asarray(trees["in_plot"]).astype(bool) if "in_plot" in trees else np.ones(len(x), bool)
+    for xi, yi, d, s, t, k in zip(x, y, dbh, status, trees["tree_id"], inside):
+        if not (np.isfinite(xi) and np.isfinite(yi)):
+            continue
+        colour = DBH_STATUS_COLOURS.get(s, "tab:red") if k else "0.55"
+        ax.add_patch(circle_patch((xi, yi), 5 * d if np.isfinite(d) else 0.1, fill=False, lw=1.5,
+                            color=colour, ls="-" if k else "--"))  # fmt: skip
+        ax.annotate(str(int(t)), (xi, yi), ha="center", va="center", fontsize=7)
+    drawn = _draw_boundary(ax, plot, offset_m)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    if np.isfinite(x).any() and not drawn:
+        pad = 0.5 + 5 * float(np.nanmax(dbh)) if np.isfinite(dbh).any() else 1.0
+        ax.set_xlim(np.nanmin(x) - pad, np.nanmax(x) + pad)
+        ax.set_ylim(np.nanmin(y) - pad, np.nanmax(y) + pad)
+    ax.set_xlabel(f"x - {offset_m[0]:.0f} (m)")
+    ax.set_ylabel(f"y - {offset_m[1]:.0f} (m)")
+    handles = [legend_handle(color=c, lw=2, label=f"DBH {s}") for s, c in DBH_STATUS_COLOURS.items()]
+    handles += [legend_handle(color="tab:red", lw=2, label="DBH failed"),
+                legend_handle(color="0.55", lw=1.5, ls="--", label="outside the plot")]  # fmt: skip
+    if drawn:
+        handles.append(legend_handle(color="k", lw=1.2, label=f"plot ({plot.area_source})"))  # type: ignore[union-attr]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.set_title("Trees: circle = 10 x DBH, number = tree id", fontsize=9)
+    return ax
+
+
+def plot_dbh_histogram(classes: Table, *, ax: Any = None) -> Any:
+    """Stems per hectare by DBH class (a table of :func:`macif.inventory.dbh_classes`).
+
+    Returns the matplotlib Axes; each bar is labelled with its number of trees.
+    """
+    if ax is None:
+        ax = new_figure(6, 3.5).add_subplot()
+    low = 100 * np.asarray(classes["class_low_m"], dtype=float)
+    high = 100 * np.asarray(classes["class_high_m"], dtype=float)
+    per_ha = np.nan_to_num(np.asarray(classes["stems_per_ha"], dtype=float))
+    bars = ax.bar(low, per_ha, width=high - low, align="edge", color="#6a9", edgecolor="k", lw=0.6)
+    ax.bar_label(bars, labels=[str(int(n)) if n else "" for n in classes["n_trees"]], fontsize=7)
+    if len(low):
+        ax.set_xticks(np.r_[low, high[-1:]])
+    ax.set_xlabel("DBH class (cm)")
+    ax.set_ylabel("stems per hectare")
+    ax.set_title("DBH classes of the trees in the plot (number on a bar: trees)", fontsize=9)
+    ax.margins(y=0.12)
+    return ax
+
+
+def plot_height_curve(trees: Table, height_curve: Mapping[str, Any], *, ax: Any = None) -> Any:
+    """Heights against DBH by ``height_status``, and the Näslund curve when there is one.
+
+    Parameters
+    ----------
+    trees : Table
+        The tree table (``dbh_m``, ``height_m``, ``height_status``).
+    height_curve : mapping
+        The run's curve (:func:`macif.inventory.model_heights`: ``a``, ``b``, ``rmse_m``).
+    ax : matplotlib Axes, optional
+
+    Returns
+    -------
+    matplotlib Axes
+    """
+    if ax is None:
+        ax = new_figure(6, 4).add_subplot()
+    d = 100 * np.asarray(trees["dbh_m"], dtype=float)
+    h = np.asarray(trees["height_m"], dtype=float)
+    status = np.asarray(trees["height_status"]).astype(str)
+    for name, (marker, filled, label) in HEIGHT_MARKERS.items():
+        m = (status == name) & np.isfinite(d) & np.isfinite(h)
+        ax.plot(d[m], h[m], marker, ls="none", ms=5, color="tab:blue",
+                mfc="tab:blue" if filled else "none", label=f"{label} ({int(m.sum())})")  # fmt: skip
+    a, b = height_curve.get("a"), height_curve.get("b")
+    if a is not None and b is not None and np.isfinite(d).any():
+        grid = np.linspace(max(np.nanmin(d) - 5, 1.0), np.nanmax(d) + 5, 100)
+        ax.plot(grid, naslund_height(grid / 100, a, b), "-", color="k", lw=1,
+                label=f"Näslund curve (RMSE {height_curve.get('rmse_m', np.nan):.1f} m)")  # fmt: skip
+    ax.set_xlim(left=0)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("DBH (cm)")
+    ax.set_ylabel("height (m)")
+    ax.set_title("Height over diameter", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    return ax
+
+
+def _profile_panel(ax: Any, sections: Table, height_m: float, dbh_m: float) -> None:
+    """One tree's diameters over height: initial fits grey, final ones coloured by status."""
+    z = np.asarray(sections["z_m"], dtype=float)
+    d = 100 * np.asarray(sections["diameter_m"], dtype=float)
+    d0 = 200 * np.asarray(sections["initial_radius_m"], dtype=float)
+    status = np.asarray(sections["status"]).astype(str)
+    ax.plot(d0, z, ".", ms=1.5, color="0.7")
+    ax.plot(d, z, "-", lw=0.8, color="0.3")
+    for name, colour in SECTION_STATUS_COLOURS.items():
+        m = status == name
+        if m.any():
+            ax.plot(d[m], z[m], ".", ms=3, color=colour)
+    if np.isfinite(dbh_m):
+        ax.plot([100 * dbh_m], [1.3], "D", ms=4, mfc="none", color="k")
+    top = np.nanmax(np.r_[z, height_m, 2.0])
+    big = np.nanmax(np.r_[d, 100 * dbh_m, 1.0])
+    ax.set_xlim(0, 1.3 * big)  # the final diameters, all of them; far-off initial fits cut
+    ax.set_ylim(0, 1.03 * top)
+
+
+def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Table | None = None) -> Any:
+    """A sheet of stem profiles (diameter against height above ground), one panel per tree.
+
+    Each panel shows the whole stem, from the ground to the tree's height (``trees``'
+    ``height_m``, else the highest section): initial fits grey, final diameters coloured by the
+    sections' status (:data:`SECTION_STATUS_COLOURS`, in the sheet's legend), the DBH a
+    diamond at 1.3 m.
+
+    Returns the matplotlib Figure.
+    """
+    tree_ids = list(tree_ids)
+    n = max(len(tree_ids), 1)
+    cols = min(6, n)
+    rows = math.ceil(n / cols)
+    if fig is None:
+        fig = new_figure(2.2 * cols, 2.4 * rows + 0.6)
+    by_id = {int(r["tree_id"]): r for r in trees.rows()} if trees is not None and len(trees) else {}
+    sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
+    for k, t in enumerate(tree_ids):
+        ax = fig.add_subplot(rows, cols, k + 1)
+        row = by_id.get(int(t), {})
+        _profile_panel(ax, sections.select(sec_tree == t), _float(row.get("height_m")),
+                       _float(row.get("dbh_m")))  # fmt: skip
+        # a fixed y: placing the title automatically measures every tick label of the panel
+        ax.set_title(f"tree {int(t)}", fontsize=7, y=1.0)
+        ax.locator_params(nbins=3)  # few ticks: tick layout is most of a sheet's drawing time
+        ax.tick_params(labelsize=6)
+        if k % cols == 0:
+            ax.set_ylabel("height (m)", fontsize=6)
+        ax.set_xlabel("diameter (cm)", fontsize=6)
+    handles = [legend_handle(color=c, marker=".", ls="none", ms=6, label=s) for s, c in SECTION_STATUS_COLOURS.items()]
+    handles += [legend_handle(color="0.7", marker=".", ls="none", label="initial fit"),
+                legend_handle(color="k", marker="D", mfc="none", ls="none", label="DBH at 1.3 m")]  # fmt: skip
+    fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=7, frameon=False)
+    # fixed margins: tight_layout measures every tick label and costs seconds on a full sheet
+    top = 1 - 0.45 / fig.get_figheight()
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.3 / fig.get_figheight() + 0.02, top=top - 0.03,
+                        wspace=0.35, hspace=0.6)  # fmt: skip
+    return fig
+
+
+def _float(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        # fastest zlib level: a third less encoding time than the default for ~20% more bytes
+        fig.savefig(tmp, dpi=PLOT_DPI, pil_kwargs={"compress_level": 1})
+    return path
+
+
+def write_figures(
+    trees: Table, sections: Table, folder: str | Path, offset_m: tuple[float, float] = (0.0, 0.0),
+    plot: PlotArea | None = None, height_curve: Mapping[str, Any] | None = None,
+    class_width_m: float = 0.05,
+) -> dict[str, Path]:  # fmt: skip
+    """The figures of a plot run, as PNG files in ``folder``; returns ``{"fig_...": path}``.
+
+    The map (``plot_map.png``, with ``plot``'s boundary), the DBH histogram of the trees in
+    ``plot`` (``dbh_histogram.png``, classes of ``class_width_m``; with a plot only), the
+    height-diameter chart (``height_curve.png``, with ``height_curve``; when given) and the
+    profile sheets (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each). ``offset_m``
+    is subtracted from the map's x and y (the cloud's local origin).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Path] = {}
+    fig = new_figure(8.5, 7)
+    plot_map(trees, ax=fig.add_subplot(), offset_m=offset_m, plot=plot)
+    fig.subplots_adjust(left=0.08, right=0.75, bottom=0.08, top=0.95)
+    out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
+    if plot is not None:
+        fig = new_figure(6.5, 3.5, layout="constrained")
+        plot_dbh_histogram(dbh_classes(trees, plot.area_ha, class_width_m=class_width_m),
+                           ax=fig.add_subplot())  # fmt: skip
+        out["fig_dbh_histogram"] = _save(fig, folder / "dbh_histogram.png")
+    if height_curve is not None:
+        fig = new_figure(6.5, 4, layout="constrained")
+        plot_height_curve(trees, height_curve, ax=fig.add_subplot())
+        out["fig_height_curve"] = _save(fig, folder / "height_curve.png")
+    ids = [int(t) for t in trees["tree_id"]] if len(trees) else []
+    for sheet, start in enumerate(range(0, len(ids), PROFILES_PER_SHEET), 1):
+        fig = plot_profiles(sections, ids[start : start + PROFILES_PER_SHEET], trees=trees)
+        out[f"fig_profiles_{sheet}"] = _save(fig, folder / f"profiles_{sheet}.png")
+    return out
+
+
+__all__ = [
+    "DBH_STATUS_COLOURS",
+    "HEIGHT_MARKERS",
+    "PANEL_HEIGHTS_M",
+    "PLOT_DPI",
+    "PROFILES_PER_SHEET",
+    "SECTION_STATUS_COLOURS",
+    "plot_dbh_histogram",
+    "plot_height_curve",
+    "plot_map",
+    "plot_profiles",
+    "plot_stem",
+    "write_figures",
+]

@@ -18,10 +18,12 @@ Files in ``OUTDIR`` (``<name>`` is the input's file stem):
     CRS, scale and offset.
 ``<name>_circles.laz``
     Every fitted circle as a ring of points, with its quality values, for CloudCompare.
-``figures/plot_map.png``, ``figures/profiles.png``
-    A plot map with DBH and a sheet of stem profiles.
+``figures/plot_map.png``, ``dbh_histogram.png``, ``height_curve.png``, ``profiles_<n>.png``
+    The map with the plot, the DBH histogram per hectare, heights over DBH with the Näslund
+    curve, sheets of stem profiles (:func:`macif.figures.write_figures`).
 ``report.html``
-    A page a forester can open: summary, tree table, figures, failures.
+    One self-contained page a forester can keep (:mod:`macif.report`): the stand per hectare,
+    the figures (embedded), the doubtful trees and why, the tree table, links to the files.
 ``run.json``
     Configuration, seed, version, time per stage, failures with reasons.
 """
@@ -41,9 +43,10 @@ import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
 from .cloud import PointCloud
+from .figures import write_figures
 from .inventory import PlotArea, dbh_classes, stand_table
 from .io import epsg_code, write_cloud
-from .report import write_figures, write_report
+from .report import write_report
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -269,6 +272,9 @@ def write_outputs(
         result.sections,
         out / "figures",
         (float(result.cloud.offset[0]), float(result.cloud.offset[1])),
+        result.plot,
+        result.height_curve,
+        result.config.dbh_class_width_m,
     )
     drawing = None
     if figures and executor is not None:
@@ -295,6 +301,7 @@ def write_outputs(
         write_cloud(circles, written["circles_laz"])
     if figures:
         written.update(drawing.result() if drawing is not None else write_figures(*figure_args))
+        files = {k: v for k, v in written.items() if not k.startswith("fig_")}
         written["report"] = out / "report.html"
         write_report(
             result,
@@ -302,6 +309,7 @@ def write_outputs(
             figures={k: v for k, v in written.items() if k.startswith("fig_")},
             stand=stand,
             classes=classes,
+            files={**files, "run_json": out / "run.json"},
         )
     written["run_json"] = out / "run.json"
     record = result.run_record()

@@ -1,7 +1,13 @@
-"""Plot-level figures and the HTML report a forester opens after a run."""
+"""The HTML report a forester opens after a run: one self-contained page.
+
+Its figures (drawn once by :func:`macif.figures.write_figures` into ``figures/``) are embedded as
+PNG data URIs, so ``report.html`` reads the same when copied alone; the other outputs are
+linked by relative paths.
+"""
 
 from __future__ import annotations
 
+import base64
 import html
 import math
 from collections.abc import Mapping
@@ -10,246 +16,273 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_path, atomic_write_text
+from ._atomic import atomic_write_text
 
 # import_matplotlib re-exported: it was public here before the one matplotlib set-up (_plotting)
 from ._plotting import import_matplotlib as import_matplotlib
-from ._plotting import new_figure
+from .table import Table
 
-#: Trees per profile sheet (a grid of small diameter-over-height panels).
-PROFILES_PER_SHEET = 30
+#: A DBH's 95 % interval wider than this makes the tree doubtful, metres.
+DOUBTFUL_CI_WIDTH_M = 0.03
 
-
-def plot_map(trees: Any, *, ax: Any = None, offset_m: tuple[float, float] = (0.0, 0.0)) -> Any:
-    """Tree positions as circles scaled by DBH (x10 for visibility), labelled with id and DBH.
-
-    Returns the matplotlib Axes.
-    """
-    from matplotlib.patches import Circle
-
-    if ax is None:
-        ax = new_figure(7, 7).add_subplot()
-    x = np.asarray(trees["x_m"], dtype=float) - offset_m[0]
-    y = np.asarray(trees["y_m"], dtype=float) - offset_m[1]
-    dbh = np.asarray(trees["dbh_m"], dtype=float)
-    status = np.asarray(trees["dbh_status"]).astype(str)
-    colours = {"measured": "tab:green", "corrected": "tab:blue", "interpolated": "tab:orange"}
-    for xi, yi, d, s, t in zip(x, y, dbh, status, trees["tree_id"]):
-        if not (np.isfinite(xi) and np.isfinite(yi)):
-            continue
-        radius = 5 * d if np.isfinite(d) else 0.1
-        ax.add_patch(
-            Circle((xi, yi), radius, fill=False, lw=1.5, color=colours.get(s, "tab:red"))
-        )
-        label = f"{int(t)}\n{100 * d:.1f} cm" if np.isfinite(d) else f"{int(t)}\n–"
-        ax.annotate(label, (xi, yi), ha="center", va="center", fontsize=6)
-    ax.set_aspect("equal")
-    ax.autoscale_view()
-    if np.isfinite(x).any():
-        pad = 0.5 + 5 * float(np.nanmax(dbh)) if np.isfinite(dbh).any() else 1.0
-        ax.set_xlim(np.nanmin(x) - pad, np.nanmax(x) + pad)
-        ax.set_ylim(np.nanmin(y) - pad, np.nanmax(y) + pad)
-    ax.set_xlabel(f"x - {offset_m[0]:.0f} (m)")
-    ax.set_ylabel(f"y - {offset_m[1]:.0f} (m)")
-    ax.set_title(
-        "Trees (circle = 10 x DBH; green measured, blue corrected, orange interpolated)", fontsize=8
-    )
-    return ax
-
-
-def plot_profiles(sections: Any, tree_ids: Any, *, fig: Any = None) -> Any:
-    """A grid of stem profiles (diameter against height above ground), initial and final."""
-    tree_ids = list(tree_ids)
-    n = max(len(tree_ids), 1)
-    cols = min(6, n)
-    rows = math.ceil(n / cols)
-    if fig is None:
-        fig = new_figure(2.2 * cols, 2.4 * rows)
-    sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
-    for k, t in enumerate(tree_ids):
-        ax = fig.add_subplot(rows, cols, k + 1)
-        m = sec_tree == t
-        z = np.asarray(sections["z_m"], dtype=float)[m]
-        d = np.asarray(sections["diameter_m"], dtype=float)[m]
-        d0 = 2 * np.asarray(sections["initial_radius_m"], dtype=float)[m]
-        ax.plot(100 * np.clip(d0, 0, 2), z, ".", ms=1.5, color="0.7", label="initial")
-        ax.plot(100 * d, z, "-", lw=1.0, color="tab:blue", label="final")
-        if np.isfinite(d).any():  # initial fits far off (branches) would squash the profile
-            ax.set_xlim(0, 150 * np.nanpercentile(d, 90))
-        # a fixed y: placing the title automatically measures every tick label of the panel
-        ax.set_title(f"tree {int(t)}", fontsize=7, y=1.0)
-        ax.locator_params(nbins=3)  # few ticks: tick layout is most of a sheet's drawing time
-        ax.tick_params(labelsize=6)
-        if k % cols == 0:
-            ax.set_ylabel("height (m)", fontsize=6)
-        ax.set_xlabel("diameter (cm)", fontsize=6)
-    # fixed margins: tight_layout measures every tick label and costs seconds on a full sheet
-    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.07, top=0.95, wspace=0.35, hspace=0.6)
-    return fig
-
-
-def _save(fig: Any, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        # fastest zlib level: a third less encoding time than the default for ~20% more bytes
-        fig.savefig(tmp, dpi=110, pil_kwargs={"compress_level": 1})
-    return path
-
-
-def write_figures(
-    trees: Any, sections: Any, folder: str | Path, offset_m: tuple[float, float] = (0.0, 0.0)
-) -> dict[str, Path]:
-    """The plot map and the profile sheets of a run's tables; returns ``{"fig_...": path}``.
-
-    ``offset_m`` is subtracted from the map's x and y (the cloud's local origin).
-    """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    out: dict[str, Path] = {}
-    fig = new_figure(7, 7)
-    ax = fig.add_subplot()
-    plot_map(trees, ax=ax, offset_m=offset_m)
-    out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
-    ids = [int(t) for t in trees["tree_id"]] if len(trees) else []
-    for sheet, start in enumerate(range(0, len(ids), PROFILES_PER_SHEET), 1):
-        fig = plot_profiles(sections, ids[start : start + PROFILES_PER_SHEET])
-        out[f"fig_profiles_{sheet}"] = _save(fig, folder / f"profiles_{sheet}.png")
-    return out
-
-
-def _cell(value: Any, column: str) -> str:
-    if value is None:
-        return "–"
-    if isinstance(value, float):
-        if column == "dbh_m":
-            return f"{100 * value:.1f} cm"
-        return f"{value:.3f}" if abs(value) < 1e4 else f"{value:.2f}"
-    return html.escape(str(value))
-
-
-_REPORT_COLUMNS = (
-    "tree_id",
-    "x_m",
-    "y_m",
-    "dbh_m",
-    "dbh_status",
-    "dbh_quality",
-    "height_m",
-    "height_status",
-    "lean_deg",
-    "volume_m3",
-    "in_plot",
-    "n_sections_ok",
-    "message",
-)
+#: What each linked output holds, by its key in ``write_outputs``' files.
+_FILE_NOTES = {
+    "trees_csv": "one row per tree (metres, full precision)",
+    "sections_csv": "every section's circle",
+    "stand_csv": "the stand per hectare",
+    "dbh_classes_csv": "stems and basal area per hectare by DBH class",
+    "geojson": "tree positions for GIS",
+    "gpkg": "tree positions for GIS (GeoPackage)",
+    "trees_laz": "the input points with tree ids and heights above ground",
+    "circles_laz": "every fitted circle as points, for CloudCompare",
+    "run_json": "settings, seed, version, timings, failures, height curve",
+}
 
 _STYLE = """
-body{font-family:system-ui,sans-serif;margin:2em;max-width:1100px;color:#222}
+body{font-family:system-ui,sans-serif;margin:2em;max-width:1150px;color:#222}
 table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}
 th{background:#eef}td.s{text-align:left}.fail{color:#a00}img{max-width:100%;border:1px solid #ddd}
-.kv td{text-align:left}
-.bar{background:#6a9;height:11px}td.h{text-align:left;width:320px}
+.kv td,.kv th{text-align:left}tr.out td{color:#888}
 """
 
 
-def _fmt(value: Any, spec: str, scale: float = 1.0, unit: str = "") -> str:
-    """A stand value (None when undefined) as text."""
-    return "–" if value is None else f"{scale * value:{spec}}{unit}"
+def _num(value: Any, spec: str, scale: float = 1.0, unit: str = "") -> str:
+    """A number (``None`` or NaN: undefined, a dash) as text."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{scale * value:{spec}}{unit}"
 
 
-def _stand_html(stand: Mapping[str, Any], classes: Any) -> str:
-    """The stand per hectare (``stand.csv``'s row) and a DBH histogram of ``dbh_classes.csv``
-    as bars (stems per hectare by class)."""
+def doubtful_trees(trees: Table) -> list[tuple[int, list[str]]]:
+    """The trees a forester should look at, with the reasons.
+
+    A tree is doubtful when its DBH failed (with the fit's message), its ``dbh_quality`` is not
+    ``"good"``, its DBH's 95 % interval is wider than :data:`DOUBTFUL_CI_WIDTH_M`, its DBH was
+    interpolated from the sections around breast height, or its height is ``"short"`` (a lower
+    bound) or ``"modelled"`` (from the Näslund curve).
+
+    Returns
+    -------
+    list of (tree_id, reasons)
+        In the table's order; trees without a reason are left out.
+    """
+    out = []
+    for row in trees.rows():
+        reasons = []
+        if row.get("dbh_status") == "failed":
+            reasons.append(f"DBH failed: {row.get('message') or 'no reason recorded'}")
+        elif row.get("dbh_status") == "interpolated":
+            reasons.append("DBH interpolated from the sections around breast height")
+        quality = row.get("dbh_quality")
+        if quality not in ("good", None) and row.get("dbh_status") != "failed":
+            reasons.append(f"DBH quality {quality}")
+        low, high = row.get("dbh_ci_low_m"), row.get("dbh_ci_high_m")
+        if low is not None and high is not None and high - low > DOUBTFUL_CI_WIDTH_M:
+            reasons.append(f"wide DBH interval: {100 * low:.1f}-{100 * high:.1f} cm")
+        if row.get("height_status") == "short":
+            reasons.append("height probably short (top not seen or at the cloud's edge)")
+        elif row.get("height_status") == "modelled":
+            reasons.append("height modelled from the Näslund curve")
+        if reasons:
+            out.append((int(row["tree_id"]), reasons))
+    return out
+
+
+def _doubtful_html(trees: Table) -> str:
+    items = "".join(
+        f"<li><b>tree {t}</b>: {html.escape('; '.join(reasons))}</li>"
+        for t, reasons in doubtful_trees(trees)
+    )
+    return (
+        '<h2 id="doubtful">Doubtful trees</h2><p>Check these in the cloud or in the field.</p>'
+        f'<ul class="doubtful">{items or "<li>none</li>"}</ul>'
+    )
+
+
+#: The tree table's columns: header (with unit), value -> text.
+_TREE_COLUMNS: tuple[tuple[str, Any], ...] = (
+    ("Tree", lambda r: str(r["tree_id"])),
+    ("x (m)", lambda r: _num(r.get("x_m"), ".2f")),
+    ("y (m)", lambda r: _num(r.get("y_m"), ".2f")),
+    ("DBH (cm)", lambda r: _num(r.get("dbh_m"), ".1f", 100)),
+    ("DBH 95 % interval (cm)", lambda r: "–" if r.get("dbh_ci_low_m") is None or r.get("dbh_ci_high_m") is None
+     else f"{100 * r['dbh_ci_low_m']:.1f}-{100 * r['dbh_ci_high_m']:.1f}"),
+    ("DBH status", lambda r: str(r.get("dbh_status") or "–")),
+    ("DBH quality", lambda r: str(r.get("dbh_quality") or "–")),
+    ("Height (m)", lambda r: _num(r.get("height_m"), ".1f")),
+    ("Height status", lambda r: str(r.get("height_status") or "–")),
+    ("Lean (°)", lambda r: _num(r.get("lean_deg"), ".1f")),
+    ("Volume (m³)", lambda r: _num(r.get("volume_m3"), ".3f")),
+    ("In plot", lambda r: "yes" if r.get("in_plot") else "no"),
+    ("Sections ok", lambda r: str(r.get("n_sections_ok", "–"))),
+    ("Message", lambda r: str(r.get("message") or "")),
+)  # fmt: skip
+_TEXT_COLUMNS = {"DBH status", "DBH quality", "Height status", "Message"}
+
+
+def _trees_html(trees: Table, breast_height_m: float) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h, _ in _TREE_COLUMNS)
+    rows = []
+    for row in trees.rows():
+        cells = "".join(
+            f'<td{" class=s" if h in _TEXT_COLUMNS else ""}>{html.escape(cell(row))}</td>'
+            for h, cell in _TREE_COLUMNS
+        )
+        rows.append(f'<tr{" class=out" if row.get("in_plot") is False else ""}>{cells}</tr>')
+    return (
+        '<h2 id="trees">Trees</h2><p>Positions in the input\'s coordinate frame; DBH at '
+        f"{breast_height_m:g} m above ground; trees outside the plot in grey. Full precision "
+        f'in trees.csv.</p><table class="trees"><tr>{head}</tr>{"".join(rows)}</table>'
+    )
+
+
+def _stand_html(stand: Mapping[str, Any], classes: Table) -> str:
+    """The stand per hectare (``stand.csv``'s row) and the DBH classes (``dbh_classes.csv``)."""
     a, b = stand["naslund_a"], stand["naslund_b"]
     curve = "no height curve: too few measured trees" if a is None else (
-        f"Näslund curve h = 1.3 + d² / ({a:.4f} + {b:.4f} d)², d in m"
-    )
+        f"Näslund curve h = 1.3 + d² / ({100 * a:.2f} + {b:.3f} d)², d in cm"
+    )  # fmt: skip
+    area = stand["area_ha"]
     rows = [
-        ("Plot area", f"{_fmt(stand['area_ha'], '.4f', unit=' ha')} ({stand['area_source']})"),
+        ("Plot area", f"{_num(area, '.3f', unit=' ha')} ({_num(area, '.0f', 1e4, ' m²')}, {stand['area_source']})"),
         ("Trees in the plot", f"{stand['n_trees']} ({stand['n_trees_without_dbh']} without a DBH)"),
-        ("Stems", _fmt(stand["stems_per_ha"], ".0f", unit=" /ha")),
-        ("Basal area", _fmt(stand["basal_area_m2_per_ha"], ".2f", unit=" m²/ha")),
-        ("Quadratic mean DBH", _fmt(stand["qmd_m"], ".1f", 100, " cm")),
-        ("Mean DBH", _fmt(stand["mean_dbh_m"], ".1f", 100, " cm")),
-        ("Mean height", _fmt(stand["mean_height_m"], ".1f", unit=" m")),
-        ("Lorey height", _fmt(stand["lorey_height_m"], ".1f", unit=" m")),
-        ("Stem volume", f"{_fmt(stand['volume_m3_per_ha'], '.1f', unit=' m³/ha')} ({stand['volume_method']})"),
+        ("Stems", _num(stand["stems_per_ha"], ".0f", unit=" /ha")),
+        ("Basal area", _num(stand["basal_area_m2_per_ha"], ".2f", unit=" m²/ha")),
+        ("Quadratic mean DBH", _num(stand["qmd_m"], ".1f", 100, " cm")),
+        ("Mean DBH", _num(stand["mean_dbh_m"], ".1f", 100, " cm")),
+        ("Mean height", _num(stand["mean_height_m"], ".1f", unit=" m")),
+        ("Lorey height", _num(stand["lorey_height_m"], ".1f", unit=" m")),
+        ("Stem volume", f"{_num(stand['volume_m3_per_ha'], '.1f', unit=' m³/ha')} ({stand['volume_method']})"),
         ("Heights modelled", f"{stand['n_heights_modelled']} ({curve})"),
-    ]
+    ]  # fmt: skip
     kv = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
-    per_ha = np.asarray(classes["stems_per_ha"], dtype=float) if len(classes) else np.zeros(0)
-    top = float(np.nanmax(per_ha)) if len(per_ha) and np.nanmax(per_ha) > 0 else 1.0
     bars = "".join(
-        f"<tr><td>{100 * lo:.0f}–{100 * hi:.0f}</td><td>{n}</td><td>{_fmt(f, '.0f')}</td>"
-        f'<td class=h><div class=bar style="width:{100 * np.nan_to_num(f) / top:.1f}%"></div></td></tr>'
-        for lo, hi, n, f in zip(classes["class_low_m"], classes["class_high_m"], classes["n_trees"], per_ha)
-    ) if len(classes) else ""
+        f"<tr><td>{100 * lo:.0f}-{100 * hi:.0f}</td><td>{n}</td><td>{_num(f, '.0f')}</td>"
+        f"<td>{_num(g, '.2f')}</td></tr>"
+        for lo, hi, n, f, g in zip(classes["class_low_m"], classes["class_high_m"], classes["n_trees"],
+                                   classes["stems_per_ha"], classes["basal_area_m2_per_ha"])
+    )  # fmt: skip
     return (
-        f'<h2>Stand per hectare</h2><table class="kv">{kv}</table>'
-        "<h3>DBH classes</h3><table><tr><th>DBH (cm)</th><th>trees</th><th>stems/ha</th><th></th>"
-        f"</tr>{bars or '<tr><td colspan=4>no tree with a DBH in the plot</td></tr>'}</table>"
+        f'<h2 id="stand">Stand per hectare</h2><table class="kv stand">{kv}</table>'
+        "<h3>DBH classes</h3><table class=classes><tr><th>DBH (cm)</th><th>trees</th>"
+        "<th>stems/ha</th><th>basal area (m²/ha)</th></tr>"
+        f"{bars or '<tr><td colspan=4>no tree with a DBH in the plot</td></tr>'}</table>"
     )
+
+
+def _image(path: Path, alt: str, folder: Path) -> str:
+    """A PNG embedded as a data URI, with a link to its file."""
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    href = html.escape(path.relative_to(folder).as_posix())
+    return (
+        f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(alt)}">'
+        f'<figcaption>{html.escape(alt)} (<a href="{href}">{href}</a>)</figcaption></figure>'
+    )
+
+
+#: Figure keys -> (section heading, caption) in the order the page shows them.
+_FIGURES = {
+    "fig_dbh_histogram": ("DBH histogram", "Stems per hectare by DBH class"),
+    "fig_height_curve": ("Heights", "Height over DBH with the Näslund curve"),
+    "fig_plot_map": ("Map", "The trees and the plot"),
+}
+
+
+def _figures_html(figures: Mapping[str, Path], folder: Path) -> str:
+    """The histogram, the height chart and the map."""
+    return "".join(
+        f"<h2>{html.escape(title)}</h2>{_image(figures[k], caption, folder)}"
+        for k, (title, caption) in _FIGURES.items()
+        if k in figures
+    )
+
+
+def _profiles_html(figures: Mapping[str, Path], folder: Path) -> str:
+    """The profile sheets."""
+    sheets = [k for k in figures if k.startswith("fig_profiles_")]
+    images = "".join(
+        _image(figures[k], f"Stem profiles, sheet {k.rsplit('_', 1)[1]}", folder) for k in sheets
+    )
+    return f'<h2 id="profiles">Stem profiles</h2>{images}' if sheets else ""
+
+
+def _links_html(files: Mapping[str, Path], folder: Path) -> str:
+    items = "".join(
+        f'<li><a href="{html.escape(p.relative_to(folder).as_posix())}">'
+        f"{html.escape(p.relative_to(folder).as_posix())}</a>: {html.escape(_FILE_NOTES.get(k, k))}</li>"
+        for k, p in files.items()
+    )
+    return f'<h2 id="files">Files of this run</h2><ul class="files">{items}</ul>'
+
+
+def _summary_html(result: Any) -> str:
+    trees = result.trees
+    dbh = np.asarray(trees["dbh_m"], dtype=float) if len(trees) else np.zeros(0)
+    summary = [
+        ("Input", result.cloud.source or "in-memory cloud"),
+        ("Points", f"{len(result.cloud):,}"),
+        ("Trees found", f"{len(trees)} ({int(np.isfinite(dbh).sum())} with a DBH)"),
+        ("Method", result.config.method),
+        ("Seed", str(result.config.seed)),
+        ("macif version", result.version),
+        ("Time", ", ".join(f"{k} {v:.1f} s" for k, v in result.timings_s.items())),
+    ]
+    warnings = [*getattr(result.plot, "warnings", ())]
+    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary)
+    notes = "".join(f"<p class=fail>{html.escape(w)}</p>" for w in warnings)
+    return f'<table class="kv">{rows}</table>{notes}'
 
 
 def write_report(
     result: Any,
     path: str | Path,
     *,
-    figures: dict[str, Path],
+    figures: Mapping[str, Path],
     stand: Mapping[str, Any] | None = None,
-    classes: Any = None,
+    classes: Table | None = None,
+    files: Mapping[str, Path] | None = None,
 ) -> None:
-    """A self-contained HTML page: summary, the stand per hectare and its DBH classes (the row
-    of ``stand.csv`` and the table of ``dbh_classes.csv``, when given), tree table, figures
-    (linked), failures."""
+    """Write the run's report, one self-contained HTML page.
+
+    Parameters
+    ----------
+    result : PlotResult
+        The run.
+    path : str or Path
+        The page, written atomically.
+    figures : mapping of key to Path
+        The PNG figures of :func:`macif.figures.write_figures`, embedded as data URIs.
+    stand : mapping, optional
+        ``stand.csv``'s row: the stand per hectare is shown when given.
+    classes : Table, optional
+        ``dbh_classes.csv``'s table (with ``stand``).
+    files : mapping of key to Path, optional
+        The run's other outputs, linked relative to the page's folder.
+    """
     path = Path(path)
-    trees = result.trees
-    dbh = np.asarray(trees["dbh_m"], dtype=float) if len(trees) else np.array([])
-    measured = np.isfinite(dbh)
-    record = result.run_record()
-    summary = [
-        ("Input", result.cloud.source or "in-memory cloud"),
-        ("Points", f"{len(result.cloud):,}"),
-        ("Trees", str(len(trees))),
-        ("Trees with DBH", str(int(measured.sum()))),
-        ("Mean DBH", f"{100 * dbh[measured].mean():.1f} cm" if measured.any() else "–"),
-        ("Basal area in the table", f"{(np.pi / 4 * dbh[measured] ** 2).sum():.3f} m²"),
-        ("Method", result.config.method),
-        ("Seed", str(result.config.seed)),
-        ("macif version", result.version),
-        ("Time", ", ".join(f"{k} {v:.1f} s" for k, v in result.timings_s.items())),
-    ]
-    rows_html = []
-    for row in trees.rows():
-        cells = "".join(
-            f'<td class="{"s" if c in ("dbh_status", "message") else ""}">{_cell(row.get(c), c)}</td>'
-            for c in _REPORT_COLUMNS
-        )
-        rows_html.append(f"<tr>{cells}</tr>")
-    failures = (
-        "".join(
-            f"<li class=fail>tree {f.tree_id} ({html.escape(f.stage)}): {html.escape(f.reason)}</li>"
-            for f in result.failures
-        )
-        or "<li>none</li>"
-    )
-    imgs = "".join(
-        f"<h3>{html.escape(k.removeprefix('fig_').replace('_', ' '))}</h3>"
-        f'<img src="{html.escape(str(p.relative_to(path.parent)))}" alt="{html.escape(k)}">'
-        for k, p in figures.items()
-    )
+    folder = path.parent
+    name = html.escape(result.cloud.name)
+    has_stand = stand is not None and classes is not None
+    stand_part = _stand_html(stand, classes) if has_stand else ""  # type: ignore[arg-type]
+    failures = "".join(
+        f"<li class=fail>tree {f.tree_id} ({html.escape(f.stage)}): {html.escape(f.reason)}</li>"
+        for f in result.failures
+    ) or "<li>none</li>"  # fmt: skip
     page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>macif report – {html.escape(result.cloud.name)}</title>
+<html lang="en"><head><meta charset="utf-8"><title>macif report – {name}</title>
 <style>{_STYLE}</style></head><body>
-<h1>macif report: {html.escape(result.cloud.name)}</h1>
-<table class="kv">{"".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary)}</table>
-{_stand_html(stand, classes) if stand is not None else ""}
-<h2>Trees</h2>
-<p>Positions in the input's coordinate frame (metres); DBH at {result.config.breast_height_m} m above ground.</p>
-<table><tr>{"".join(f"<th>{html.escape(c)}</th>" for c in _REPORT_COLUMNS)}</tr>{"".join(rows_html)}</table>
-<h2>Failures</h2><ul>{failures}</ul>
-<h2>Figures</h2>{imgs}
-<p style="font-size:11px;color:#777">Files: trees.csv, sections.csv, stand.csv, dbh_classes.csv, trees.geojson, LAZ clouds, run.json
-(config and timings). Seed {record["seed"]}.</p>
+<h1>macif report: {name}</h1>
+{_summary_html(result)}
+{_links_html(files or {}, folder)}
+{stand_part}
+{_doubtful_html(result.trees)}
+{_figures_html(figures, folder)}
+{_trees_html(result.trees, result.config.breast_height_m)}
+{_profiles_html(figures, folder)}
+<h2>Failures by stage</h2><ul>{failures}</ul>
 </body></html>
 """
     atomic_write_text(path, page)
+
+
+__all__ = ["DOUBTFUL_CI_WIDTH_M", "doubtful_trees", "write_report"]
