@@ -75,4 +75,5 @@ def test_report_renders_in_headless_chromium(demo_out, tmp_path):
         text=True,
         timeout=120,
     ).stdout
-    assert dom.count("<tr>") >= 10 and "plot_map.png" in dom
+    assert dom.count("<tr>") >= 10 and "plot_map.png" in dom  # linked under its figure
+    assert dom.count('src="data:image/png;base64,') >= 4  # and embedded: map, histogram, heights, profiles

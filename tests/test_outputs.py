@@ -39,18 +39,9 @@ def test_every_file_is_listed_in_run_json_and_complete(result, tmp_path):
     radius = np.asarray(result.sections["radius_m"], dtype=float)
     assert len(circles.points) == RING_POINTS * int((np.isfinite(radius) & (radius > 0)).sum())
     figures = [k for k in written if k.startswith("fig_")]
-    assert figures == ["fig_plot_map", "fig_profiles_1"]
-    page = written["report"].read_text()
-    for key in figures:
+    assert figures == ["fig_plot_map", "fig_dbh_histogram", "fig_height_curve", "fig_profiles_1"]
+    for key in figures:  # the report's own checks: tests/test_report.py
         assert written[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-        assert f'src="{record["outputs"][key]}"' in page
-    # the stand per hectare and the DBH histogram, as in stand.csv and dbh_classes.csv
-    assert "Stand per hectare" in page and "DBH classes" in page
-    stand = record["stand"]
-    assert f"{stand['stems_per_ha']:.0f} /ha" in page
-    assert f"{stand['basal_area_m2_per_ha']:.2f} m²/ha" in page
-    n_classes = len((tmp_path / "dbh_classes.csv").read_text().splitlines()) - 1
-    assert page.count('class=bar style="width:') == n_classes > 0
 
 
 def test_figures_drawn_by_a_worker_give_the_same_files(result, tmp_path):

@@ -25,6 +25,13 @@ from .table import Table
 #: A DBH's 95 % interval wider than this makes the tree doubtful, metres.
 DOUBTFUL_CI_WIDTH_M = 0.03
 
+#: What a ``dbh_quality`` other than "good" means, in the doubtful list.
+_QUALITY_NOTES = {
+    "one_sided": "less than 60 % of the stem's round seen at breast height",
+    "few_sections": "few consistent sections around breast height",
+    "low_support": "less than a quarter of the stem's round seen at breast height",
+}
+
 #: What each linked output holds, by its key in ``write_outputs``' files.
 _FILE_NOTES = {
     "trees_csv": "one row per tree (metres, full precision)",
@@ -75,7 +82,8 @@ def doubtful_trees(trees: Table) -> list[tuple[int, list[str]]]:
             reasons.append("DBH interpolated from the sections around breast height")
         quality = row.get("dbh_quality")
         if quality not in ("good", None) and row.get("dbh_status") != "failed":
-            reasons.append(f"DBH quality {quality}")
+            note = _QUALITY_NOTES.get(str(quality))
+            reasons.append(f"DBH quality {quality}" + (f" ({note})" if note else ""))
         low, high = row.get("dbh_ci_low_m"), row.get("dbh_ci_high_m")
         if low is not None and high is not None and high - low > DOUBTFUL_CI_WIDTH_M:
             reasons.append(f"wide DBH interval: {100 * low:.1f}-{100 * high:.1f} cm")
