@@ -149,7 +149,8 @@ def plot_map(
     offset_m : (float, float)
         Subtracted from x and y (the cloud's local origin).
     plot : PlotArea, optional
-        Its circle or polygon is drawn; trees outside it (``in_plot`` false) are grey, dashed.
+        Its circle or polygon is drawn (a ground footprint is named in the legend); trees
+        outside it (``in_plot`` false) are grey, dashed. A tree without a DBH is a cross.
 
     Returns
     -------
@@ -166,8 +167,12 @@ def plot_map(
         if not (np.isfinite(xi) and np.isfinite(yi)):
             continue
         colour = DBH_STATUS_COLOURS.get(s, "tab:red") if k else "0.55"
-        ax.add_patch(circle_patch((xi, yi), 5 * d if np.isfinite(d) else 0.1, fill=False, lw=1.5,
-                            color=colour, ls="-" if k else "--"))  # fmt: skip
+        if not np.isfinite(d):  # no DBH: a cross, its id beside it
+            ax.plot([xi], [yi], "x", ms=7, mew=1.5, color=colour)
+            ax.annotate(str(int(t)), (xi, yi), xytext=(5, 5), textcoords="offset points", fontsize=7)
+            continue
+        ax.add_patch(circle_patch((xi, yi), 5 * d, fill=False, lw=1.5, color=colour,
+                                  ls="-" if k else "--"))  # fmt: skip
         ax.annotate(str(int(t)), (xi, yi), ha="center", va="center", fontsize=7)
     drawn = _draw_boundary(ax, plot, offset_m)
     ax.set_aspect("equal")
@@ -179,10 +184,12 @@ def plot_map(
     ax.set_xlabel(f"x - {offset_m[0]:.0f} (m)")
     ax.set_ylabel(f"y - {offset_m[1]:.0f} (m)")
     handles = [legend_handle(color=c, lw=2, label=f"DBH {s}") for s, c in DBH_STATUS_COLOURS.items()]
-    handles += [legend_handle(color="tab:red", lw=2, label="DBH failed"),
-                legend_handle(color="0.55", lw=1.5, ls="--", label="outside the plot")]  # fmt: skip
-    if drawn:
-        handles.append(legend_handle(color="k", lw=1.2, label=f"plot ({plot.area_source})"))  # type: ignore[union-attr]
+    handles.append(legend_handle(color="tab:red", marker="x", mew=1.5, ls="none", label="no DBH (failed)"))
+    if not inside.all():
+        handles.append(legend_handle(color="0.55", lw=1.5, ls="--", label="outside the plot"))
+    if plot is not None:
+        label = f"plot ({plot.area_source})" if drawn else "plot: the whole cloud"
+        handles.append(legend_handle(color="k" if drawn else "none", lw=1.2, label=label))
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("Trees: circle = 10 x DBH, number = tree id", fontsize=9)
     return ax
