@@ -282,7 +282,20 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     sections' status (:data:`SECTION_STATUS_COLOURS`, in the sheet's legend), the DBH a
     diamond at 1.3 m.
 
-    Returns the matplotlib Figure.
+    Parameters
+    ----------
+    sections : Table
+        The run's section table.
+    tree_ids : iterable of int
+        The trees of the sheet, in order.
+    fig : matplotlib Figure, optional
+        Where to draw (a new one by default).
+    trees : Table, optional
+        The tree table, for each tree's height and DBH.
+
+    Returns
+    -------
+    matplotlib Figure
     """
     tree_ids = list(tree_ids)
     n = max(len(tree_ids), 1)
@@ -331,13 +344,33 @@ def write_figures(
     plot: PlotArea | None = None, height_curve: Mapping[str, Any] | None = None,
     class_width_m: float = 0.05,
 ) -> dict[str, Path]:  # fmt: skip
-    """The figures of a plot run, as PNG files in ``folder``; returns ``{"fig_...": path}``.
+    """The figures of a plot run, as PNG files in ``folder`` (:data:`PLOT_DPI`).
 
-    The map (``plot_map.png``, with ``plot``'s boundary), the DBH histogram of the trees in
-    ``plot`` (``dbh_histogram.png``, classes of ``class_width_m``; with a plot only), the
-    height-diameter chart (``height_curve.png``, with ``height_curve``; when given) and the
-    profile sheets (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each). ``offset_m``
-    is subtracted from the map's x and y (the cloud's local origin).
+    The map (``plot_map.png``), the DBH histogram of the trees in the plot
+    (``dbh_histogram.png``; with a ``plot`` only), the height-diameter chart
+    (``height_curve.png``; with a ``height_curve`` only) and the profile sheets
+    (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each).
+
+    Parameters
+    ----------
+    trees, sections : Table
+        The run's tree and section tables.
+    folder : str or Path
+        Where the files go (made if missing).
+    offset_m : (float, float)
+        Subtracted from the map's x and y (the cloud's local origin).
+    plot : PlotArea, optional
+        The plot: its boundary on the map, its area for the histogram's stems per hectare.
+    height_curve : mapping, optional
+        The run's Näslund curve (:func:`macif.inventory.model_heights`).
+    class_width_m : float, default=0.05
+        The histogram's DBH class width, metres (as ``dbh_classes.csv``).
+
+    Returns
+    -------
+    dict of str to Path
+        ``{"fig_plot_map": ..., "fig_dbh_histogram": ..., "fig_height_curve": ...,
+        "fig_profiles_1": ...}``, the figures written.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -235,9 +235,8 @@ def _summary_html(result: Any) -> str:
         ("macif version", result.version),
         ("Time", ", ".join(f"{k} {v:.1f} s" for k, v in result.timings_s.items())),
     ]
-    warnings = [*getattr(result.plot, "warnings", ())]
     rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary)
-    notes = "".join(f"<p class=fail>{html.escape(w)}</p>" for w in warnings)
+    notes = "".join(f"<p class=fail>{html.escape(w)}</p>" for w in result.plot.warnings)
     return f'<table class="kv">{rows}</table>{notes}'
 
 
