@@ -184,6 +184,8 @@ def check_seed(seed: Any, *, name: str = "seed", allow_none: bool = True) -> int
 def _is_seed(value: Any) -> bool:
     return (isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
             and value >= 0)
+
+
 def check_in_range(
     value: Any,
     name: str,
