@@ -212,9 +212,21 @@ def test_hyper_rlts_ignores_45_percent_clutter():
 # --- method-specific behaviour ----------------------------------------------------------------------
 
 
+def _rank_scores(sample, seeds, h):
+    """The shortlist's rank score of every candidate, written out: the h-th smallest algebraic
+    residual | |p - c|^2 - r^2 | / (2 r) over every (m / 256)-th point (the h-subset's share)."""
+    m = len(sample)
+    s = min(m, 256)
+    ranked = sample[(np.arange(s) * m) // s]
+    hs = max(3, math.ceil(h * s / m))
+    d2 = (ranked[:, 0, None] - seeds[:, 0]) ** 2 + (ranked[:, 1, None] - seeds[:, 1]) ** 2
+    return np.sort(np.abs(d2 - seeds[:, 2] ** 2), axis=0)[hs - 1] / (2 * seeds[:, 2])
+
+
 def _hyper_rlts_reference(xy, seed, *, n_iter=69, n_runs=1, reweight=True, mse_on="hsubset",
-                          max_points=None):
-    """HyperRLTS written out plainly: the same draws, argsort h-subsets, the algebraic Hyper fit."""
+                          max_points=None, shortlist=None):
+    """HyperRLTS written out plainly: the same draws, argsort h-subsets, the algebraic Hyper fit;
+    with ``shortlist``, only that many best-ranked candidates of each run are refitted."""
     from macif.fit.algebraic import algebraic_circles
     from macif.fit.hyper_rlts import _draw_triples
     from macif.robust import robust_z
@@ -228,6 +240,9 @@ def _hyper_rlts_reference(xy, seed, *, n_iter=69, n_runs=1, reweight=True, mse_o
     h = max(3, math.ceil(0.5 * len(sample)))
     out = []
     for block in np.array_split(np.arange(len(seeds)), n_runs):
+        if shortlist is not None:
+            score = _rank_scores(sample, seeds[block], h)
+            block = np.sort(block[np.argsort(score, kind="stable")[:shortlist]])
         best = (np.inf, None)
         for a0, b0, r0 in seeds[block]:
             res = np.abs(np.hypot(sample[:, 0] - a0, sample[:, 1] - b0) - r0)
@@ -249,28 +264,61 @@ def _hyper_rlts_reference(xy, seed, *, n_iter=69, n_runs=1, reweight=True, mse_o
     return out
 
 
-@pytest.mark.parametrize("seed", [0, 1, 7])
-@pytest.mark.parametrize(
-    "options",
-    [{}, {"reweight": False}, {"mse_on": "trimmed"}, {"n_runs": 3}, {"max_points": 400}],
-)
-def test_hyper_rlts_matches_a_plain_reference(seed, options):
-    """The compiled LTS search equals the plain computation to rounding (1e-9 m)."""
-    from macif.fit.hyper_rlts import hyper_rlts_runs
-
+def _reference_section(seed):
     rng = np.random.default_rng(100 + seed)
     n_stem, n_clutter = 800, 200
     stem = circle_points(n_stem, x_m=0.3, y_m=-0.2, radius_m=0.17, sigma_m=SIGMA, rng=rng)
     clutter = rng.uniform(-0.4, 0.4, size=(n_clutter, 2))
-    xy = rng.permutation(np.r_[stem, clutter]) + np.array([12.0, -7.0])
+    return rng.permutation(np.r_[stem, clutter]) + np.array([12.0, -7.0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 7])
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"reweight": False}, {"mse_on": "trimmed"}, {"n_runs": 3}, {"max_points": 400},
+     {"max_points": 600}],
+)
+@pytest.mark.parametrize("shortlist", [None, 1, 3])
+def test_hyper_rlts_matches_a_plain_reference(seed, options, shortlist):
+    """The compiled search equals the plain computation to rounding (1e-9 m): exhaustive
+    (``shortlist=None``, and any section of at most 512 points) or refitting only the
+    best-ranked candidates."""
+    from macif.fit.hyper_rlts import SHORTLIST_MIN_POINTS, hyper_rlts_runs
+
+    xy = _reference_section(seed)
     n_runs = options.pop("n_runs", 1)
-    fits = hyper_rlts_runs(xy, n_runs, rng=seed, **options)
-    for f, ref in zip(fits, _hyper_rlts_reference(xy, seed, n_runs=n_runs, **options),
+    fits = hyper_rlts_runs(xy, n_runs, rng=seed, shortlist=shortlist, **options)
+    m = min(len(xy), options.get("max_points") or len(xy))
+    ref_shortlist = shortlist if m > SHORTLIST_MIN_POINTS else None
+    for f, ref in zip(fits, _hyper_rlts_reference(xy, seed, n_runs=n_runs,
+                                                  shortlist=ref_shortlist, **options),
                       strict=True):
         np.testing.assert_allclose([f.x_m, f.y_m, f.radius_m], ref, rtol=0, atol=1e-9)
     if n_runs == 1:
-        single = fit_circle_hyper_rlts(xy, rng=seed, **options)
+        single = fit_circle_hyper_rlts(xy, rng=seed, shortlist=shortlist, **options)
         assert (single.x_m, single.radius_m) == (fits[0].x_m, fits[0].radius_m)
+
+
+def test_hyper_rlts_default_is_the_shortlist_of_one():
+    xy = _reference_section(0)
+    assert fit_circle_hyper_rlts(xy, rng=0) == fit_circle_hyper_rlts(xy, rng=0, shortlist=1)
+
+
+def test_hyper_rlts_shortlist_falls_back_to_every_candidate():
+    """The best-ranked candidate's refit is above r_max_m: the other candidates are refitted."""
+    from macif.fit import _hyper_rlts_kernel as kernel
+
+    t = np.linspace(0, 2 * np.pi, 500, endpoint=False)
+    big = np.c_[np.cos(t), np.sin(t)]  # radius 1: ranked first (ties go to the lower index)
+    small = 0.1 * np.c_[np.cos(t), np.sin(t)] + np.array([3.0, 0.0])
+    xy = np.r_[big, small]
+    x, y = xy[:, 0].copy(), xy[:, 1].copy()
+    seeds = np.array([[0.0, 0.0, 1.0], [3.0, 0.0, 0.1]])
+    for n_keep in (0, 1):
+        out = kernel.fit_seeds(x, y, x, y, seeds, 1, 500, False, 0.5, n_keep, 256, np.nan)
+        np.testing.assert_allclose(out[0, :3], [3.0, 0.0, 0.1], rtol=0, atol=1e-12)
+    out = kernel.fit_seeds(x, y, x, y, seeds, 1, 500, False, 0.05, 1, 256, np.nan)
+    assert np.isnan(out[0, :4]).all()  # nothing valid at all
 
 
 def test_hyper_rlts_h_subset_ties_go_to_lower_indices():
@@ -282,8 +330,9 @@ def test_hyper_rlts_h_subset_ties_go_to_lower_indices():
     tied = np.r_[np.tile(axes * 1.5, (5, 1)), np.tile(axes * 0.5, (15, 1))]
     xy = np.r_[np.tile(axes, (10, 1)), tied]
     h = 60  # the 40 exact points, then the first 20 tied ones in index order
-    out = kernel.lts_search(xy[:, 0].copy(), xy[:, 1].copy(), np.array([[0.0, 0.0, 1.0]]), h,
-                            False)
+    x, y = xy[:, 0].copy(), xy[:, 1].copy()
+    out = kernel.fit_seeds(x, y, x, y, np.array([[0.0, 0.0, 1.0]]), 1, h, False, np.inf, 0, 256,
+                           np.nan)
     from macif.fit.algebraic import algebraic_circles
 
     sub = np.r_[xy[:40], xy[40:60]]

@@ -21,8 +21,31 @@ import math
 import numpy as np
 from numba import njit
 
-from .._jit import JIT, hyper_points, shell_sort, sum4
+from .._jit import JIT, circumcircle_compiled, hyper_points, shell_sort, sum4
 from ..robust import MAD_NORMAL_SCALE
+
+
+@njit(**JIT)
+def centred_columns(pts, limit):  # pragma: no cover - compiled
+    """The columns of ``pts`` (n, 2) less their means, the means, and whether every
+    coordinate was finite and within ``limit`` in magnitude (one pass instead of numpy's
+    copy, ``isfinite`` and ``abs().max()``)."""
+    n = pts.shape[0]
+    x = np.empty(n)
+    y = np.empty(n)
+    bad = 0
+    for j in range(n):
+        u = pts[j, 0]
+        v = pts[j, 1]
+        x[j] = u
+        y[j] = v
+        bad += not (abs(u) <= limit and abs(v) <= limit)  # NaN fails the comparison too
+    ox = sum4(x, n) / n
+    oy = sum4(y, n) / n
+    for j in range(n):
+        x[j] -= ox
+        y[j] -= oy
+    return x, y, ox, oy, bad == 0
 
 
 @njit(**JIT)
@@ -138,12 +161,9 @@ def _nonnegative_range(values):  # pragma: no cover - compiled
 
 @njit(**JIT)
 def _kth(values, buf, k):  # pragma: no cover - compiled
-    """The k-th smallest (0-based) of ``values`` (left unchanged; ``buf``: scratch, n + 1)."""
-    lo = np.inf
-    top = -np.inf
-    for j in range(len(values)):
-        lo = min(lo, values[j])
-        top = max(top, values[j])
+    """The k-th smallest (0-based) of non-negative finite ``values`` (left unchanged; ``buf``:
+    scratch, n + 1)."""
+    lo, top = _nonnegative_range(values)
     return _kth_within(values, buf, k, lo, top)
 
 
@@ -184,123 +204,267 @@ def _kth_within(values, buf, k, lo, top):  # pragma: no cover - compiled
 
 
 @njit(**JIT)
-def lts_search(x, y, seeds, h, trimmed):  # pragma: no cover - compiled
-    """Hyper refits of the h-subsets of every candidate circle and their objectives.
+def _refit(x, y, ca, cb, cr, h, trimmed, dist, work, xs, ys):  # pragma: no cover - compiled
+    """Hyper refit of the h-subset of the circle (ca, cb, cr) and its objective.
 
-    Parameters
-    ----------
-    x, y : float64 arrays (m,)
-        Points (centred), metres.
-    seeds : float64 array (k, 3)
-        Candidate circles x, y, r.
-    h : int
-        Subset size, ``3 <= h <= m``.
-    trimmed : bool
-        Objective: mean of the h smallest squared residuals over all points (True) or the mean
-        squared residual over the h-subset (False).
-
-    Returns
-    -------
-    out : float64 array (k, 4)
-        Refit a, b, r and objective; NaN where the refit is degenerate.
+    ``dist``: scratch (m,); ``work, xs, ys``: scratch (m + 1,). Returns ``(a, b, r, objective)``;
+    NaN objective where the refit is degenerate.
     """
     m = len(x)
-    k = seeds.shape[0]
-    out = np.empty((k, 4))
-    dist = np.empty(m)
-    work = np.empty(m + 1)  # +1: branch-free gathers write one past the end
-    xs = np.empty(m + 1)
-    ys = np.empty(m + 1)
-    for i in range(k):
+    for j in range(m):  # no reduction in this loop: it vectorises
+        dx = x[j] - ca
+        dy = y[j] - cb
+        dist[j] = abs(math.sqrt(dx * dx + dy * dy) - cr)
+    lo, top = _nonnegative_range(dist)
+    kth = _kth_within(dist, work, h - 1, lo, top)
+    _gather_subset(x, y, dist, h, kth, xs, ys)
+    a, b, r = hyper_points(xs, ys, h)
+    if not math.isfinite(r):
+        return a, b, r, np.nan
+    if not trimmed:
+        return a, b, r, _sum_squared_residuals(xs, ys, h, a, b, r, work) / h
+    for j in range(m):
+        dx = x[j] - a
+        dy = y[j] - b
+        e = math.sqrt(dx * dx + dy * dy) - r
+        dist[j] = e * e
+    kth = _kth(dist, work, h - 1)
+    s = 0.0
+    n_below = 0
+    for j in range(m):
+        e2 = dist[j]
+        below = e2 < kth
+        s += e2 if below else 0.0
+        n_below += below
+    return a, b, r, (s + (h - n_below) * kth) / h
+
+
+@njit(**JIT)
+def _rank_score(xr, yr, ca, cb, cr, hs, bound, buf, work):  # pragma: no cover - compiled
+    """The hs-th smallest algebraic residual ``| |p - c|**2 - r**2 | / (2 r)`` (the geometric
+    one to first order, without a square root) over the ranking sample ``xr, yr``, or +inf
+    when counting shows it exceeds ``bound`` (then nothing is selected).
+
+    ``buf``: scratch of the sample's length; ``work``: one more.
+    """
+    s = len(xr)
+    r2 = cr * cr
+    limit = bound * (2.0 * cr) * (1.0 + 1e-12)  # inf when there is no bound yet
+    c = 0
+    for j in range(s):  # branch-free: stores and counts in one vectorised loop
+        dx = xr[j] - ca
+        dy = yr[j] - cb
+        a = abs(dx * dx + dy * dy - r2)
+        buf[j] = a
+        c += a <= limit
+    if c < hs:
+        return np.inf
+    lo, top = _nonnegative_range(buf)
+    return _kth_within(buf, work, hs - 1, lo, top) / (2.0 * cr)
+
+
+@njit(**JIT)
+def _shortlist(xr, yr, seeds, start, stop, hs, n_keep, buf, work):  # pragma: no cover
+    """Indices (ascending) of the ``n_keep`` candidates of ``seeds[start:stop]`` with the
+    smallest rank score (:func:`_rank_score`; ties to the lower index).
+
+    A candidate is scored in full only when counting shows it can beat the current
+    ``n_keep``-th best, so most cost one vectorised pass over the sample.
+    """
+    best = np.full(n_keep, np.inf)
+    index = np.full(n_keep, -1, dtype=np.int64)
+    n_in = 0
+    for i in range(start, stop):
+        ca = seeds[i, 0]
+        cb = seeds[i, 1]
+        cr = seeds[i, 2]
+        if not (math.isfinite(ca) and math.isfinite(cb) and cr > 0 and math.isfinite(cr)):
+            continue
+        bound = best[n_keep - 1] if n_in == n_keep else np.inf
+        score = _rank_score(xr, yr, ca, cb, cr, hs, bound, buf, work)
+        if n_in == n_keep and not score < bound:
+            continue
+        j = min(n_in, n_keep - 1)  # insertion into the sorted list, after equal scores
+        while j > 0 and best[j - 1] > score:
+            best[j] = best[j - 1]
+            index[j] = index[j - 1]
+            j -= 1
+        best[j] = score
+        index[j] = i
+        n_in = min(n_in + 1, n_keep)
+    return np.sort(index[:n_in])
+
+
+@njit(**JIT)
+def _best_refit(x, y, seeds, order, h, trimmed, r_max, row, scratch):  # pragma: no cover
+    """The candidate of ``seeds[order]`` whose refit has the lowest objective (ties to the first
+    in ``order``) among the valid ones (finite, radius <= ``r_max``): a, b, r and objective in
+    ``row[:4]`` (NaN if none is valid). Returns whether one was."""
+    dist = scratch[0][: len(x)]  # the scratch is sized for all points, the search may see fewer
+    work, xs, ys = scratch[1], scratch[2], scratch[3]
+    row[:4] = np.nan
+    found = False
+    for i in order:
         ca = seeds[i, 0]
         cb = seeds[i, 1]
         cr = seeds[i, 2]
         if not (math.isfinite(ca) and math.isfinite(cb) and math.isfinite(cr)):
-            out[i, :] = np.nan
             continue
-        for j in range(m):  # no reduction in this loop: it vectorises
-            dx = x[j] - ca
-            dy = y[j] - cb
-            dist[j] = abs(math.sqrt(dx * dx + dy * dy) - cr)
-        lo, top = _nonnegative_range(dist)
-        kth = _kth_within(dist, work, h - 1, lo, top)
-        _gather_subset(x, y, dist, h, kth, xs, ys)
-        a, b, r = hyper_points(xs, ys, h)
-        out[i, 0] = a
-        out[i, 1] = b
-        out[i, 2] = r
-        if not math.isfinite(r):
-            out[i, 3] = np.nan
-            continue
-        if trimmed:
-            for j in range(m):
-                dx = x[j] - a
-                dy = y[j] - b
-                e = math.sqrt(dx * dx + dy * dy) - r
-                dist[j] = e * e
-            kth = _kth(dist, work, h - 1)
-            s = 0.0
-            n_below = 0
-            for j in range(m):
-                e2 = dist[j]
-                below = e2 < kth
-                s += e2 if below else 0.0
-                n_below += below
-            out[i, 3] = (s + (h - n_below) * kth) / h
+        a, b, r, obj = _refit(x, y, ca, cb, cr, h, trimmed, dist, work, xs, ys)
+        if math.isfinite(obj) and math.isfinite(r) and r <= r_max and (not found or obj < row[3]):
+            row[0], row[1], row[2], row[3] = a, b, r, obj
+            found = True
+    return found
+
+
+@njit(**JIT)
+def fit_seeds(x_all, y_all, x, y, seeds, n_runs, h, trimmed, r_max, n_keep, rank_points,
+              cutoff):  # pragma: no cover - compiled
+    """HyperRLTS of ``n_runs`` consecutive blocks of the candidate circles ``seeds`` (k, 3), as
+    :func:`numpy.array_split` cuts them.
+
+    The LTS search runs on ``x, y`` (centred, metres); the reweighting step (when ``cutoff`` is
+    not NaN) on ``x_all, y_all``. With ``n_keep > 0`` each block's candidates are first ranked on
+    ``rank_points`` of the points (every ``m / rank_points``-th, or all when fewer) by
+    :func:`_rank_score`, keeping the h-subset's share (``ceil(h * s / m)`` of ``s``), and only
+    the ``n_keep`` best are refitted on all points; when none of those is valid, all are.
+    ``n_keep = 0``: every candidate is refitted (the exhaustive search).
+
+    Returns a float64 array (n_runs, 10): the LTS winner's a, b, r and objective (NaN: no valid
+    refit), the reweighted a, b, r and RMSE, the number of inliers (0: not reweighted, keep
+    the LTS circle), and the block's number of candidates.
+    """
+    m = len(x)
+    n = len(x_all)
+    k = seeds.shape[0]
+    out = np.full((n_runs, 10), np.nan)
+    scratch = (np.empty(n), np.empty(n + 1), np.empty(n + 1), np.empty(n + 1))
+    s = min(m, rank_points)
+    take = (np.arange(s) * m) // s
+    xr = x[take]
+    yr = y[take]
+    hs = max(3, math.ceil(h * s / m))
+    buf = np.empty(s)
+    work = np.empty(s + 1)
+    size, extra = divmod(k, n_runs)
+    start = 0
+    for run in range(n_runs):
+        stop = start + size + (run < extra)
+        row = out[run]
+        row[8] = 0.0
+        row[9] = stop - start
+        every = np.arange(start, stop)
+        if 0 < n_keep < stop - start:
+            order = _shortlist(xr, yr, seeds, start, stop, hs, n_keep, buf, work)
+            found = _best_refit(x, y, seeds, order, h, trimmed, r_max, row, scratch)
+            if not found:
+                found = _best_refit(x, y, seeds, every, h, trimmed, r_max, row, scratch)
         else:
-            out[i, 3] = _sum_squared_residuals(xs, ys, h, a, b, r, work) / h
+            found = _best_refit(x, y, seeds, every, h, trimmed, r_max, row, scratch)
+        if found and not math.isnan(cutoff):
+            _reweight(x_all, y_all, row, cutoff, scratch)
+        start = stop
     return out
 
 
 @njit(**JIT)
+def fit_triples(pts, limit, keep, idx, n_need, n_runs, h, trimmed, r_max, n_keep, rank_points,
+                cutoff):  # pragma: no cover - compiled
+    """:func:`fit_seeds` from the raw points and the drawn triples, in one call.
+
+    ``pts`` (n, 2): the points, metres; ``keep``: the indices the LTS search sees (empty: all);
+    ``idx`` (k, 3): point triples (indices into the kept points); the first ``n_need``
+    non-degenerate ones are the candidates (repeated indices and collinear triples are skipped,
+    as :func:`macif._geometry_kernel.triple_circles` does). Returns ``(out, ox, oy, status)``:
+    :func:`fit_seeds`' array, the centroid the fit is relative to, and 0 (done), 1 (a
+    coordinate is not finite or beyond ``limit``: nothing computed) or 2 (fewer than
+    ``n_need`` good triples: nothing computed).
+    """
+    x_all, y_all, ox, oy, ok = centred_columns(pts, limit)
+    if not ok:
+        return np.empty((0, 10)), ox, oy, 1
+    x, y = (x_all[keep], y_all[keep]) if len(keep) else (x_all, y_all)
+    seeds = np.empty((n_need, 3))
+    n_found = 0
+    for i in range(idx.shape[0]):
+        if n_found == n_need:
+            break
+        i1, i2, i3 = idx[i, 0], idx[i, 1], idx[i, 2]
+        if i1 in (i2, i3) or i2 == i3:
+            continue
+        a, b, r, good = circumcircle_compiled(x[i1], y[i1], x[i2], y[i2], x[i3], y[i3])
+        if good:
+            seeds[n_found, 0] = a
+            seeds[n_found, 1] = b
+            seeds[n_found, 2] = r
+            n_found += 1
+    if n_found < n_need:
+        return np.empty((0, 10)), ox, oy, 2
+    out = fit_seeds(x_all, y_all, x, y, seeds, n_runs, h, trimmed, r_max, n_keep, rank_points,
+                    cutoff)
+    return out, ox, oy, 0
+
+
+@njit(**JIT)
 def _median(values, buf):  # pragma: no cover - compiled
-    """Median of ``values``, the mean of the two middle values for even n (as ``np.median``)."""
+    """Median of non-negative finite ``values``, the mean of the two middle values for even n
+    (as ``np.median``); ``buf``: scratch, n + 1."""
     n = len(values)
     upper = _kth(values, buf, n // 2)
     if n % 2:
         return upper
-    lower = -np.inf
-    for j in range(n):  # the largest value below the upper middle one, or a tie of it
-        v = values[j]
-        lower = max(lower, v) if v < upper else lower
+    # the largest value below the upper middle one (as bit patterns: the loop vectorises), or
+    # the upper middle one itself when it is tied with the value below it
+    bits = values.view(np.int64)
+    below_bits = np.int64(0)
     n_below = 0
     for j in range(n):
-        n_below += values[j] < upper
-    if n_below < n // 2:  # the lower middle value ties the upper one
-        lower = upper
-    return (lower + upper) / 2
+        below = values[j] < upper
+        b = bits[j] if below else np.int64(0)
+        below_bits = b if b > below_bits else below_bits
+        n_below += below
+    if n_below < n // 2:
+        return upper
+    lower_arr = np.empty(1, dtype=np.int64)
+    lower_arr[0] = below_bits
+    return (lower_arr.view(np.float64)[0] + upper) / 2
 
 
 @njit(**JIT)
-def reweight(x, y, a, b, r, cutoff):  # pragma: no cover - compiled
-    """Hyper refit of the points with robust z-score ``<= cutoff`` to the circle (a, b, r).
-
-    Returns ``(a, b, r, rmse, n_inliers)``; ``n_inliers < 3`` or a NaN radius means "keep the
-    LTS circle".
-    """
+def _reweight(x, y, row, cutoff, scratch):  # pragma: no cover - compiled
+    """The reweighting step: a Hyper refit of the points whose robust z-score of the residual to
+    the circle ``row[:3]`` is ``<= cutoff``; a, b, r, RMSE and the number of inliers go to
+    ``row[4:9]`` when there are at least 3 and the refit is valid (else ``row[8] = 0``)."""
+    res, buf, xs, ys = scratch
     n = len(x)
-    res = np.empty(n)
-    buf = np.empty(n + 1)
+    a = row[0]
+    b = row[1]
+    r = row[2]
+    dist = res[:n]
+    for j in range(n):  # sqrt, not math.hypot: this loop vectorises (hypot is a libm call)
+        dx = x[j] - a
+        dy = y[j] - b
+        dist[j] = math.sqrt(dx * dx + dy * dy)
+    med = _median(dist, buf) - r  # the median residual: the same order as the distances'
     for j in range(n):
-        res[j] = math.hypot(x[j] - a, y[j] - b) - r
-    med = _median(res, buf)
-    for j in range(n):
-        res[j] = abs(res[j] - med)
-    spread = MAD_NORMAL_SCALE * _median(res, buf)
-    xs = np.empty(n + 1)
-    ys = np.empty(n + 1)
+        dist[j] = abs((dist[j] - r) - med)
+    limit = cutoff * (MAD_NORMAL_SCALE * _median(dist, buf))  # z <= cutoff, z = dev / spread
+    if math.isnan(limit):  # an infinite cutoff and no spread: every point is an inlier
+        limit = np.inf
     n_in = 0
     for j in range(n):  # branch-free gather of the inliers, in index order
-        z = res[j] / spread if spread > 0 else (np.inf if res[j] > 0 else 0.0)
         xs[n_in] = x[j]
         ys[n_in] = y[j]
-        n_in += z <= cutoff
+        n_in += dist[j] <= limit
+    row[8] = 0.0
     if n_in < 3:
-        return np.nan, np.nan, np.nan, np.nan, n_in
+        return
     ra, rb, rr = hyper_points(xs, ys, n_in)
     if not math.isfinite(rr):
-        return np.nan, np.nan, np.nan, np.nan, n_in
-    return ra, rb, rr, math.sqrt(_sum_squared_residuals(xs, ys, n_in, ra, rb, rr, buf) / n_in), n_in
+        return
+    row[4], row[5], row[6] = ra, rb, rr
+    row[7] = math.sqrt(_sum_squared_residuals(xs, ys, n_in, ra, rb, rr, buf) / n_in)
+    row[8] = n_in
 
 
 @njit(**JIT)

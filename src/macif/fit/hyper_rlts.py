@@ -17,7 +17,6 @@ https://doi.org/10.1016/j.patcog.2018.04.010
 
 from __future__ import annotations
 
-import itertools
 import math
 from types import ModuleType
 from typing import Literal
@@ -27,11 +26,19 @@ import numpy.typing as npt
 
 from .._scalar import circumcircle_scalar
 from .._typing import FloatArray, RNGLike
-from .._validation import check_choice, check_in_range, check_rng, check_xy
+from .._validation import MAX_COORDINATE_M, check_choice, check_in_range, check_rng, check_xy
 from ..errors import InvalidInputError
 from ._result import CircleFit
 
 METHOD = "hyper_rlts"
+_OBJECTIVES = ("hsubset", "trimmed")
+_ALL = np.empty(0, dtype=np.int64)  # "every point" for the kernel's ``keep``
+#: Candidates refitted on all points after the ranking (:func:`hyper_rlts_runs`).
+SHORTLIST = 1
+#: Points the candidates are ranked on (every ``n / RANK_POINTS``-th).
+RANK_POINTS = 256
+#: Sections of at most this many points get the exhaustive search (every candidate refitted).
+SHORTLIST_MIN_POINTS = 512
 
 
 def n_iterations(
@@ -53,12 +60,13 @@ def n_iterations(
 
 
 def _draw_triples(
-    x: FloatArray, y: FloatArray, n_iter: int, rng: np.random.Generator
+    x: FloatArray, y: FloatArray, n_iter: int, rng: np.random.Generator,
+    first: npt.NDArray[np.int64] | None = None,
 ) -> FloatArray:
     """Up to ``n_iter`` non-degenerate random triples' circumcircles, shape (k, 3): x, y, r.
 
     Degenerate triples (repeated index, collinear) are redrawn and not counted, with at most
-    ``10 * n_iter`` draws in total.
+    ``10 * n_iter`` draws in total; ``first``: the first batch, already drawn (:func:`_first_batch`).
     """
     from .._geometry_kernel import triple_circles
 
@@ -67,12 +75,23 @@ def _draw_triples(
     n_drawn = 0
     while n_found < n_iter and n_drawn < 10 * n_iter:
         batch = max(2 * (n_iter - n_found), 8)
-        good = triple_circles(x, y, rng.integers(0, len(x), size=(batch, 3)))
-        n_drawn += batch
+        idx = rng.integers(0, len(x), size=(batch, 3)) if first is None else first
+        first = None
+        good = triple_circles(x, y, idx)
+        n_drawn += len(idx)
         found.append(good)
         n_found += len(good)
     circles = found[0] if len(found) == 1 else np.concatenate(found)
     return circles[:n_iter]
+
+
+def _first_batch(n_points: int, n_iter: int, rng: np.random.Generator) -> npt.NDArray[np.int64]:
+    """The first batch of random triples :func:`_draw_triples` draws (indices, shape (k, 3))."""
+    return rng.integers(0, n_points, size=(max(2 * n_iter, 8), 3))
+
+
+#: The default number of random triples, :func:`n_iterations` ``()``.
+N_ITER = n_iterations()
 
 
 def fit_circle_hyper_rlts(
@@ -85,6 +104,8 @@ def fit_circle_hyper_rlts(
     reweight: bool = True,
     reweight_cutoff: float = 2.5,
     max_points: int | None = None,
+    shortlist: int | None = SHORTLIST,
+    rank_points: int = RANK_POINTS,
     rng: RNGLike = None,
 ) -> CircleFit:
     """HyperRLTS circle fit of planar points.
@@ -113,6 +134,13 @@ def fit_circle_hyper_rlts(
     max_points : int, optional
         Cap on the points the LTS search sees (a seeded random sample; see
         :func:`hyper_rlts_runs`); default: all.
+    shortlist : int or None, default=SHORTLIST (1)
+        On more than :data:`SHORTLIST_MIN_POINTS` (512) points, refit only this many candidates:
+        those whose circle fits best a subsample of ``rank_points`` points (the h-th smallest
+        residual there). None: refit every candidate (the paper's exhaustive search, also used
+        on smaller sections). See docs/algorithms.md §2.3 for what it changes.
+    rank_points : int, default=RANK_POINTS (256)
+        Size of that subsample (every ``n / rank_points``-th point).
     rng : {numpy.random.Generator, int, None}, default=None
         Random source; an int is a seed.
 
@@ -131,6 +159,8 @@ def fit_circle_hyper_rlts(
         reweight=reweight,
         reweight_cutoff=reweight_cutoff,
         max_points=max_points,
+        shortlist=shortlist,
+        rank_points=rank_points,
         rng=rng,
     )[0]
 
@@ -146,100 +176,104 @@ def hyper_rlts_runs(
     reweight: bool = True,
     reweight_cutoff: float = 2.5,
     max_points: int | None = None,
+    shortlist: int | None = SHORTLIST,
+    rank_points: int = RANK_POINTS,
     rng: RNGLike = None,
 ) -> list[CircleFit]:
     """``n_runs`` independent HyperRLTS fits of the same points, computed in one batch.
 
     The triples of all runs are drawn at once (run ``i`` gets the ``i``-th block of ``n_iter``),
-    so this is one vectorised pass instead of ``n_runs`` calls; ``n_runs=1`` is exactly
+    so this is one compiled pass instead of ``n_runs`` calls; ``n_runs=1`` is exactly
     :func:`fit_circle_hyper_rlts` (same options). MACiF's Monte Carlo refits use it.
 
     ``max_points`` (default None: all) caps the points the LTS search sees with a seeded random
     sample; the reweighting step still refits from every point. It bounds the cost on the very
     dense sections of simulated branches (tens of thousands of points).
     """
-    check_choice(mse_on, ("hsubset", "trimmed"), "mse_on")
-    check_in_range(h_frac, "h_frac", 0, 1)
+    if mse_on not in _OBJECTIVES:
+        check_choice(mse_on, _OBJECTIVES, "mse_on")
+    if not (type(h_frac) is float and 0.0 < h_frac <= 1.0):  # the check builds its message
+        h_frac = check_in_range(h_frac, "h_frac", 0, 1)
     if max_points is not None and max_points < 3:
         raise InvalidInputError(f"max_points must be at least 3, got {max_points!r}")
-    pts = check_xy(xy)
+    if shortlist is not None and shortlist < 1:
+        raise InvalidInputError(f"shortlist must be at least 1 or None, got {shortlist!r}")
+    if rank_points < 3:
+        raise InvalidInputError(f"rank_points must be at least 3, got {rank_points!r}")
+    pts = _points(xy)
     n = len(pts)
     if n < 3:
         return [CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")] * n_runs
     rng = check_rng(rng, name="rng")
-    n_iter = n_iterations() if n_iter is None else int(n_iter)
-    # centred on the centroid; contiguous columns for the kernels (an axis-0 mean of the (n, 2)
-    # array costs more than the whole rest of this set-up)
-    x_all = pts[:, 0].copy()
-    y_all = pts[:, 1].copy()
-    origin = (float(x_all.sum()) / n, float(y_all.sum()) / n)  # = .mean(), without its overhead
-    x_all -= origin[0]
-    y_all -= origin[1]
+    n_iter = N_ITER if n_iter is None else int(n_iter)
     if n == 3:
-        corners = (float(v) for pair in zip(x_all, y_all) for v in pair)
-        cx, cy, r, valid = circumcircle_scalar(*corners)
-        if not valid:
-            return [CircleFit.failure(METHOD, n, "the 3 points are collinear")] * n_runs
-        fit = CircleFit(
-            float(cx + origin[0]),
-            float(cy + origin[1]),
-            float(r),
-            0.0,
-            n,
-            METHOD,
-            quality={"mse_m2": 0.0},
-        )
-        return [fit] * n_runs
+        return [_three_points(pts)] * n_runs
     # the LTS search runs on at most max_points of the points; the reweighting step uses all
-    x, y = x_all, y_all
+    keep = _ALL
     if max_points is not None and n > max_points:
         keep = np.sort(rng.choice(n, int(max_points), replace=False))
-        x, y = x_all[keep], y_all[keep]
-    m = len(x)
-    seeds = _draw_triples(x, y, n_iter * n_runs, rng)
-    if len(seeds) == 0:
-        return [
-            CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
-        ] * n_runs
+    m = len(keep) or n
+    need = n_iter * n_runs
+    first = _first_batch(m, need, rng)
     h = max(3, math.ceil(h_frac * m))
+    n_keep = int(shortlist) if shortlist is not None and m > SHORTLIST_MIN_POINTS else 0
+    options = (
+        n_runs, h, mse_on == "trimmed", math.inf if r_max_m is None else float(r_max_m),
+        n_keep, int(rank_points),
+        float(reweight_cutoff) if reweight else math.nan,
+    )
     kernel = _kernel()
-    a, b, r, mse = kernel.lts_search(x, y, seeds, h, mse_on == "trimmed").T
-    ok = np.isfinite(mse) & np.isfinite(r)
-    if r_max_m is not None:
-        ok &= r <= r_max_m
-    score = np.where(ok, mse, np.inf)
-    fits = []
-    for start, stop in _blocks(len(seeds), n_runs):
-        if stop == start or not np.isfinite(score[start:stop]).any():
-            fits.append(
-                CircleFit.failure(
-                    METHOD, n, "no refined circle was valid (degenerate or above r_max_m)"
-                )
-            )
-            continue
-        best = start + int(np.argmin(score[start:stop]))
-        quality = {"mse_m2": float(mse[best]), "n_iter": float(stop - start), "h": float(h)}
-        ca, cb, cr = float(a[best]), float(b[best]), float(r[best])
-        rmse = math.sqrt(mse[best])
-        if reweight:
-            ra, rb, rr, rrmse, n_inliers = kernel.reweight(
-                x_all, y_all, ca, cb, cr, float(reweight_cutoff)
-            )
-            if n_inliers >= 3 and math.isfinite(rr):  # else keep the LTS circle
-                ca, cb, cr, rmse = ra, rb, rr, rrmse
-                quality["n_inliers"] = float(n_inliers)
-        fits.append(CircleFit(ca + origin[0], cb + origin[1], cr, rmse, n, METHOD, quality=quality))
-    return fits
+    out, ox, oy, status = kernel.fit_triples(pts, MAX_COORDINATE_M, keep, first, need, *options)
+    if status == 1:
+        check_xy(xy)  # raises its one-line message
+    if status == 2:  # too few good triples in the first batch: draw on, as _draw_triples does
+        x_all, y_all, ox, oy, _ = kernel.centred_columns(pts, MAX_COORDINATE_M)
+        x, y = (x_all[keep], y_all[keep]) if len(keep) else (x_all, y_all)
+        seeds = _draw_triples(x, y, need, rng, first)
+        if len(seeds) == 0:
+            return [
+                CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
+            ] * n_runs
+        out = kernel.fit_seeds(x_all, y_all, x, y, seeds, *options)
+    return [_circle_fit(row, n, h, ox, oy) for row in out.tolist()]
 
 
-def _blocks(n_items: int, n_blocks: int) -> list[tuple[int, int]]:
-    """``(start, stop)`` of ``n_blocks`` consecutive blocks as :func:`numpy.array_split` cuts
-    ``n_items`` (the first ``n_items % n_blocks`` blocks one longer)."""
-    size, extra = divmod(n_items, n_blocks)
-    bounds = [0]
-    for i in range(n_blocks):
-        bounds.append(bounds[-1] + size + (i < extra))
-    return list(itertools.pairwise(bounds))
+def _points(xy: npt.ArrayLike) -> FloatArray:
+    """``xy`` as a C-contiguous float64 (n, 2) array, not copied when it already is one (it is
+    only read). Finite values are checked by the kernel (``status`` 1, then :func:`check_xy`
+    raises); anything but a float array, and sets of 3 points or fewer, go through
+    :func:`check_xy` at once."""
+    if (isinstance(xy, np.ndarray) and xy.ndim == 2 and xy.shape[1] == 2
+            and xy.dtype.kind == "f" and len(xy) > 3):
+        return np.ascontiguousarray(xy, dtype=np.float64)
+    return check_xy(xy)
+
+
+def _circle_fit(row: list[float], n: int, h: int, ox: float, oy: float) -> CircleFit:
+    """The CircleFit of one run from a row of :func:`macif.fit._hyper_rlts_kernel.fit_seeds`."""
+    ca, cb, cr, mse, ra, rb, rr, rrmse, n_inliers, n_cand = row
+    if not math.isfinite(mse):
+        return CircleFit.failure(
+            METHOD, n, "no refined circle was valid (degenerate or above r_max_m)"
+        )
+    quality = {"mse_m2": mse, "n_iter": n_cand, "h": float(h)}
+    if n_inliers > 0:  # reweighted (else the LTS circle stands)
+        quality["n_inliers"] = n_inliers
+        return CircleFit(ra + ox, rb + oy, rr, rrmse, n, METHOD, quality=quality)
+    return CircleFit(ca + ox, cb + oy, cr, math.sqrt(mse), n, METHOD, quality=quality)
+
+
+def _three_points(pts: FloatArray) -> CircleFit:
+    """The exact circle through three points (centred on their centroid first)."""
+    origin = (float(pts[:, 0].sum()) / 3, float(pts[:, 1].sum()) / 3)
+    corners = (float(v) - o for p in pts for v, o in zip(p, origin))
+    cx, cy, r, valid = circumcircle_scalar(*corners)
+    if not valid:
+        return CircleFit.failure(METHOD, 3, "the 3 points are collinear")
+    return CircleFit(
+        float(cx + origin[0]), float(cy + origin[1]), float(r), 0.0, 3, METHOD,
+        quality={"mse_m2": 0.0},
+    )
 
 
 def _kernel() -> ModuleType:
