@@ -18,6 +18,7 @@ https://doi.org/10.1016/j.patcog.2018.04.010
 from __future__ import annotations
 
 import math
+import threading
 from types import ModuleType
 from typing import Literal
 
@@ -33,6 +34,7 @@ from ._result import CircleFit
 METHOD = "hyper_rlts"
 _OBJECTIVES = ("hsubset", "trimmed")
 _ALL = np.empty(0, dtype=np.int64)  # "every point" for the kernel's ``keep``
+_SEEDED = threading.local()  # per thread: int seed -> (generator, its seeded state)
 #: Candidates refitted on all points after the ranking (:func:`hyper_rlts_runs`).
 SHORTLIST = 1
 #: Points the candidates are ranked on (every ``n / RANK_POINTS``-th).
@@ -204,7 +206,7 @@ def hyper_rlts_runs(
     n = len(pts)
     if n < 3:
         return [CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")] * n_runs
-    rng = check_rng(rng, name="rng")
+    rng = _generator(rng)
     n_iter = N_ITER if n_iter is None else int(n_iter)
     if n == 3:
         return [_three_points(pts)] * n_runs
@@ -236,6 +238,24 @@ def hyper_rlts_runs(
             ] * n_runs
         out = kernel.fit_seeds(x_all, y_all, x, y, seeds, *options)
     return [_circle_fit(row, n, h, ox, oy) for row in out.tolist()]
+
+
+def _generator(rng: RNGLike) -> np.random.Generator:
+    """:func:`macif._validation.check_rng`, with a fresh generator for an int seed made by
+    resetting a cached one (per thread) to the seeded state: ``default_rng(seed)`` hashes the
+    seed anew each time, a few microseconds, more than a whole fit's Python side."""
+    if type(rng) is not int or rng < 0:
+        return check_rng(rng, name="rng")
+    cache = _SEEDED.__dict__.setdefault("generators", {})
+    entry = cache.get(rng)
+    if entry is None:
+        if len(cache) >= 64:
+            cache.clear()
+        generator = np.random.default_rng(rng)
+        entry = cache[rng] = (generator, generator.bit_generator.state)
+    generator, state = entry
+    generator.bit_generator.state = state
+    return generator
 
 
 def _points(xy: npt.ArrayLike) -> FloatArray:
