@@ -304,6 +304,17 @@ def test_hyper_rlts_default_is_the_shortlist_of_one():
     assert fit_circle_hyper_rlts(xy, rng=0) == fit_circle_hyper_rlts(xy, rng=0, shortlist=1)
 
 
+def test_hyper_rlts_int_seed_is_a_fresh_generator_every_call():
+    """An int seed reuses a cached generator reset to the seeded state: the same draws as
+    ``default_rng(seed)``, whatever ran in between."""
+    xy = _reference_section(1)
+    first = fit_circle_hyper_rlts(xy, rng=4)
+    fit_circle_hyper_rlts(xy, rng=5)
+    fit_circle_hyper_rlts(xy[:600], rng=4)
+    assert fit_circle_hyper_rlts(xy, rng=4) == first
+    assert fit_circle_hyper_rlts(xy, rng=np.random.default_rng(4)) == first
+
+
 def test_hyper_rlts_shortlist_falls_back_to_every_candidate():
     """The best-ranked candidate's refit is above r_max_m: the other candidates are refitted."""
     from macif.fit import _hyper_rlts_kernel as kernel

@@ -1,13 +1,16 @@
-"""Compiled (numba) inner loops of HyperRLTS: the LTS search over candidates and the reweighting.
+"""Compiled (numba) HyperRLTS: centring, the candidates, the ranking, the LTS refits and the
+reweighting, one call per fit (:func:`fit_triples`).
 
 The random triples are drawn by the numpy Generator in :mod:`macif.fit.hyper_rlts`; this module
-does the per-candidate work: residuals to the triple's circle, the h-th smallest by selection, the
-h-subset (ties to the lower point index) gathered into contiguous arrays, its centred moments,
-the Hyper fit with the Newton stopping rules of :func:`macif._scalar.newton_root_scalar`,
-and the objective. It mirrors :func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) and
-:func:`macif.robust.robust_z` to rounding: sums run over four fixed accumulators here, pairwise
-in numpy (differences ~1e-16 relative). Loops are written so the compiler vectorises them
-without reassociating anything (no reductions in the residual loops, integer min/max).
+does the rest: the triples' circles, the shortlist (a candidate's h-th smallest algebraic
+residual on a subsample, found by counting before any selection), and per refitted candidate
+the residuals to the triple's circle, the h-th smallest by selection, the h-subset (ties to the
+lower point index) gathered into contiguous arrays, its centred moments, the Hyper fit with the
+Newton stopping rules of :func:`macif._scalar.newton_root_scalar`, and the objective. It mirrors
+:func:`macif.fit.algebraic.circles_from_moments` (``"hyper"``) and :func:`macif.robust.robust_z`
+to rounding: sums run over four fixed accumulators here, pairwise in numpy (differences ~1e-16
+relative). Loops are written so the compiler vectorises them without reassociating anything
+(no reductions in the residual loops, integer min/max and counts).
 
 ``cache=True`` keeps the machine code in ``__pycache__`` (or numba's user cache directory), so
 only the first call on a machine compiles; ``error_model="numpy"`` gives IEEE results (inf, NaN)

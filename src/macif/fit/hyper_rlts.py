@@ -2,11 +2,12 @@
 
 For ``n_iter`` random triples of points: the exact circle through the triple, the ``h`` points
 (50 %) closest to its perimeter, a Hyper refit of those; the refit with the lowest mean squared
-residual wins. MACiF fits every section with it first (paper section 3.4). Fully vectorised over
-the iterations: the triples are drawn here with the numpy Generator, and the per-candidate work
-(residuals, the h-th smallest by selection, the h-subset moments, the Hyper refit and its
-objective) and the reweighting step run in compiled numba loops
-(:mod:`macif.fit._hyper_rlts_kernel`), ~6x faster than the former vectorised numpy code.
+residual wins. MACiF fits every section with it first (paper section 3.4). On sections of more
+than :data:`SHORTLIST_MIN_POINTS` points only the :data:`SHORTLIST` candidates that fit a
+:data:`RANK_POINTS`-point subsample best are refitted (docs/algorithms.md §2.3). The triples are
+drawn here with the numpy Generator; everything after the draws (the input check, centring,
+the triples' circles, ranking, refits and the reweighting step) is one call of the compiled
+kernel :mod:`macif.fit._hyper_rlts_kernel`.
 
 References
 ----------
