@@ -2,8 +2,9 @@
 
 Run ``python benchmarks/bench_fit.py`` (see benchmarks/README.md). Times are medians of many
 calls in this process; with dendromatics importable (here, or in ``--peer PYTHON``), 3DFin's LS
-fit is timed beside macif's. It prints the HyperRLTS median with and without the reweighting step
-and which implementation ran it.
+fit is timed beside macif's. It prints the HyperRLTS median with and without the reweighting step,
+with the exhaustive search (``shortlist=None``: every candidate refitted) for comparison, and which
+implementation ran it.
 """
 
 from __future__ import annotations
@@ -118,6 +119,8 @@ def speed(repeats: int, peer: str | None = None) -> None:
         "macif hyper_rlts (69 it.)": lambda xy: fit_circle_hyper_rlts(xy, rng=0),
         "macif hyper_rlts reweight=False": lambda xy: fit_circle_hyper_rlts(
             xy, rng=0, reweight=False),
+        "macif hyper_rlts shortlist=None": lambda xy: fit_circle_hyper_rlts(
+            xy, rng=0, shortlist=None),
         "macif lsq": fit_circle_lsq,
     }
     dendro_name = "dendromatics.sections.fit_circle"
@@ -142,8 +145,9 @@ def speed(repeats: int, peer: str | None = None) -> None:
         vs_dendro = f"{ms / dendro:15.2f}" if dendro else f"{'-':>15s}"
         print(f"{name:36s} {ms:10.3f} {ms / lsq:12.2f} {vs_dendro}")
     on, off = medians["macif hyper_rlts (69 it.)"], medians["macif hyper_rlts reweight=False"]
-    print(f"HyperRLTS 1000 points, 69 it.: reweight on {on:.3f} ms, off {off:.3f} ms "
-          "(target <= 1 ms)")
+    versus = f", {on / dendro:.2f}x dendromatics (target <= 0.25x)" if dendro else ""
+    print(f"HyperRLTS 1000 points, 69 it.: reweight on {on:.3f} ms, off {off:.3f} ms{versus}; "
+          "target < 0.3 ms on an idle machine")
 
 
 def treescope_sections() -> list[tuple[str, np.ndarray, float]]:
@@ -171,11 +175,16 @@ def accuracy(n_seeds: int) -> None:
                       for _, xy, dbh in data])
         name = method + (f" ({options['variant']})" if options else "")
         print(f"{name:22s} {e.mean():7.2f} {np.sqrt(np.mean(e**2)):7.2f} {np.abs(e).max():8.2f}")
-    for method in ("hyper_rlts", "rht"):
-        rmse = [np.sqrt(np.mean([(200 * fit_circle(xy, method, seed=s).radius_m - dbh) ** 2
-                                 for _, xy, dbh in data])) for s in range(n_seeds)]
-        print(f"{method}: RMSE over seeds 0-{n_seeds - 1}: median {np.median(rmse):.3f}, "
-              f"min {min(rmse):.2f}, max {max(rmse):.2f} cm")
+    spread = [("hyper_rlts", {}), ("hyper_rlts", {"reweight": False}),
+              ("hyper_rlts", {"shortlist": None}),
+              ("hyper_rlts", {"shortlist": None, "reweight": False}), ("rht", {})]
+    for method, options in spread:
+        rmse = [np.sqrt(np.mean([
+            (200 * fit_circle(xy, method, seed=s, **options).radius_m - dbh) ** 2
+            for _, xy, dbh in data])) for s in range(n_seeds)]
+        name = method + "".join(f" {k}={v}" for k, v in options.items())
+        print(f"{name}: RMSE over seeds 0-{n_seeds - 1}: median {np.median(rmse):.3f}, "
+              f"mean {np.mean(rmse):.3f}, min {min(rmse):.2f}, max {max(rmse):.2f} cm")
 
 
 def main(argv: list[str] | None = None) -> int:
