@@ -356,13 +356,12 @@ def fit_seeds(x_all, y_all, x, y, seeds, n_runs, h, trimmed, r_max, n_keep, rank
         row = out[run]
         row[8] = 0.0
         row[9] = stop - start
-        every = np.arange(start, stop)
+        found = False
         if 0 < n_keep < stop - start:
             order = _shortlist(xr, yr, seeds, start, stop, hs, n_keep, buf, work)
             found = _best_refit(x, y, seeds, order, h, trimmed, r_max, row, scratch)
-            if not found:
-                found = _best_refit(x, y, seeds, every, h, trimmed, r_max, row, scratch)
-        else:
+        if not found:  # the exhaustive search, or no valid refit in the shortlist
+            every = np.arange(start, stop)
             found = _best_refit(x, y, seeds, every, h, trimmed, r_max, row, scratch)
         if found and not math.isnan(cutoff):
             _reweight(x_all, y_all, row, cutoff, scratch)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import threading
-from types import ModuleType
+from types import MappingProxyType, ModuleType
 from typing import Literal
 
 import numpy as np
@@ -280,8 +280,11 @@ def _circle_fit(row: list[float], n: int, h: int, ox: float, oy: float) -> Circl
     quality = {"mse_m2": mse, "n_iter": n_cand, "h": float(h)}
     if n_inliers > 0:  # reweighted (else the LTS circle stands)
         quality["n_inliers"] = n_inliers
-        return CircleFit(ra + ox, rb + oy, rr, rrmse, n, METHOD, quality=quality)
-    return CircleFit(ca + ox, cb + oy, cr, math.sqrt(mse), n, METHOD, quality=quality)
+        circle = (ra + ox, rb + oy, rr, rrmse)
+    else:
+        circle = (ca + ox, cb + oy, cr, math.sqrt(mse))
+    # a read-only view of a dict nobody else holds: CircleFit keeps it without copying
+    return CircleFit(*circle, n, METHOD, quality=MappingProxyType(quality))
 
 
 def _three_points(pts: FloatArray) -> CircleFit:
