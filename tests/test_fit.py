@@ -299,6 +299,17 @@ def test_hyper_rlts_matches_a_plain_reference(seed, options, shortlist):
         assert (single.x_m, single.radius_m) == (fits[0].x_m, fits[0].radius_m)
 
 
+def test_hyper_rlts_on_few_points_draws_on():
+    """6 points: the first batch of triples has too few distinct ones, so more are drawn (the
+    kernel's status 2 path), as the plain reference does."""
+    t = np.linspace(0, 2 * np.pi, 5, endpoint=False)
+    xy = np.r_[0.2 * np.c_[np.cos(t), np.sin(t)], [[0.05, 0.02]]] + np.array([3.0, 4.0])
+    for seed in (0, 1):
+        f = fit_circle_hyper_rlts(xy, rng=seed, reweight=False)
+        ref = _hyper_rlts_reference(xy, seed, reweight=False)[0]
+        np.testing.assert_allclose([f.x_m, f.y_m, f.radius_m], ref, rtol=0, atol=1e-9)
+
+
 def test_hyper_rlts_default_is_the_shortlist_of_one():
     xy = _reference_section(0)
     assert fit_circle_hyper_rlts(xy, rng=0) == fit_circle_hyper_rlts(xy, rng=0, shortlist=1)

@@ -191,7 +191,8 @@ def hyper_rlts_runs(
 
     ``max_points`` (default None: all) caps the points the LTS search sees with a seeded random
     sample; the reweighting step still refits from every point. It bounds the cost on the very
-    dense sections of simulated branches (tens of thousands of points).
+    dense sections of simulated branches (tens of thousands of points). ``shortlist`` and
+    ``rank_points`` apply to each run's candidates.
     """
     if mse_on not in _OBJECTIVES:
         check_choice(mse_on, _OBJECTIVES, "mse_on")
