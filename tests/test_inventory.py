@@ -24,6 +24,7 @@ from macif.inventory import (
     plot_area,
     polygon_area_m2,
     read_plot_boundary,
+    stand_diameters,
     stand_table,
 )
 from macif.pipeline import PlotConfig
@@ -50,16 +51,53 @@ def _trees(**extra):
 
 def test_stand_table_by_hand():
     row = stand_table(_trees(), 0.01, area_source="circle", input_name="p.laz").rows()[0]
-    g1, g2 = math.pi * 0.2**2 / 4, math.pi * 0.4**2 / 4
-    assert row["n_trees"] == 3 and row["n_trees_without_dbh"] == 1
+    qmd = math.sqrt((0.04 + 0.16) / 2)  # the failed DBH's imputed diameter: no sections, no curve
+    g1, g2, g3 = (math.pi * d**2 / 4 for d in (0.2, 0.4, qmd))
+    assert row["n_trees"] == 3 and row["n_trees_without_dbh"] == 1 and row["n_dbh_imputed"] == 1
+    assert row["basal_area_method"] == "measured DBH of 2 trees; imputed for 1: plot qmd 1"
     assert row["stems_per_ha"] == pytest.approx(300.0)  # the failed DBH counts
-    assert row["basal_area_m2_per_ha"] == pytest.approx((g1 + g2) * 100)
-    assert row["qmd_m"] == pytest.approx(math.sqrt((0.04 + 0.16) / 2))
-    assert row["mean_dbh_m"] == pytest.approx(0.3)
+    assert row["basal_area_m2_per_ha"] == pytest.approx((g1 + g2 + g3) * 100)
+    assert row["qmd_m"] == pytest.approx(qmd)
+    assert row["mean_dbh_m"] == pytest.approx((0.6 + qmd) / 3)
     assert row["mean_height_m"] == pytest.approx(15.0)
-    assert row["lorey_height_m"] == pytest.approx((g1 * 10 + g2 * 20) / (g1 + g2))
+    assert row["lorey_height_m"] == pytest.approx((g1 * 10 + g2 * 20 + g3 * 15) / (g1 + g2 + g3))
     assert row["volume_m3_per_ha"] == pytest.approx(120.0)
     assert (row["input"], row["area_source"]) == ("p.laz", "circle")
+
+
+def _sections(tree_id, z_m, diameter_m, status):
+    n = len(z_m)
+    return Table({"tree_id": [tree_id] * n, "z_m": z_m, "diameter_m": diameter_m, "status": status})
+
+
+def test_a_failed_dbh_is_imputed_from_the_profile_then_the_height_curve():
+    trees = _trees()
+    # tree 3 failed: its good sections from 0.8 to 2.8 m give the profile's median ...
+    trees = trees.with_columns(tree_id=[1, 2, 3, 4])
+    sections = _sections(3, [0.3, 0.9, 1.3, 2.0, 2.5, 3.5], [0.9, 0.33, 0.31, 0.30, 0.2, 0.1],
+                         ["reference", "corrected", "carried", "accepted", "reference", "reference"])
+    d, source = stand_diameters(trees, sections=sections)
+    assert d[2] == pytest.approx(0.30) and source.tolist()[2] == "stem profile"  # not 0.3 m, 3.5 m
+    assert source.tolist() == ["measured", "measured", "stem profile", "measured"]
+    # ... with fewer than PROFILE_MIN_SECTIONS good ones, the Näslund curve inverted at 15 m
+    curve = {"a": 0.02, "b": 0.2}
+    d, source = stand_diameters(trees, sections=sections.select(np.arange(6) < 3), height_curve=curve)
+    assert source[2] == "height curve"
+    assert float(naslund_height(d[2], 0.02, 0.2)[0]) == pytest.approx(15.0)
+    # above the curve's asymptote (1.3 + 1 / b^2 = 26.3 m) the plot's qmd
+    tall = trees.with_columns(height_m=[10.0, 20.0, 30.0, 30.0])
+    d, source = stand_diameters(tall, height_curve=curve)
+    assert source[2] == "plot qmd" and d[2] == pytest.approx(math.sqrt((0.04 + 0.16 + 0.09) / 3))
+    row = stand_table(trees, 0.01, area_source="circle", sections=sections).rows()[0]
+    assert row["basal_area_method"] == "measured DBH of 2 trees; imputed for 1: stem profile 1"
+    assert row["basal_area_m2_per_ha"] == pytest.approx(math.pi * (0.04 + 0.16 + 0.09) / 4 * 100)
+
+
+def test_no_diameter_without_any_measured_dbh():
+    trees = _trees(dbh_m=[np.nan] * 4, dbh_status=["failed"] * 4)
+    row = stand_table(trees, 0.01, area_source="circle").rows()[0]
+    assert row["n_trees"] == 3 and row["n_dbh_imputed"] == 0 and row["basal_area_m2_per_ha"] == 0
+    assert row["basal_area_method"] == "measured DBH of 0 trees; no diameter for 3"
 
 
 def test_stand_of_no_tree_and_zero_area():
@@ -74,8 +112,10 @@ def test_dbh_classes_from_zero_half_open():
     trees = _trees(dbh_m=[0.25, 0.049, np.nan, 0.3])  # 0.3 m is outside the plot
     classes = dbh_classes(trees, 0.01, class_width_m=0.05)
     assert classes["class_low_m"].tolist() == pytest.approx([0, 0.05, 0.1, 0.15, 0.2, 0.25])
-    assert classes["n_trees"].tolist() == [1, 0, 0, 0, 0, 1]  # 0.25 m is in [0.25, 0.30)
-    assert classes["stems_per_ha"].sum() == pytest.approx(200.0)
+    assert classes["n_trees"].tolist() == [1, 0, 0, 1, 0, 1]  # 0.25 m is in [0.25, 0.30)
+    # the failed DBH is in the class of its imputed diameter (the plot's qmd, 0.18 m)
+    assert classes["n_dbh_imputed"].tolist() == [0, 0, 0, 1, 0, 0]
+    assert classes["stems_per_ha"].sum() == pytest.approx(300.0)
     assert classes["basal_area_m2_per_ha"][-1] == pytest.approx(math.pi * 0.25**2 / 4 * 100)
 
 

@@ -198,7 +198,8 @@ def plot_map(
 def plot_dbh_histogram(classes: Table, *, ax: Any = None) -> Any:
     """Stems per hectare by DBH class (a table of :func:`macif.inventory.dbh_classes`).
 
-    Returns the matplotlib Axes; each bar is labelled with its number of trees.
+    Returns the matplotlib Axes; each bar is labelled with its number of trees, the share of
+    trees whose diameter was imputed (``n_dbh_imputed``) is hatched.
     """
     if ax is None:
         ax = new_figure(6, 3.5).add_subplot()
@@ -207,6 +208,11 @@ def plot_dbh_histogram(classes: Table, *, ax: Any = None) -> Any:
     per_ha = np.nan_to_num(np.asarray(classes["stems_per_ha"], dtype=float))
     bars = ax.bar(low, per_ha, width=high - low, align="edge", color="#6a9", edgecolor="k", lw=0.6)
     ax.bar_label(bars, labels=[str(int(n)) if n else "" for n in classes["n_trees"]], fontsize=7)
+    if "n_dbh_imputed" in classes and np.any(np.asarray(classes["n_dbh_imputed"]) > 0):
+        share = np.asarray(classes["n_dbh_imputed"], dtype=float) / np.maximum(classes["n_trees"], 1)
+        ax.bar(low, per_ha * share, width=high - low, align="edge", fill=False, hatch="//",
+               edgecolor="k", lw=0.6, label="diameter imputed (no DBH measured)")  # fmt: skip
+        ax.legend(fontsize=7, loc="upper right")
     if len(low):
         ax.set_xticks(np.r_[low, high[-1:]])
     ax.set_xlabel("DBH class (cm)")
@@ -342,7 +348,7 @@ def _save(fig: Any, path: Path) -> Path:
 def write_figures(
     trees: Table, sections: Table, folder: str | Path, offset_m: tuple[float, float] = (0.0, 0.0),
     plot: PlotArea | None = None, height_curve: Mapping[str, Any] | None = None,
-    class_width_m: float = 0.05,
+    class_width_m: float = 0.05, breast_height_m: float = 1.3,
 ) -> dict[str, Path]:  # fmt: skip
     """The figures of a plot run, as PNG files in ``folder`` (:data:`PLOT_DPI`).
 
@@ -365,6 +371,9 @@ def write_figures(
         The run's Näslund curve (:func:`macif.inventory.model_heights`).
     class_width_m : float, default=0.05
         The histogram's DBH class width, metres (as ``dbh_classes.csv``).
+    breast_height_m : float, default=1.3
+        Breast height, metres: the histogram imputes the trees without a DBH as
+        ``dbh_classes.csv`` (:func:`macif.inventory.stand_diameters`).
 
     Returns
     -------
@@ -381,8 +390,9 @@ def write_figures(
     out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
     if plot is not None:
         fig = new_figure(6.5, 3.5, layout="constrained")
-        plot_dbh_histogram(dbh_classes(trees, plot.area_ha, class_width_m=class_width_m),
-                           ax=fig.add_subplot())  # fmt: skip
+        classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, sections=sections,
+                              height_curve=height_curve, breast_height_m=breast_height_m)  # fmt: skip
+        plot_dbh_histogram(classes, ax=fig.add_subplot())
         out["fig_dbh_histogram"] = _save(fig, folder / "dbh_histogram.png")
     if height_curve is not None:
         fig = new_figure(6.5, 4, layout="constrained")

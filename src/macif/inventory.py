@@ -37,6 +37,7 @@ import numpy.typing as npt
 
 from ._typing import FloatArray
 from .errors import InvalidInputError
+from .stem import GOOD_STATUSES
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -57,6 +58,8 @@ STAND_COLUMNS: tuple[str, ...] = (
     "area_source",
     "n_trees",
     "n_trees_without_dbh",
+    "n_dbh_imputed",
+    "basal_area_method",
     "stems_per_ha",
     "basal_area_m2_per_ha",
     "qmd_m",
@@ -74,9 +77,19 @@ DBH_CLASS_COLUMNS: tuple[str, ...] = (
     "class_low_m",
     "class_high_m",
     "n_trees",
+    "n_dbh_imputed",
     "stems_per_ha",
     "basal_area_m2_per_ha",
 )
+#: A tree without a DBH gets the median diameter of its good sections from this far below
+#: breast height (above the stump's flare) ...
+PROFILE_BELOW_M = 0.5
+#: ... to this far above it, metres ...
+PROFILE_ABOVE_M = 1.5
+#: ... when it has at least this many of them.
+PROFILE_MIN_SECTIONS = 3
+#: How a tree without a DBH gets a diameter for the stand (:func:`stand_diameters`), in order.
+IMPUTATION_METHODS: tuple[str, ...] = ("stem profile", "height curve", "plot qmd")
 #: A tree's top is judged on its points this far below its highest point, metres ...
 TOP_BAND_M = 1.0
 #: ... and is sparse (the top probably not seen: the height probably short) with fewer points.
@@ -513,6 +526,89 @@ def _in_plot(trees: Table) -> Table:
     return trees.select(np.asarray(trees["in_plot"]).astype(bool))
 
 
+def stand_diameters(
+    trees: Table,
+    *,
+    sections: Table | None = None,
+    height_curve: Mapping[str, Any] | None = None,
+    breast_height_m: float = 1.3,
+) -> tuple[FloatArray, np.ndarray]:
+    """Every tree's diameter for the stand: its DBH, else an imputed one.
+
+    A tree without a DBH (:func:`stand_table`) is not left out of the basal area: it gets, in
+    the order of :data:`IMPUTATION_METHODS`,
+
+    * ``"stem profile"``: the median diameter of its good sections (``macif.stem.GOOD_STATUSES``)
+      from :data:`PROFILE_BELOW_M` below to :data:`PROFILE_ABOVE_M` above breast height, when
+      it has at least :data:`PROFILE_MIN_SECTIONS` of them;
+    * ``"height curve"``: the Näslund curve inverted at its height,
+      ``d = a s / (1 - b s)``, ``s = sqrt(h - 1.3)``, when the height is above 1.3 m and
+      below the curve's asymptote;
+    * ``"plot qmd"``: the quadratic mean diameter of the trees with a DBH in ``trees``.
+
+    Parameters
+    ----------
+    trees : Table
+        The tree table (``tree_id``, ``dbh_m``, ``dbh_status``, ``height_m``).
+    sections : Table, optional
+        The section table (``tree_id``, ``z_m`` above ground, ``diameter_m``, ``status``).
+    height_curve : mapping, optional
+        The Näslund curve of :func:`model_heights` (its ``a`` and ``b``).
+    breast_height_m : float, default=1.3
+        Breast height, metres.
+
+    Returns
+    -------
+    (ndarray, ndarray)
+        Diameters, metres (NaN where none could be imputed), and their source per tree:
+        ``"measured"``, one of :data:`IMPUTATION_METHODS`, or ``"none"``.
+    """
+    n = len(trees)
+    has = _with_dbh(trees) if n else np.zeros(0, dtype=bool)
+    d = np.where(has, np.asarray(trees["dbh_m"], dtype=np.float64), np.nan) if n else np.zeros(0)
+    source = np.where(has, "measured", "none").astype(object)
+    missing = np.flatnonzero(~has)
+    if not len(missing):
+        return d, source
+    filled = _profile_diameters(trees, missing, sections, breast_height_m)
+    source[missing[np.isfinite(filled)]] = "stem profile"
+    curve = height_curve or {}
+    if curve.get("a") is not None and curve.get("b") is not None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.sqrt(np.asarray(trees["height_m"], dtype=np.float64)[missing] - 1.3)
+            inverted = curve["a"] * s / (1 - curve["b"] * s)
+        use = np.isnan(filled) & (inverted > 0) & np.isfinite(inverted)
+        filled[use] = inverted[use]
+        source[missing[use]] = "height curve"
+    if has.any():
+        use = np.isnan(filled)
+        filled[use] = math.sqrt(float(np.mean(d[has] ** 2)))
+        source[missing[use]] = "plot qmd"
+    d[missing] = filled
+    return d, source
+
+
+def _profile_diameters(
+    trees: Table, rows: np.ndarray, sections: Table | None, breast_height_m: float
+) -> FloatArray:
+    """The stem profile's diameter of the trees ``rows`` near breast height (NaN: too few good
+    sections; :func:`stand_diameters`), metres."""
+    out = np.full(len(rows), np.nan)
+    if sections is None or not len(sections):
+        return out
+    z = np.asarray(sections["z_m"], dtype=np.float64)
+    diameter = np.asarray(sections["diameter_m"], dtype=np.float64)
+    good = np.isin(np.asarray(sections["status"]).astype(str), GOOD_STATUSES) & np.isfinite(diameter)
+    good &= (z >= breast_height_m - PROFILE_BELOW_M) & (z <= breast_height_m + PROFILE_ABOVE_M)
+    owner = np.asarray(sections["tree_id"])
+    ids = np.asarray(trees["tree_id"])
+    for k, row in enumerate(rows):
+        mine = good & (owner == ids[row])
+        if mine.sum() >= PROFILE_MIN_SECTIONS:
+            out[k] = float(np.median(diameter[mine]))
+    return out
+
+
 def stand_table(
     trees: Table,
     area_ha: float,
@@ -521,15 +617,19 @@ def stand_table(
     input_name: str = "",
     volume_method: str = VOLUME_METHOD,
     height_curve: Mapping[str, Any] | None = None,
+    sections: Table | None = None,
+    breast_height_m: float = 1.3,
 ) -> Table:
     """One row of stand figures per hectare over the trees in the plot (``in_plot``).
 
     Every tree in the plot counts in ``n_trees`` and ``stems_per_ha``, those without a DBH
-    (``dbh_status == "failed"`` or no ``dbh_m``) too: they are counted, not dropped, and their
-    number is ``n_trees_without_dbh``. The basal area, the quadratic mean diameter ``qmd_m``
-    (``sqrt(mean d^2)``) and ``mean_dbh_m`` are over the trees with a DBH; ``mean_height_m``
-    and ``lorey_height_m`` (``sum(g h) / sum(g)``, ``g = pi d^2 / 4``; Husch et al., *Forest
-    Mensuration*) over those with a DBH and a height (modelled heights included:
+    (``dbh_status == "failed"`` or no ``dbh_m``) too: their number is ``n_trees_without_dbh``.
+    They are not dropped from the basal area either: :func:`stand_diameters` imputes their
+    diameter (``n_dbh_imputed`` of them; ``basal_area_method`` says how many by which rule).
+    The basal area, the quadratic mean diameter ``qmd_m`` (``sqrt(mean d^2)``) and
+    ``mean_dbh_m`` are over the measured and imputed diameters; ``mean_height_m`` and
+    ``lorey_height_m`` (``sum(g h) / sum(g)``, ``g = pi d^2 / 4``; Husch et al., *Forest
+    Mensuration*) over the trees with a diameter and a height (modelled heights included:
     ``n_heights_modelled`` of them, from the Näslund curve ``naslund_a``, ``naslund_b`` of
     :func:`model_heights`); ``volume_m3_per_ha`` sums the trees' ``volume_m3`` where it is
     known (``volume_method`` says how it was computed).
@@ -544,6 +644,8 @@ def stand_table(
         Written in the row.
     height_curve : mapping, optional
         The height curve of :func:`model_heights` (its ``a`` and ``b``).
+    sections, breast_height_m
+        The section table and breast height (metres) the stem profile imputation reads.
 
     Returns
     -------
@@ -552,10 +654,12 @@ def stand_table(
     """
     sel = _in_plot(trees)
     n = len(sel)
-    has = _with_dbh(sel) if n else np.zeros(0, dtype=bool)
-    d = np.asarray(sel["dbh_m"], dtype=np.float64)[has] if n else np.zeros(0)
+    d, source = stand_diameters(sel, sections=sections, height_curve=height_curve,
+                                breast_height_m=breast_height_m)  # fmt: skip
+    has = np.isfinite(d)
     h = np.asarray(sel["height_m"], dtype=np.float64)[has] if n else np.zeros(0)
     v = np.asarray(sel["volume_m3"], dtype=np.float64) if n else np.zeros(0)
+    d = d[has]
     g = math.pi * d**2 / 4
     tall = np.isfinite(h)
     per_ha = 1.0 / area_ha if area_ha > 0 else math.nan
@@ -564,7 +668,9 @@ def stand_table(
         "area_ha": float(area_ha),
         "area_source": area_source,
         "n_trees": n,
-        "n_trees_without_dbh": int(n - has.sum()),
+        "n_trees_without_dbh": int(np.sum(source != "measured")),
+        "n_dbh_imputed": int(np.sum((source != "measured") & (source != "none"))),
+        "basal_area_method": basal_area_method(source),
         "stems_per_ha": n * per_ha,
         "basal_area_m2_per_ha": float(g.sum()) * per_ha,
         "qmd_m": math.sqrt(float(np.mean(d**2))) if len(d) else math.nan,
@@ -581,11 +687,39 @@ def stand_table(
     return Table.from_rows([row], columns=STAND_COLUMNS)
 
 
-def dbh_classes(trees: Table, area_ha: float, *, class_width_m: float = 0.05) -> Table:
-    """Stems and basal area per hectare by DBH class, over the trees in the plot with a DBH.
+def basal_area_method(source: npt.ArrayLike) -> str:
+    """How the basal area was made, from :func:`stand_diameters`' sources.
+
+    Examples
+    --------
+    >>> basal_area_method(["measured", "measured", "stem profile", "none"])
+    'measured DBH of 2 trees; imputed for 1: stem profile 1; no diameter for 1'
+    """
+    src = np.asarray(source).astype(str)
+    text = f"measured DBH of {int(np.sum(src == 'measured'))} trees"
+    imputed = [f"{m} {int(np.sum(src == m))}" for m in IMPUTATION_METHODS if np.any(src == m)]
+    if imputed:
+        text += f"; imputed for {int(np.isin(src, IMPUTATION_METHODS).sum())}: " + ", ".join(imputed)
+    if np.any(src == "none"):
+        text += f"; no diameter for {int(np.sum(src == 'none'))}"
+    return text
+
+
+def dbh_classes(
+    trees: Table,
+    area_ha: float,
+    *,
+    class_width_m: float = 0.05,
+    sections: Table | None = None,
+    height_curve: Mapping[str, Any] | None = None,
+    breast_height_m: float = 1.3,
+) -> Table:
+    """Stems and basal area per hectare by DBH class, over the trees in the plot.
 
     Classes are half-open ``[k w, (k + 1) w)`` from 0 to the class of the largest DBH, empty
-    classes included; a tree without a DBH is in no class (:func:`stand_table` counts it).
+    classes included. A tree without a DBH is in the class of its imputed diameter
+    (:func:`stand_diameters`, as :func:`stand_table`; ``n_dbh_imputed`` per class), so the
+    classes add up to the stand table; one without any diameter is in no class.
 
     Parameters
     ----------
@@ -595,14 +729,19 @@ def dbh_classes(trees: Table, area_ha: float, *, class_width_m: float = 0.05) ->
         The plot's area, hectares.
     class_width_m : float, default=0.05
         Class width, metres.
+    sections, height_curve, breast_height_m
+        What the imputation reads (:func:`stand_diameters`).
 
     Returns
     -------
     Table
-        :data:`DBH_CLASS_COLUMNS`, one row per class (none when no tree has a DBH).
+        :data:`DBH_CLASS_COLUMNS`, one row per class (none when no tree has a diameter).
     """
     sel = _in_plot(trees)
-    d = np.asarray(sel["dbh_m"], dtype=np.float64)[_with_dbh(sel)] if len(sel) else np.zeros(0)
+    d, source = stand_diameters(sel, sections=sections, height_curve=height_curve,
+                                breast_height_m=breast_height_m)  # fmt: skip
+    keep = np.isfinite(d)
+    d, imputed = d[keep], (source[keep] != "measured")
     k = np.floor(d / class_width_m + _CLASS_SLACK_M).astype(np.int64)
     n_classes = int(k.max()) + 1 if len(k) else 0
     counts = np.bincount(k, minlength=n_classes)
@@ -614,6 +753,7 @@ def dbh_classes(trees: Table, area_ha: float, *, class_width_m: float = 0.05) ->
             "class_low_m": low,
             "class_high_m": low + class_width_m,
             "n_trees": counts.astype(np.int64),
+            "n_dbh_imputed": np.bincount(k[imputed], minlength=n_classes).astype(np.int64),
             "stems_per_ha": counts * per_ha,
             "basal_area_m2_per_ha": basal * per_ha,
         }

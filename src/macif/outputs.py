@@ -98,19 +98,23 @@ def write_inventory(
     input_name: str,
     class_width_m: float,
     height_curve: Mapping[str, Any],
+    sections: Table | None = None,
+    breast_height_m: float = 1.3,
 ) -> tuple[dict[str, Path], dict[str, Any], Table]:
     """``stand.csv`` and ``dbh_classes.csv`` of the trees in ``plot`` (:mod:`macif.inventory`),
-    with the Näslund ``height_curve`` of the run.
+    with the Näslund ``height_curve`` of the run; the diameters of trees without a DBH are
+    imputed from their ``sections`` (:func:`macif.inventory.stand_diameters`).
 
     Returns the written files by kind, the stand row (for ``run.json``) and the DBH classes
     (for the report).
     """
     out = Path(outdir)
+    imputation = {"sections": sections, "height_curve": height_curve, "breast_height_m": breast_height_m}
     stand = stand_table(trees, plot.area_ha, area_source=plot.area_source, input_name=input_name,
-                        height_curve=height_curve)  # fmt: skip
+                        **imputation)  # fmt: skip
     written = {"stand_csv": out / "stand.csv", "dbh_classes_csv": out / "dbh_classes.csv"}
     stand.to_csv(written["stand_csv"])
-    classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m)
+    classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, **imputation)
     classes.to_csv(written["dbh_classes_csv"])
     return written, stand.rows()[0], classes
 
@@ -275,6 +279,7 @@ def write_outputs(
         result.plot,
         result.height_curve,
         result.config.dbh_class_width_m,
+        result.config.breast_height_m,
     )
     drawing = None
     if figures and executor is not None:
@@ -287,6 +292,7 @@ def write_outputs(
     files, stand, classes = write_inventory(
         result.trees, result.plot, out, input_name=Path(result.cloud.source or name).name,
         class_width_m=result.config.dbh_class_width_m, height_curve=result.height_curve,
+        sections=result.sections, breast_height_m=result.config.breast_height_m,
     )  # fmt: skip
     written.update(files)
     written["geojson"] = out / "trees.geojson"

@@ -674,6 +674,7 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     files, stand, _ = write_inventory(
         result.trees, result.plot, out, input_name=Path(result.source).name,
         class_width_m=result.config.dbh_class_width_m, height_curve=result.height_curve,
+        sections=result.sections, breast_height_m=result.config.breast_height_m,
     )  # fmt: skip
     written.update(files)
     written["geojson"] = out / "trees.geojson"
