@@ -61,10 +61,42 @@ def test_figures_by_hand(lists, tmp_path):
 
 
 def test_only_the_trees_in_the_plot(lists):
+    # no run.json beside trees.csv: the trees marked in_plot, the whole reference
     result = CliRunner().invoke(cli, ["compare", *map(str, lists), "--json", "--in-plot"])
     assert result.exit_code == 0, result.output
     s = json.loads(result.output)
-    assert (s["n_detected"], s["matched"], s["commission"]) == (3, 3, 0)
+    assert (s["n_detected"], s["matched"], s["commission"], s["n_reference"]) == (3, 3, 0, 4)
+    assert s["plot"] == "in_plot of TREES.csv" and s["n_detected_outside_plot"] == 1
+
+
+def test_the_reference_is_cut_to_the_runs_plot(lists):
+    # a run with a 25 m circle at (0, 0): reference tree d (30, 30) and detected 4 are outside
+    lists[0].with_name("run.json").write_text(json.dumps(
+        {"plot": {"area_ha": 0.196, "area_source": "circle", "center_m": [0, 0], "radius_m": 25}}))
+    result = CliRunner().invoke(cli, ["compare", *map(str, lists), "--json", "--in-plot"])
+    assert result.exit_code == 0, result.output
+    s = json.loads(result.output)
+    assert (s["n_reference"], s["n_detected"], s["matched"], s["commission"]) == (3, 3, 3, 0)
+    assert s["detection_rate"] == 1.0 and s["plot"] == "circle"
+    assert (s["n_reference_outside_plot"], s["n_detected_outside_plot"]) == (1, 1)
+    text = CliRunner().invoke(cli, ["compare", *map(str, lists), "--in-plot"]).output
+    assert "in the plot (circle): left out 1 reference and 1 detected trees outside it" in text
+
+
+def test_a_plot_given_on_the_command_line(lists, tmp_path):
+    # a 15 m circle at (10, 0) holds a, b, c and trees 1, 2, 3; d and tree 4 are outside
+    args = ["compare", *map(str, lists), "--json"]
+    s = json.loads(CliRunner().invoke(cli, [*args, "--plot-radius", "15", "--plot-center", "10", "0"]).output)
+    assert (s["n_reference"], s["n_detected"], s["matched"]) == (3, 3, 3)
+    assert s["plot_area_ha"] == pytest.approx(math.pi * 225 / 10_000)
+    # a square 5 x 5 m around (10, 0): b and tree 2 only
+    square = tmp_path / "plot.geojson"
+    square.write_text(json.dumps({"type": "Polygon", "coordinates": [[[7.5, -2.5], [12.5, -2.5],
+                                  [12.5, 2.5], [7.5, 2.5], [7.5, -2.5]]]}))  # fmt: skip
+    s = json.loads(CliRunner().invoke(cli, [*args, "--plot-boundary", str(square)]).output)
+    assert (s["n_reference"], s["n_detected"], s["matched"], s["plot"]) == (1, 1, 1, "boundary plot.geojson")
+    bad = CliRunner().invoke(cli, [*args, "--plot-radius", "15"])
+    assert bad.exit_code == 2 and "--plot-radius and --plot-center go together" in bad.output
 
 
 def test_printout_in_cm(lists):

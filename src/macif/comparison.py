@@ -11,8 +11,9 @@ Errors are detected minus reference, metres.
 from __future__ import annotations
 
 import csv
+import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 from .evaluate import match_trees
+from .inventory import M2_PER_HA, PlotArea, read_plot_boundary
 from .table import Table
 
 #: Column names looked for (case-insensitively), in order, for each quantity of a tree list.
@@ -177,6 +179,52 @@ def _flags(rows: list[dict[str, str]], column: str | None, value: str, *, defaul
     if column is None:
         return np.full(len(rows), default)
     return np.array([(r.get(column) or "").strip().lower() == value for r in rows], dtype=bool)
+
+
+def run_plot(trees_csv: str | Path) -> PlotArea | None:
+    """The plot of the run that wrote ``trees_csv``, from the ``run.json`` beside it.
+
+    A circle is rebuilt from its centre and radius, a polygon read again from the run's
+    ``plot_boundary`` file; a run without ``run.json``, or whose plot was the ground's
+    footprint (the whole cloud), gives ``None``.
+    """
+    path = Path(trees_csv).with_name("run.json")
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InvalidInputError(f"{path}: {exc}") from None
+    plot = record.get("plot") or {}
+    if plot.get("radius_m") is not None and plot.get("center_m") is not None:
+        return circle_plot(plot["center_m"], plot["radius_m"])
+    boundary = (record.get("config") or {}).get("plot_boundary")
+    if boundary:
+        if not Path(boundary).exists():
+            raise InvalidInputError(
+                f"{path}: the run's plot boundary {boundary} is not found from here; give it "
+                "with --plot-boundary"
+            )
+        return PlotArea(float(plot.get("area_ha", math.nan)), str(plot.get("area_source", "boundary")),
+                        boundary_m=read_plot_boundary(boundary))  # fmt: skip
+    return None
+
+
+def circle_plot(center_m: Sequence[float], radius_m: float) -> PlotArea:
+    """A circular plot (:class:`macif.inventory.PlotArea`), centre in the file frame, metres."""
+    cx, cy = (float(v) for v in center_m)
+    return PlotArea(math.pi * radius_m**2 / M2_PER_HA, "circle", (cx, cy), float(radius_m))
+
+
+def restrict_to_plot(trees: Table, plot: PlotArea) -> tuple[Table, int]:
+    """The trees of a tree list standing in ``plot`` (by ``x_m, y_m``) and the number left out.
+
+    Both lists of a comparison are restricted by the same rule, the stem position against the
+    plot, as ``in_plot`` of ``trees.csv``; a tree within its position error of the boundary
+    may so be in one list and not in the other.
+    """
+    inside = plot.contains(trees["x_m"], trees["y_m"]) if len(trees) else np.zeros(0, dtype=bool)
+    return trees.select(inside), int(len(trees) - inside.sum())
 
 
 @dataclass(frozen=True)

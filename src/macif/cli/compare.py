@@ -38,12 +38,46 @@ def _summary_text(s: dict[str, Any], trees: str, reference: str) -> str:
         f"position error: median {_fmt(s['position_median_m'], 'cm')}, max "
         f"{_fmt(s['position_max_m'], 'cm')}",
     ]
+    if "plot" in s:
+        lines.insert(0, f"in the plot ({s['plot']}): left out {s['n_reference_outside_plot']} "
+                        f"reference and {s['n_detected_outside_plot']} detected trees outside it")  # fmt: skip
     if s["n_height_compared"]:
         lines.append(
             f"height ({s['n_height_compared']} pairs): bias {_fmt(s['height_bias_m'], 'm')}, "
             f"RMSE {_fmt(s['height_rmse_m'], 'm').lstrip('+')}"
         )
     return "\n".join(lines)
+
+
+def _in_plot(
+    detected: Any, ref: Any, trees: str, in_plot: bool, radius_m: float | None,
+    center_m: tuple[float, float] | None, boundary: str | None,
+) -> tuple[Any, Any, dict[str, Any]]:  # fmt: skip
+    """Both lists cut to the plot of the options (or of the run, ``--in-plot``), and what was cut."""
+    from ..comparison import circle_plot, restrict_to_plot, run_plot
+    from ..inventory import M2_PER_HA, PlotArea, polygon_area_m2, read_plot_boundary
+
+    if radius_m is not None and boundary is not None:
+        raise click.UsageError("give --plot-radius or --plot-boundary, not both")
+    if (radius_m is None) != (center_m is None):
+        raise click.UsageError("--plot-radius and --plot-center go together")
+    if radius_m is not None:
+        plot = circle_plot(center_m, radius_m)  # type: ignore[arg-type]
+    elif boundary is not None:
+        ring = read_plot_boundary(boundary)
+        plot = PlotArea(polygon_area_m2(ring) / M2_PER_HA, f"boundary {Path(boundary).name}", boundary_m=ring)
+    elif in_plot:
+        plot = run_plot(trees)
+        if plot is None:  # no run.json, or the whole cloud: the reference stays whole
+            kept = detected.select(np.asarray(detected["in_plot"], dtype=bool))
+            return kept, ref, {"plot": "in_plot of TREES.csv", "n_detected_outside_plot": len(detected) - len(kept),
+                               "n_reference_outside_plot": 0}  # fmt: skip
+    else:
+        return detected, ref, {}
+    detected, n_det_out = restrict_to_plot(detected, plot)
+    ref, n_ref_out = restrict_to_plot(ref, plot)
+    return detected, ref, {"plot": plot.area_source, "plot_area_ha": plot.area_ha,
+                           "n_detected_outside_plot": n_det_out, "n_reference_outside_plot": n_ref_out}  # fmt: skip
 
 
 @click.command("compare")
@@ -59,8 +93,15 @@ def _summary_text(s: dict[str, Any], trees: str, reference: str) -> str:
 @click.option(
     "--in-plot",
     is_flag=True,
-    help="Only the trees of TREES.csv marked in_plot (a run with --plot-radius or --plot-boundary).",
+    help="Compare in the run's plot only: the trees of both lists inside the circle or boundary "
+    "of the run (its run.json beside TREES.csv); for a run without one, TREES.csv's in_plot.",
 )
+@click.option("--plot-radius", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Compare in this circular plot only (radius, m; with --plot-center).")
+@click.option("--plot-center", type=(float, float), default=None, metavar="X Y",
+              help="Centre of the --plot-radius circle, in the lists' frame (m).")
+@click.option("--plot-boundary", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Compare in this polygon plot only (GeoJSON or GeoPackage).")
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON (metres).")
 @outdir_option("Also write compare.json and matches.csv into this folder.")
 @click.option("--ref-x", default=None, help="Reference column of x (default: x, x_m).")
@@ -81,6 +122,9 @@ def compare(
     reference: str,
     max_distance: float,
     in_plot: bool,
+    plot_radius: float | None,
+    plot_center: tuple[float, float] | None,
+    plot_boundary: str | None,
     as_json: bool,
     outdir: str | None,
     ref_x: str | None,
@@ -94,20 +138,22 @@ def compare(
     within --max-distance, and print detection rate, commission, DBH, position and height
     errors (detected minus reference). Reference columns are found by name in any case
     (x/x_m, y/y_m, dbh/dbh_m/dbh_cm, height/height_m, tree_id/id) or named with --ref-*.
-    With -o, compare.json and matches.csv (every pair, omitted and commission tree) go there.
+    With a plot (--in-plot, --plot-radius, --plot-boundary) both lists are cut to the trees
+    standing in it, by position, before matching. With -o, compare.json and matches.csv
+    (every pair, omitted and commission tree) go there.
     """
     from ..comparison import compare_trees, read_tree_list
     from ..outputs import dumps_json
 
     detected = read_tree_list(trees)
-    if in_plot:
-        detected = detected.select(np.asarray(detected["in_plot"], dtype=bool))
     ref = read_tree_list(
         reference, x=ref_x, y=ref_y, dbh=ref_dbh, dbh_unit=ref_dbh_unit, height=ref_height,
         tree_id=ref_id,
     )  # fmt: skip
+    detected, ref, plot_summary = _in_plot(detected, ref, trees, in_plot, plot_radius, plot_center,
+                                           plot_boundary)  # fmt: skip
     result = compare_trees(detected, ref, max_distance_m=max_distance)
-    summary = {"trees": trees, "reference": reference, **result.summary}
+    summary = {"trees": trees, "reference": reference, **result.summary, **plot_summary}
     if outdir is not None:
         from .._atomic import atomic_write_text
 
@@ -115,4 +161,4 @@ def compare(
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "compare.json", dumps_json(summary))
         result.matches.to_csv(out / "matches.csv")
-    click.echo(dumps_json(summary) if as_json else _summary_text(result.summary, trees, reference))
+    click.echo(dumps_json(summary) if as_json else _summary_text(summary, trees, reference))
