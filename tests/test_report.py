@@ -139,16 +139,37 @@ def test_the_stand_table_shows_stand_csv_rounded(run):
         stand = {k: v for k, v in next(csv.DictReader(f)).items()}
     shown = {row[0]: row[1] for row in page.tables["stand"]}
     assert shown["Stems"] == f"{float(stand['stems_per_ha']):.0f} /ha"
-    assert shown["Basal area"] == f"{float(stand['basal_area_m2_per_ha']):.2f} m²/ha"
+    assert shown["Basal area"].startswith(f"{float(stand['basal_area_m2_per_ha']):.2f} m²/ha (")
     assert shown["Quadratic mean DBH"] == f"{100 * float(stand['qmd_m']):.1f} cm"
     assert shown["Mean height"] == f"{float(stand['mean_height_m']):.1f} m"
     assert shown["Stem volume"].startswith(f"{float(stand['volume_m3_per_ha']):.1f} m³/ha")
     assert shown["Plot area"].startswith(f"{float(stand['area_ha']):.3f} ha")
-    assert shown["Trees in the plot"].startswith(f"{stand['n_trees']} (1 without a DBH)")
+    assert shown["Trees in the plot"] == f"{stand['n_trees']} (1 without a DBH, 1 of them imputed)"
+    assert shown["Basal area"].endswith(f"({stand['basal_area_method']})")
+    assert "imputed for 1: stem profile 1" in stand["basal_area_method"]  # its sections are there
     classes = page.tables["classes"][1:]
     with written["dbh_classes_csv"].open(encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
-    assert [c[2] for c in classes] == [f"{float(r['stems_per_ha']):.0f}" for r in rows]
+    assert [c[3] for c in classes] == [f"{float(r['stems_per_ha']):.0f}" for r in rows]
+    assert sum(int(c[2]) for c in classes) == 1  # the failed tree, in its imputed class
+
+
+def test_a_tiled_run_writes_the_figures_and_the_report_of_an_untiled_one(small_plot, tmp_path):
+    from macif.tiles import process_tiled, write_tiled_outputs
+
+    config = PlotConfig(method="lsq", plot_radius_m=5.0)
+    whole = write_outputs(process_plot(small_plot, config=config), tmp_path / "whole")
+    tiled_result = process_tiled(small_plot, tile_size_m=6.0, buffer_m=6.0, config=config,
+                                 outdir=tmp_path / "tiled")  # fmt: skip
+    assert len(tiled_result.tiles) >= 2
+    tiled = write_tiled_outputs(tiled_result, tmp_path / "tiled")
+    assert {k for k in tiled if k.startswith("fig_")} == {k for k in whole if k.startswith("fig_")}
+    pages = [_parse(w["report"]) for w in (whole, tiled)]
+    assert "small" in pages[1].title and len(pages[1].images) == len(pages[0].images)
+    assert pages[1].tables["stand"] == pages[0].tables["stand"]
+    assert len(pages[1].tables["trees"]) == len(pages[0].tables["trees"])
+    assert all((tmp_path / "tiled" / href).is_file() for href in pages[1].links)
+    assert "report" not in write_tiled_outputs(tiled_result, tmp_path / "bare", figures=False)
 
 
 def test_the_doubtful_list_names_the_failed_tree_with_its_message_and_the_wide_interval(run):

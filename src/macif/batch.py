@@ -251,7 +251,7 @@ def _run_one(
                 outdir=target,
                 progress=progress,
             )
-            write_tiled_outputs(tiled, target)
+            write_tiled_outputs(tiled, target, figures=figures)
         return tiled
 
     # local workers are kept past the stem fits: one draws the figures while the clouds are written

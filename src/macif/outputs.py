@@ -46,7 +46,7 @@ from .cloud import PointCloud
 from .figures import write_figures
 from .inventory import PlotArea, dbh_classes, stand_table
 from .io import epsg_code, write_cloud
-from .report import write_report
+from .report import write_run_report
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -307,16 +307,7 @@ def write_outputs(
         write_cloud(circles, written["circles_laz"])
     if figures:
         written.update(drawing.result() if drawing is not None else write_figures(*figure_args))
-        files = {k: v for k, v in written.items() if not k.startswith("fig_")}
-        written["report"] = out / "report.html"
-        write_report(
-            result,
-            written["report"],
-            figures={k: v for k, v in written.items() if k.startswith("fig_")},
-            stand=stand,
-            classes=classes,
-            files={**files, "run_json": out / "run.json"},
-        )
+        written["report"] = write_run_report(result, out, written, stand=stand, classes=classes)
     written["run_json"] = out / "run.json"
     record = result.run_record()
     record["stand"] = stand

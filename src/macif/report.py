@@ -153,9 +153,10 @@ def _stand_html(stand: Mapping[str, Any], classes: Table) -> str:
     area = stand["area_ha"]
     rows = [
         ("Plot area", f"{_num(area, '.3f', unit=' ha')} ({_num(area, '.0f', 1e4, ' m²')}, {stand['area_source']})"),
-        ("Trees in the plot", f"{stand['n_trees']} ({stand['n_trees_without_dbh']} without a DBH)"),
+        ("Trees in the plot", f"{stand['n_trees']} ({stand['n_trees_without_dbh']} without a DBH, "
+                              f"{stand['n_dbh_imputed']} of them imputed)"),
         ("Stems", _num(stand["stems_per_ha"], ".0f", unit=" /ha")),
-        ("Basal area", _num(stand["basal_area_m2_per_ha"], ".2f", unit=" m²/ha")),
+        ("Basal area", f"{_num(stand['basal_area_m2_per_ha'], '.2f', unit=' m²/ha')} ({stand['basal_area_method']})"),
         ("Quadratic mean DBH", _num(stand["qmd_m"], ".1f", 100, " cm")),
         ("Mean DBH", _num(stand["mean_dbh_m"], ".1f", 100, " cm")),
         ("Mean height", _num(stand["mean_height_m"], ".1f", unit=" m")),
@@ -165,16 +166,18 @@ def _stand_html(stand: Mapping[str, Any], classes: Table) -> str:
     ]  # fmt: skip
     kv = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
     bars = "".join(
-        f"<tr><td>{100 * lo:.0f}-{100 * hi:.0f}</td><td>{n}</td><td>{_num(f, '.0f')}</td>"
+        f"<tr><td>{100 * lo:.0f}-{100 * hi:.0f}</td><td>{n}</td><td>{m}</td><td>{_num(f, '.0f')}</td>"
         f"<td>{_num(g, '.2f')}</td></tr>"
-        for lo, hi, n, f, g in zip(classes["class_low_m"], classes["class_high_m"], classes["n_trees"],
-                                   classes["stems_per_ha"], classes["basal_area_m2_per_ha"])
+        for lo, hi, n, m, f, g in zip(classes["class_low_m"], classes["class_high_m"], classes["n_trees"],
+                                      classes["n_dbh_imputed"], classes["stems_per_ha"],
+                                      classes["basal_area_m2_per_ha"])
     )  # fmt: skip
     return (
         f'<h2 id="stand">Stand per hectare</h2><table class="kv stand">{kv}</table>'
-        "<h3>DBH classes</h3><table class=classes><tr><th>DBH (cm)</th><th>trees</th>"
-        "<th>stems/ha</th><th>basal area (m²/ha)</th></tr>"
-        f"{bars or '<tr><td colspan=4>no tree with a DBH in the plot</td></tr>'}</table>"
+        "<h3>DBH classes</h3><p>A tree without a measured DBH is in the class of its imputed "
+        "diameter (the basal area's method above).</p><table class=classes><tr><th>DBH (cm)</th>"
+        "<th>trees</th><th>of them imputed</th><th>stems/ha</th><th>basal area (m²/ha)</th></tr>"
+        f"{bars or '<tr><td colspan=5>no tree with a diameter in the plot</td></tr>'}</table>"
     )
 
 
@@ -223,12 +226,22 @@ def _links_html(files: Mapping[str, Path], folder: Path) -> str:
     return f'<h2 id="files">Files of this run</h2><ul class="files">{items}</ul>'
 
 
+def _input_of(result: Any) -> tuple[str, str, int]:
+    """The name, source and number of points of a run: a ``PlotResult``'s cloud, or a
+    ``TiledResult``'s file and tiles."""
+    cloud = getattr(result, "cloud", None)
+    if cloud is not None:
+        return cloud.name, cloud.source or "in-memory cloud", len(cloud)
+    return Path(result.source).stem, str(result.source), int(sum(t.n_points for t in result.tiles))
+
+
 def _summary_html(result: Any) -> str:
     trees = result.trees
     dbh = np.asarray(trees["dbh_m"], dtype=float) if len(trees) else np.zeros(0)
+    _, source, n_points = _input_of(result)
     summary = [
-        ("Input", result.cloud.source or "in-memory cloud"),
-        ("Points", f"{len(result.cloud):,}"),
+        ("Input", source),
+        ("Points", f"{n_points:,}"),
         ("Trees found", f"{len(trees)} ({int(np.isfinite(dbh).sum())} with a DBH)"),
         ("Method", result.config.method),
         ("Seed", str(result.config.seed)),
@@ -253,8 +266,8 @@ def write_report(
 
     Parameters
     ----------
-    result : PlotResult
-        The run.
+    result : PlotResult or TiledResult
+        The run (a tiled run's merged trees).
     path : str or Path
         The page, written atomically.
     figures : mapping of key to Path
@@ -268,7 +281,7 @@ def write_report(
     """
     path = Path(path)
     folder = path.parent
-    name = html.escape(result.cloud.name)
+    name = html.escape(_input_of(result)[0])
     has_stand = stand is not None and classes is not None
     stand_part = _stand_html(stand, classes) if has_stand else ""  # type: ignore[arg-type]
     failures = "".join(
@@ -292,4 +305,22 @@ def write_report(
     atomic_write_text(path, page)
 
 
-__all__ = ["DOUBTFUL_CI_WIDTH_M", "doubtful_trees", "write_report"]
+def write_run_report(
+    result: Any, outdir: str | Path, written: Mapping[str, Path], *, stand: Mapping[str, Any],
+    classes: Table,
+) -> Path:  # fmt: skip
+    """``report.html`` of a run in ``outdir`` (:func:`write_report`), whole or tiled.
+
+    ``written`` are the run's outputs by kind: the figures (keys ``fig_...``) are embedded, the
+    other files and ``run.json`` linked. Returns the page's path.
+    """
+    out = Path(outdir)
+    figures = {k: v for k, v in written.items() if k.startswith("fig_")}
+    files = {k: v for k, v in written.items() if not k.startswith("fig_")}
+    path = out / "report.html"
+    write_report(result, path, figures=figures, stand=stand, classes=classes,
+                 files={**files, "run_json": out / "run.json"})  # fmt: skip
+    return path
+
+
+__all__ = ["DOUBTFUL_CI_WIDTH_M", "doubtful_trees", "write_report", "write_run_report"]

@@ -48,6 +48,7 @@ from ._validation import check_nonnegative, check_positive
 from ._version import __version__
 from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
+from .figures import write_figures
 from .inventory import PlotArea, ground_cells, mark_in_plot, merge_cells, model_heights
 from .io import in_window, read_bounds, read_cloud
 from .outputs import dumps_json, write_geojson, write_geopackage, write_inventory
@@ -61,6 +62,7 @@ from .pipeline import (
     plot_area_of,
     process_plot,
 )
+from .report import write_run_report
 from .segmentation import Dtm, dtm_from_file
 from .table import Table
 
@@ -659,9 +661,10 @@ class _TileCutter:
             )
 
 
-def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Path]:
+def write_tiled_outputs(result: TiledResult, outdir: str | Path, *, figures: bool = True) -> dict[str, Path]:
     """Merged ``trees.csv``, ``sections.csv``, ``stand.csv``, ``dbh_classes.csv``,
-    ``trees.geojson`` (+ ``.gpkg``) and ``run.json``.
+    ``trees.geojson`` (+ ``.gpkg``), with ``figures`` the figures and ``report.html`` of an
+    untiled run (:func:`macif.report.write_run_report`), and ``run.json``.
 
     Per-tile tables are written by the workers (``outdir`` of :func:`process_tiled`);
     ``run.json`` is written last, so its presence means the run is complete.
@@ -671,7 +674,7 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     written = {"trees_csv": out / "trees.csv", "sections_csv": out / "sections.csv"}
     result.trees.to_csv(written["trees_csv"])
     result.sections.to_csv(written["sections_csv"])
-    files, stand, _ = write_inventory(
+    files, stand, classes = write_inventory(
         result.trees, result.plot, out, input_name=Path(result.source).name,
         class_width_m=result.config.dbh_class_width_m, height_curve=result.height_curve,
         sections=result.sections, breast_height_m=result.config.breast_height_m,
@@ -681,6 +684,12 @@ def write_tiled_outputs(result: TiledResult, outdir: str | Path) -> dict[str, Pa
     write_geojson(result.trees, written["geojson"], crs_wkt=result.crs_wkt)
     if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.crs_wkt):
         written["gpkg"] = out / "trees.gpkg"
+    if figures:  # the map's origin: the south-west corner of the tiles, as a cloud's offset
+        origin = tuple(float(np.floor(min((t.tile.core[k] for t in result.tiles), default=0.0))) for k in (0, 1))
+        written.update(write_figures(result.trees, result.sections, out / "figures", origin, result.plot,
+                                     result.height_curve, result.config.dbh_class_width_m,
+                                     result.config.breast_height_m))  # fmt: skip
+        written["report"] = write_run_report(result, out, written, stand=stand, classes=classes)
     written["run_json"] = out / "run.json"
     record = result.run_record()
     record["stand"] = stand
