@@ -22,6 +22,7 @@ import argparse
 import datetime as dt
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,8 @@ from macif.stem import (
     DBH_CI_MODEL,
     DBH_CI_ROUGH,
     DBH_CI_SIDE,
-    dbh_interval,
+    interval_bounds,
+    interval_evidence,
 )
 from macif.table import Table
 
@@ -50,9 +52,11 @@ CALIBRATION_MIN_COVERAGE = 0.875
 GRID = (
     (0.005, 0.01, 0.015, 0.02, 0.025, 0.03, 0.035, 0.04),
     (0.0, 0.02, 0.05, 0.075, 0.1, 0.15),
-    (0.0, 0.25, 0.5, 0.75, 1.0),
+    (0.0, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.75, 1.0),
     (1.0, 2.0, 3.0),
 )
+#: The names of the grid's constants, as :func:`macif.stem.interval_bounds` takes them.
+CONSTANTS = ("model", "side", "rough", "interp")
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,14 @@ class Measured:
     dbh_status: str
     sections: Table
     breast_height_m: float
+
+    @cached_property
+    def evidence(self) -> tuple[float, float, float, float, bool]:
+        """``(dbh, spread, coverage, roughness, interpolated)`` (NaN DBH when failed)."""
+        if self.dbh_status == "failed" or not np.isfinite(self.dbh_m) or not len(self.sections):
+            return (np.nan, 0.0, 0.0, 0.0, False)
+        e = interval_evidence(self.sections, self.breast_height_m, self.dbh_status)
+        return (self.dbh_m, e.spread_m, e.coverage, e.roughness_m, e.interpolated)
 
 
 def measure_stems(seed: int) -> list[Measured]:
@@ -113,13 +125,13 @@ def measure_plots(rng: int) -> list[Measured]:
 
 
 def intervals(measured: list[Measured], constants: tuple[float, ...]) -> np.ndarray:
-    """``(n, 2)`` bounds of every stem's interval with ``(model, side, rough, interp)``, metres."""
-    model, side, rough, interp = constants
-    return np.array([
-        dbh_interval(m.sections, m.breast_height_m, m.dbh_m, m.dbh_status, model=model, side=side,
-                     rough=rough, interp=interp)
-        for m in measured
-    ]).reshape(-1, 2)  # fmt: skip
+    """``(n, 2)`` bounds of every stem's interval with the constants of :data:`CONSTANTS`, metres
+    (the evidence read once per stem, the bounds for all stems at once)."""
+    if not measured:
+        return np.zeros((0, 2))
+    cols = list(zip(*(m.evidence for m in measured)))
+    low, high = interval_bounds(*(np.array(c) for c in cols), **dict(zip(CONSTANTS, constants)))
+    return np.c_[low, high]
 
 
 def summary(measured: list[Measured], bounds: np.ndarray) -> dict[str, tuple[int, int, float, float]]:
@@ -139,14 +151,15 @@ def summary(measured: list[Measured], bounds: np.ndarray) -> dict[str, tuple[int
 
 
 def calibrate(measured: list[Measured]) -> tuple[float, ...]:
-    """The grid's constants with the narrowest pooled median width among those giving every
-    kind at least ``CALIBRATION_MIN_COVERAGE``; failing that, the best worst-kind coverage."""
+    """The grid's constants with the narrowest widest-kind median width (the target is per
+    kind), then the narrowest pooled one, among those giving every kind at least
+    ``CALIBRATION_MIN_COVERAGE``; failing that, the best worst-kind coverage."""
     best, best_key = GRID[0][0], None
     for constants in itertools.product(*GRID):
         s = summary(measured, intervals(measured, constants))
         worst = min(v[2] for k, v in s.items() if k != "all")
-        width = s["all"][3]
-        key = (0, width) if worst >= CALIBRATION_MIN_COVERAGE else (1, -worst)
+        widest = max(v[3] for k, v in s.items() if k != "all")
+        key = (0, widest, s["all"][3]) if worst >= CALIBRATION_MIN_COVERAGE else (1, -worst, 0.0)
         if best_key is None or key < best_key:
             best, best_key = constants, key
     return best  # type: ignore[return-value]

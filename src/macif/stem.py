@@ -399,7 +399,7 @@ DBH_CI_MODEL = 0.005
 #: ... the error of a one-sided view, a share of the DBH per unit of missing arc coverage ...
 DBH_CI_SIDE = 0.02
 #: ... the weight of the bark roughness (twice the point RMSE of the breast-height circle) ...
-DBH_CI_ROUGH = 0.5
+DBH_CI_ROUGH = 0.35
 #: ... and the factor on the profile's spread for an interpolated DBH.
 DBH_CI_INTERP = 2.0
 
@@ -526,50 +526,30 @@ def breast_height_estimate(
     return BreastHeight(2 * r, x, y, kind, quality, "", 2 * r)
 
 
-def dbh_interval(
-    sections: Table,
-    breast_height_m: float,
-    dbh_m: float,
-    dbh_status: str,
-    *,
-    model: float = DBH_CI_MODEL,
-    side: float = DBH_CI_SIDE,
-    rough: float = DBH_CI_ROUGH,
-    interp: float = DBH_CI_INTERP,
-) -> tuple[float, float]:
-    """The 95 % interval of the tape DBH (girth / pi) from a stem's section profile, metres.
+@dataclass(frozen=True)
+class IntervalEvidence:
+    """What a DBH's 95 % interval reads from a section table (:func:`interval_evidence`).
 
-    ``half_width = z * sqrt((f * s)^2 + (model * dbh)^2 + (side * (1 - c) * dbh)^2
-    + (rough * 2 * rmse)^2)``: ``s`` is the spread of the good sections' diameters within
-    ``DBH_NEIGHBOUR_SPAN_M`` of breast height around their straight line over height (residual
-    standard deviation, inflated by ``sqrt(1 + 1/n)`` for ``n`` sections; the standard deviation
-    of two sections; 0 for one), ``f`` is ``interp`` for an interpolated DBH and 1 otherwise,
-    ``c`` the breast-height circle's arc coverage (the best of the good sections within
-    ``DBH_INTERP_MAX_M`` when interpolated) and ``rmse`` its point RMSE (their median when
-    interpolated). No refit: the section table is all it reads.
-
-    Parameters
+    Attributes
     ----------
-    sections : Table
-        The section table of :func:`fit_stem` (``z_m``, ``diameter_m``, ``status``,
-        ``arc_coverage``, ``rmse_m``; metres).
-    breast_height_m : float
-        Breast height, metres.
-    dbh_m : float
-        The DBH, metres.
-    dbh_status : str
-        The DBH's status; "failed" (or a NaN DBH) gives NaN bounds.
-    model, side, rough, interp : float
-        The constants (defaults ``DBH_CI_MODEL``, ``DBH_CI_SIDE``, ``DBH_CI_ROUGH``,
-        ``DBH_CI_INTERP``, calibrated by ``benchmarks/intervals.py``).
-
-    Returns
-    -------
-    (float, float)
-        Lower and upper bound, metres.
+    spread_m : float
+        Spread of the good sections' diameters near breast height around their line, metres.
+    coverage : float
+        Arc coverage of the breast-height circle (0-1).
+    roughness_m : float
+        Twice the breast-height circle's point RMSE, metres.
+    interpolated : bool
+        Whether the DBH was interpolated.
     """
-    if dbh_status == "failed" or not math.isfinite(dbh_m) or not len(sections):
-        return math.nan, math.nan
+
+    spread_m: float
+    coverage: float
+    roughness_m: float
+    interpolated: bool
+
+
+def interval_evidence(sections: Table, breast_height_m: float, dbh_status: str) -> IntervalEvidence:
+    """The evidence :func:`dbh_interval` reads from a stem's section table (see there)."""
     z = np.asarray(sections["z_m"], dtype=np.float64)
     d = np.asarray(sections["diameter_m"], dtype=np.float64)
     good = np.isin(np.asarray(sections["status"]).astype(str), GOOD_STATUSES) & np.isfinite(d)
@@ -587,12 +567,77 @@ def dbh_interval(
     rmse = np.asarray(sections["rmse_m"], dtype=np.float64)[pick]
     coverage = float(np.nanmax(cover)) if np.isfinite(cover).any() else 0.0
     roughness = 2 * float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else 0.0
-    f = interp if dbh_status == "interpolated" else 1.0
-    half = DBH_CI_Z * math.sqrt(
-        (f * spread) ** 2 + (model * dbh_m) ** 2
-        + (side * (1 - min(coverage, 1.0)) * dbh_m) ** 2 + (rough * roughness) ** 2
+    return IntervalEvidence(spread, min(coverage, 1.0), roughness, dbh_status == "interpolated")
+
+
+def interval_bounds(
+    dbh_m: npt.ArrayLike,
+    spread_m: npt.ArrayLike,
+    coverage: npt.ArrayLike,
+    roughness_m: npt.ArrayLike,
+    interpolated: npt.ArrayLike,
+    *,
+    model: float = DBH_CI_MODEL,
+    side: float = DBH_CI_SIDE,
+    rough: float = DBH_CI_ROUGH,
+    interp: float = DBH_CI_INTERP,
+) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper bounds of the 95 % DBH interval from its evidence (:func:`dbh_interval`),
+    element-wise over arrays (metres)."""
+    d = np.asarray(dbh_m, dtype=np.float64)
+    f = np.where(np.asarray(interpolated, dtype=bool), interp, 1.0)
+    half = DBH_CI_Z * np.sqrt(
+        (f * np.asarray(spread_m)) ** 2 + (model * d) ** 2
+        + (side * (1 - np.asarray(coverage)) * d) ** 2 + (rough * np.asarray(roughness_m)) ** 2
     )  # fmt: skip
-    return dbh_m - half, dbh_m + half
+    return d - half, d + half
+
+
+def dbh_interval(
+    sections: Table,
+    breast_height_m: float,
+    dbh_m: float,
+    dbh_status: str,
+    **constants: float,
+) -> tuple[float, float]:
+    """The 95 % interval of the tape DBH (girth / pi) from a stem's section profile, metres.
+
+    ``half_width = z * sqrt((f * s)^2 + (model * dbh)^2 + (side * (1 - c) * dbh)^2
+    + (rough * R)^2)``: ``s`` is the spread of
+    the good sections' diameters within ``DBH_NEIGHBOUR_SPAN_M`` of breast height around their
+    straight line over height (residual standard deviation, inflated by ``sqrt(1 + 1/n)`` for
+    ``n`` sections; the standard deviation of two sections; 0 for one), ``f`` is ``interp`` for
+    an interpolated DBH and 1 otherwise, ``c`` the breast-height circle's arc coverage (the
+    best of the good sections within ``DBH_INTERP_MAX_M`` when interpolated) and ``R`` twice
+    its point RMSE (their median when interpolated), sensor noise and bark roughness together.
+    No refit: the section table is all it reads (:func:`interval_evidence`, then
+    :func:`interval_bounds`).
+
+    Parameters
+    ----------
+    sections : Table
+        The section table of :func:`fit_stem` (``z_m``, ``diameter_m``, ``status``,
+        ``arc_coverage``, ``rmse_m``; metres).
+    breast_height_m : float
+        Breast height, metres.
+    dbh_m : float
+        The DBH, metres.
+    dbh_status : str
+        The DBH's status; "failed" (or a NaN DBH) gives NaN bounds.
+    **constants : float
+        ``model``, ``side``, ``rough``, ``interp`` (defaults ``DBH_CI_MODEL``, ``DBH_CI_SIDE``,
+        ``DBH_CI_ROUGH``, ``DBH_CI_INTERP``, calibrated by ``benchmarks/intervals.py``).
+
+    Returns
+    -------
+    (float, float)
+        Lower and upper bound, metres.
+    """
+    if dbh_status == "failed" or not math.isfinite(dbh_m) or not len(sections):
+        return math.nan, math.nan
+    e = interval_evidence(sections, breast_height_m, dbh_status)
+    low, high = interval_bounds(dbh_m, e.spread_m, e.coverage, e.roughness_m, e.interpolated, **constants)
+    return float(low), float(high)
 
 
 def fit_stem(
@@ -909,11 +954,14 @@ __all__ = [
     "SECTION_COLUMNS",
     "STEM_METHODS",
     "BreastHeight",
+    "IntervalEvidence",
     "StemFrame",
     "StemResult",
     "breast_height_estimate",
     "dbh_interval",
     "estimate_axis",
     "fit_stem",
+    "interval_bounds",
+    "interval_evidence",
     "stem_method",
 ]
