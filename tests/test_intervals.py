@@ -77,3 +77,16 @@ def test_trees_csv_has_the_interval(tmp_path):
     assert measured
     for r in measured:
         assert float(r["dbh_ci_low_m"]) < float(r["dbh_m"]) < float(r["dbh_ci_high_m"])
+
+
+def test_bounds_of_many_stems_at_once_are_each_stems_interval(stem):
+    from macif.stem import interval_bounds, interval_evidence
+
+    results = [fit_stem(stem.xyz, seed=0), fit_stem(stem.xyz[::3], seed=0)]
+    evidence = [interval_evidence(r.sections, 1.3, r.dbh_status) for r in results]
+    low, high = interval_bounds([r.dbh_m for r in results], [e.spread_m for e in evidence],
+                                [e.coverage for e in evidence], [e.roughness_m for e in evidence],
+                                [e.interpolated for e in evidence])  # fmt: skip
+    for r, lo, hi in zip(results, low, high):
+        assert (lo, hi) == pytest.approx(dbh_interval(r.sections, 1.3, r.dbh_m, r.dbh_status))
+        assert (lo, hi) == pytest.approx((r.dbh_ci_low_m, r.dbh_ci_high_m))
