@@ -211,10 +211,12 @@ def run(
     With one input the outputs go straight into OUTDIR; with several, into OUTDIR/<input name>/
     plus merged OUTDIR/trees.csv and OUTDIR/stand.csv. The stand table (stand.csv,
     dbh_classes.csv) is per hectare of the plot: --plot-radius, --plot-boundary, else the
-    ground's footprint. A folder's point-cloud files are taken; the *_truth.csv that
+    ground's footprint; a tree without a DBH counts with an imputed diameter (stand.csv's
+    basal_area_method says how). A folder's point-cloud files are taken; the *_truth.csv that
     'macif simulate' writes and macif's own outputs are skipped. With --tile-size, each input is
     cut into buffered tiles that the workers process in turn (memory follows the tile, not the
-    file); per-tile tables go to OUTDIR/tiles/. An input's folder holds an INCOMPLETE file until
+    file); per-tile tables go to OUTDIR/tiles/, the merged outputs and report.html to OUTDIR
+    as for an untiled run. An input's folder holds an INCOMPLETE file until
     its run.json, written last, is in place; a rerun redoes such inputs and skips complete ones.
     The exit code is 0 only if every input succeeded (130 after Ctrl-C).
     """
