@@ -178,6 +178,7 @@ def test_the_doubtful_list_names_the_failed_tree_with_its_message_and_the_wide_i
     items = page.lists["doubtful"]
     failed = [i for i in items if i.startswith(f"tree {first}:")]
     assert failed and "DBH failed: too few points at breast height (12)" in failed[0]
+    assert re.search(r"the stand counts it with an imputed diameter of \d+\.\d cm \(stem profile\)", failed[0])
     wide = [i for i in items if i.startswith(f"tree {second}:")]
     assert wide and "wide DBH interval" in wide[0]
 

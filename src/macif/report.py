@@ -20,6 +20,7 @@ from ._atomic import atomic_write_text
 
 # import_matplotlib re-exported: it was public here before the one matplotlib set-up (_plotting)
 from ._plotting import import_matplotlib as import_matplotlib
+from .inventory import stand_diameters
 from .table import Table
 
 #: A DBH's 95 % interval wider than this makes the tree doubtful, metres.
@@ -60,13 +61,23 @@ def _num(value: Any, spec: str, scale: float = 1.0, unit: str = "") -> str:
     return f"{scale * value:{spec}}{unit}"
 
 
-def doubtful_trees(trees: Table) -> list[tuple[int, list[str]]]:
+def doubtful_trees(
+    trees: Table, imputed: Mapping[int, tuple[float, str]] | None = None
+) -> list[tuple[int, list[str]]]:
     """The trees a forester should look at, with the reasons.
 
-    A tree is doubtful when its DBH failed (with the fit's message), its ``dbh_quality`` is not
-    ``"good"``, its DBH's 95 % interval is wider than :data:`DOUBTFUL_CI_WIDTH_M`, its DBH was
-    interpolated from the sections around breast height, or its height is ``"short"`` (a lower
-    bound) or ``"modelled"`` (from the Näslund curve).
+    A tree is doubtful when its DBH failed (with the fit's message, and the diameter the stand
+    counts it with when ``imputed`` has it), its ``dbh_quality`` is not ``"good"``, its DBH's
+    95 % interval is wider than :data:`DOUBTFUL_CI_WIDTH_M`, its DBH was interpolated from the
+    sections around breast height, or its height is ``"short"`` (a lower bound) or
+    ``"modelled"`` (from the Näslund curve).
+
+    Parameters
+    ----------
+    trees : Table
+        The tree table.
+    imputed : mapping of tree id to (diameter_m, method), optional
+        The stand's imputed diameters (:func:`macif.inventory.stand_diameters`).
 
     Returns
     -------
@@ -78,6 +89,9 @@ def doubtful_trees(trees: Table) -> list[tuple[int, list[str]]]:
         reasons = []
         if row.get("dbh_status") == "failed":
             reasons.append(f"DBH failed: {row.get('message') or 'no reason recorded'}")
+            if int(row["tree_id"]) in (imputed or {}):
+                d, method = (imputed or {})[int(row["tree_id"])]
+                reasons.append(f"the stand counts it with an imputed diameter of {100 * d:.1f} cm ({method})")
         elif row.get("dbh_status") == "interpolated":
             reasons.append("DBH interpolated from the sections around breast height")
         quality = row.get("dbh_quality")
@@ -96,10 +110,23 @@ def doubtful_trees(trees: Table) -> list[tuple[int, list[str]]]:
     return out
 
 
-def _doubtful_html(trees: Table) -> str:
+def _imputed(result: Any) -> dict[int, tuple[float, str]]:
+    """The diameters the stand imputes to the run's trees in the plot without a DBH."""
+    trees = result.trees
+    if not len(trees):
+        return {}
+    inside = np.asarray(trees["in_plot"], dtype=bool) if "in_plot" in trees else np.ones(len(trees), bool)
+    sel = trees.select(inside)
+    d, source = stand_diameters(sel, sections=result.sections, height_curve=result.height_curve,
+                                breast_height_m=result.config.breast_height_m)  # fmt: skip
+    return {int(t): (float(v), str(m)) for t, v, m in zip(sel["tree_id"], d, source)
+            if m not in ("measured", "none")}  # fmt: skip
+
+
+def _doubtful_html(result: Any) -> str:
     items = "".join(
         f"<li><b>tree {t}</b>: {html.escape('; '.join(reasons))}</li>"
-        for t, reasons in doubtful_trees(trees)
+        for t, reasons in doubtful_trees(result.trees, _imputed(result))
     )
     return (
         '<h2 id="doubtful">Doubtful trees</h2><p>Check these in the cloud or in the field.</p>'
@@ -295,7 +322,7 @@ def write_report(
 {_summary_html(result)}
 {_links_html(files or {}, folder)}
 {stand_part}
-{_doubtful_html(result.trees)}
+{_doubtful_html(result)}
 {_figures_html(figures, folder)}
 {_trees_html(result.trees, result.config.breast_height_m)}
 {_profiles_html(figures, folder)}
