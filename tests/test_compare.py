@@ -179,3 +179,26 @@ def test_library_matches_one_to_one(lists):
     r = Table({"x_m": [0.1], "y_m": [0.0], "dbh_m": [0.3]})
     s = compare_trees(d, r).summary
     assert (s["matched"], s["commission"], s["position_max_m"]) == (1, 1, pytest.approx(0.1))
+
+
+def test_in_plot_on_a_run_with_a_circle_cuts_the_truth_to_it(tmp_path):
+    from macif.io import write_cloud
+    from macif.simulate import simulate_plot
+
+    sim = simulate_plot(rng=1, size_m=(12, 12), n_trees=4)
+    write_cloud(sim.cloud, tmp_path / "p.laz")
+    sim.truth.to_csv(tmp_path / "p_truth.csv")
+    out = tmp_path / "out"
+    run = CliRunner().invoke(cli, ["run", str(tmp_path / "p.laz"), "-o", str(out), "--no-figures",
+                                   "--plot-radius", "4"])  # fmt: skip
+    assert run.exit_code == 0, run.output
+    center = json.loads((out / "run.json").read_text())["plot"]["center_m"]
+    truth = read_tree_list(tmp_path / "p_truth.csv")
+    inside = np.hypot(truth["x_m"] - center[0], truth["y_m"] - center[1]) <= 4
+    assert 0 < inside.sum() < len(inside)  # the circle leaves true trees out
+    args = ["compare", str(out / "trees.csv"), str(tmp_path / "p_truth.csv"), "--json"]
+    whole = json.loads(CliRunner().invoke(cli, args).output)
+    s = json.loads(CliRunner().invoke(cli, [*args, "--in-plot"]).output)
+    assert (s["n_reference"], s["n_reference_outside_plot"]) == (int(inside.sum()), int((~inside).sum()))
+    assert s["matched"] == s["n_reference"] and s["commission"] == 0  # none counted as missed
+    assert s["n_detected"] + s["n_detected_outside_plot"] == whole["n_detected"]
