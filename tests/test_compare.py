@@ -61,10 +61,42 @@ def test_figures_by_hand(lists, tmp_path):
 
 
 def test_only_the_trees_in_the_plot(lists):
+    # no run.json beside trees.csv: the trees marked in_plot, the whole reference
     result = CliRunner().invoke(cli, ["compare", *map(str, lists), "--json", "--in-plot"])
     assert result.exit_code == 0, result.output
     s = json.loads(result.output)
-    assert (s["n_detected"], s["matched"], s["commission"]) == (3, 3, 0)
+    assert (s["n_detected"], s["matched"], s["commission"], s["n_reference"]) == (3, 3, 0, 4)
+    assert s["plot"] == "in_plot of TREES.csv" and s["n_detected_outside_plot"] == 1
+
+
+def test_the_reference_is_cut_to_the_runs_plot(lists):
+    # a run with a 25 m circle at (0, 0): reference tree d (30, 30) and detected 4 are outside
+    lists[0].with_name("run.json").write_text(json.dumps(
+        {"plot": {"area_ha": 0.196, "area_source": "circle", "center_m": [0, 0], "radius_m": 25}}))
+    result = CliRunner().invoke(cli, ["compare", *map(str, lists), "--json", "--in-plot"])
+    assert result.exit_code == 0, result.output
+    s = json.loads(result.output)
+    assert (s["n_reference"], s["n_detected"], s["matched"], s["commission"]) == (3, 3, 3, 0)
+    assert s["detection_rate"] == 1.0 and s["plot"] == "circle"
+    assert (s["n_reference_outside_plot"], s["n_detected_outside_plot"]) == (1, 1)
+    text = CliRunner().invoke(cli, ["compare", *map(str, lists), "--in-plot"]).output
+    assert "in the plot (circle): left out 1 reference and 1 detected trees outside it" in text
+
+
+def test_a_plot_given_on_the_command_line(lists, tmp_path):
+    # a 15 m circle at (10, 0) holds a, b, c and trees 1, 2, 3; d and tree 4 are outside
+    args = ["compare", *map(str, lists), "--json"]
+    s = json.loads(CliRunner().invoke(cli, [*args, "--plot-radius", "15", "--plot-center", "10", "0"]).output)
+    assert (s["n_reference"], s["n_detected"], s["matched"]) == (3, 3, 3)
+    assert s["plot_area_ha"] == pytest.approx(math.pi * 225 / 10_000)
+    # a square 5 x 5 m around (10, 0): b and tree 2 only
+    square = tmp_path / "plot.geojson"
+    square.write_text(json.dumps({"type": "Polygon", "coordinates": [[[7.5, -2.5], [12.5, -2.5],
+                                  [12.5, 2.5], [7.5, 2.5], [7.5, -2.5]]]}))  # fmt: skip
+    s = json.loads(CliRunner().invoke(cli, [*args, "--plot-boundary", str(square)]).output)
+    assert (s["n_reference"], s["n_detected"], s["matched"], s["plot"]) == (1, 1, 1, "boundary plot.geojson")
+    bad = CliRunner().invoke(cli, [*args, "--plot-radius", "15"])
+    assert bad.exit_code == 2 and "--plot-radius and --plot-center go together" in bad.output
 
 
 def test_printout_in_cm(lists):
@@ -147,3 +179,26 @@ def test_library_matches_one_to_one(lists):
     r = Table({"x_m": [0.1], "y_m": [0.0], "dbh_m": [0.3]})
     s = compare_trees(d, r).summary
     assert (s["matched"], s["commission"], s["position_max_m"]) == (1, 1, pytest.approx(0.1))
+
+
+def test_in_plot_on_a_run_with_a_circle_cuts_the_truth_to_it(tmp_path):
+    from macif.io import write_cloud
+    from macif.simulate import simulate_plot
+
+    sim = simulate_plot(rng=1, size_m=(12, 12), n_trees=4)
+    write_cloud(sim.cloud, tmp_path / "p.laz")
+    sim.truth.to_csv(tmp_path / "p_truth.csv")
+    out = tmp_path / "out"
+    run = CliRunner().invoke(cli, ["run", str(tmp_path / "p.laz"), "-o", str(out), "--no-figures",
+                                   "--plot-radius", "4"])  # fmt: skip
+    assert run.exit_code == 0, run.output
+    center = json.loads((out / "run.json").read_text())["plot"]["center_m"]
+    truth = read_tree_list(tmp_path / "p_truth.csv")
+    inside = np.hypot(truth["x_m"] - center[0], truth["y_m"] - center[1]) <= 4
+    assert 0 < inside.sum() < len(inside)  # the circle leaves true trees out
+    args = ["compare", str(out / "trees.csv"), str(tmp_path / "p_truth.csv"), "--json"]
+    whole = json.loads(CliRunner().invoke(cli, args).output)
+    s = json.loads(CliRunner().invoke(cli, [*args, "--in-plot"]).output)
+    assert (s["n_reference"], s["n_reference_outside_plot"]) == (int(inside.sum()), int((~inside).sum()))
+    assert s["matched"] == s["n_reference"] and s["commission"] == 0  # none counted as missed
+    assert s["n_detected"] + s["n_detected_outside_plot"] == whole["n_detected"]

@@ -46,7 +46,7 @@ from .cloud import PointCloud
 from .figures import write_figures
 from .inventory import PlotArea, dbh_classes, stand_table
 from .io import epsg_code, write_cloud
-from .report import write_report
+from .report import write_run_report
 from .table import Table
 
 logger = logging.getLogger(__name__)
@@ -98,19 +98,23 @@ def write_inventory(
     input_name: str,
     class_width_m: float,
     height_curve: Mapping[str, Any],
+    sections: Table | None = None,
+    breast_height_m: float = 1.3,
 ) -> tuple[dict[str, Path], dict[str, Any], Table]:
     """``stand.csv`` and ``dbh_classes.csv`` of the trees in ``plot`` (:mod:`macif.inventory`),
-    with the Näslund ``height_curve`` of the run.
+    with the Näslund ``height_curve`` of the run; the diameters of trees without a DBH are
+    imputed from their ``sections`` (:func:`macif.inventory.stand_diameters`).
 
     Returns the written files by kind, the stand row (for ``run.json``) and the DBH classes
     (for the report).
     """
     out = Path(outdir)
+    imputation = {"sections": sections, "height_curve": height_curve, "breast_height_m": breast_height_m}
     stand = stand_table(trees, plot.area_ha, area_source=plot.area_source, input_name=input_name,
-                        height_curve=height_curve)  # fmt: skip
+                        **imputation)  # fmt: skip
     written = {"stand_csv": out / "stand.csv", "dbh_classes_csv": out / "dbh_classes.csv"}
     stand.to_csv(written["stand_csv"])
-    classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m)
+    classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, **imputation)
     classes.to_csv(written["dbh_classes_csv"])
     return written, stand.rows()[0], classes
 
@@ -275,6 +279,7 @@ def write_outputs(
         result.plot,
         result.height_curve,
         result.config.dbh_class_width_m,
+        result.config.breast_height_m,
     )
     drawing = None
     if figures and executor is not None:
@@ -287,6 +292,7 @@ def write_outputs(
     files, stand, classes = write_inventory(
         result.trees, result.plot, out, input_name=Path(result.cloud.source or name).name,
         class_width_m=result.config.dbh_class_width_m, height_curve=result.height_curve,
+        sections=result.sections, breast_height_m=result.config.breast_height_m,
     )  # fmt: skip
     written.update(files)
     written["geojson"] = out / "trees.geojson"
@@ -301,16 +307,7 @@ def write_outputs(
         write_cloud(circles, written["circles_laz"])
     if figures:
         written.update(drawing.result() if drawing is not None else write_figures(*figure_args))
-        files = {k: v for k, v in written.items() if not k.startswith("fig_")}
-        written["report"] = out / "report.html"
-        write_report(
-            result,
-            written["report"],
-            figures={k: v for k, v in written.items() if k.startswith("fig_")},
-            stand=stand,
-            classes=classes,
-            files={**files, "run_json": out / "run.json"},
-        )
+        written["report"] = write_run_report(result, out, written, stand=stand, classes=classes)
     written["run_json"] = out / "run.json"
     record = result.run_record()
     record["stand"] = stand
