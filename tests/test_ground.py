@@ -139,3 +139,39 @@ def test_cloth_does_not_depend_on_the_openmp_thread_count(in_memory):
     finally:
         openmp.omp_set_num_threads(threads)
     assert_array_equal(*masks)
+
+
+def _rolling_ground(rng, x0, y0, side_m, n):
+    """``n`` points on a gently sloping ground square of ``side_m`` at ``(x0, y0)``, with 1 m of
+    clutter above it, and the ground's height function."""
+    def height(x, y):
+        return 100.0 + 0.05 * x + 0.2 * np.sin(y / 3.0)
+
+    xy = rng.uniform(0, side_m, (n, 2)) + np.array([x0, y0])
+    z = height(xy[:, 0], xy[:, 1]) + rng.uniform(0, 1, n) * (rng.uniform(size=n) < 0.5)
+    return np.c_[xy, z], height
+
+
+def test_stray_points_far_away_get_no_cloth_and_do_not_stretch_the_dtm(caplog):
+    """A ghost cluster 690 m from a 20 m plot (what made CSF drape a 0.5 m cloth over the whole
+    box for over 13 minutes) is left out of the ground, with a warning; the plot's DTM is the
+    DTM without it."""
+    rng = np.random.default_rng(3)
+    plot, _ = _rolling_ground(rng, 0.0, 0.0, 20.0, 40_000)
+    ghost = np.c_[rng.uniform(0.0, 0.3, (68, 2)) + np.array([0.0, 690.0]), rng.uniform(104, 105, 68)]
+    with caplog.at_level("WARNING", logger="macif.segmentation.ground"):
+        dtm = ground_dtm(np.r_[plot, ghost])
+    assert "more than 5 m from the rest of the cloud" in caplog.text
+    assert dtm.z.shape[0] * dtm.resolution_m < 25  # the raster spans the plot, not 690 m
+    assert_same_dtm(dtm, ground_dtm(plot))
+
+
+def test_two_plots_far_apart_each_get_their_own_ground():
+    """Two plots 200 m apart in one file: each is an island with its own cloth and both are
+    ground, at their heights."""
+    rng = np.random.default_rng(4)
+    a, height = _rolling_ground(rng, 0.0, 0.0, 15.0, 30_000)
+    b, _ = _rolling_ground(rng, 200.0, 0.0, 15.0, 30_000)
+    dtm = ground_dtm(np.r_[a, b])
+    probe = np.array([[7.5, 7.5], [207.5, 7.5]])
+    assert np.allclose(dtm.height_at(probe), height(probe[:, 0], probe[:, 1]), atol=0.05)

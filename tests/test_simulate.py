@@ -192,6 +192,19 @@ def test_add_branches_follows_the_paper():
     assert_array_equal(same.xyz, add_branches(stem.xyz, rng=11).xyz)
 
 
+def test_branches_start_on_the_stem_even_where_its_sections_are_near_straight_arcs():
+    """A sparse section seen from one side fits a near-straight arc; a branch started on that
+    circle began hundreds of metres from its tree (the UAV plot of seed 2)."""
+    for stem_seed in range(6):
+        rng = np.random.default_rng(stem_seed)
+        z = rng.uniform(0.0, 3.0, 600)
+        angle = rng.uniform(-0.3, 0.3, 600)  # a sliver of bark, 2 cm of noise across it
+        stem = np.c_[0.15 * np.cos(angle), 0.15 * np.sin(angle), z]
+        stem[:, :2] += rng.normal(0, 0.02, (600, 2))
+        b = add_branches(stem, rng=stem_seed, n_branches=3)
+        assert np.abs(b.xyz[:, :2]).max() < 2.0  # branches of 1 m at most, near the stem
+
+
 def test_with_branches_keeps_truth_and_labels():
     stem = simulate_stem(rng=5, **SMALL)
     branched = with_branches(stem, rng=0, n_branches=2, size_ratio=2.0)

@@ -71,6 +71,14 @@ SPIKE_M = 0.3
 #: Points per chunk of the ground filter's passes, in memory or streamed (bounds their memory;
 #: the DTM does not depend on it).
 CHUNK_POINTS = 2_000_000
+#: Side (m) of the coarse cells whose 8-connected occupied groups are the cloud's islands. CSF
+#: drapes one cloth per island: its cost grows with the cloth's area, and a 0.3 m cluster of 68
+#: stray points 690 m from a 30 m plot kept one cloth over the whole box busy for over 13 minutes.
+ISLAND_CELL_M = 5.0
+#: Islands holding less than this share of the cloud's lowest points (all but the largest) are
+#: strays (a photogrammetric ghost, a bird): no cloth of their own, so the DTM does not span the
+#: empty box between them and the plot; their heights come from the nearest ground.
+STRAY_ISLAND_SHARE = 0.01
 #: Cell indices must fit in 32 bits (the two of a cell share one int64 key).
 _MAX_CELL_INDEX = 2**31 - 1
 
@@ -271,6 +279,31 @@ def _run_csf(points: FloatArray, **params: Any) -> np.ndarray:
     return mask
 
 
+def _islands(xy: FloatArray, cell_m: float) -> list[np.ndarray]:
+    """Indices of the points of each island, largest first: 8-connected groups of the occupied
+    ``cell_m`` cells (found on the occupied cells only, so a vast empty box costs nothing)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    ij = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
+    keys, point_cell = np.unique((ij[:, 0] << 32) | ij[:, 1], return_inverse=True)
+    cells = np.c_[keys >> 32, keys & 0xFFFFFFFF]
+    rows, cols = [], []
+    for di, dj in ((0, 1), (1, -1), (1, 0), (1, 1)):  # each neighbour pair once
+        neighbour = ((cells[:, 0] + di) << 32) | (cells[:, 1] + dj)
+        at = np.minimum(np.searchsorted(keys, neighbour), len(keys) - 1)
+        found = keys[at] == neighbour
+        rows.append(np.flatnonzero(found))
+        cols.append(at[found])
+    row, col = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(row), np.int8), (row, col)), shape=(len(keys), len(keys)))
+    _, cell_island = connected_components(graph, directed=False)
+    island = cell_island[point_cell.ravel()]
+    order = np.argsort(island, kind="stable")
+    groups = np.split(order, np.flatnonzero(np.diff(island[order])) + 1)
+    return sorted(groups, key=len, reverse=True)
+
+
 def _lowest_of_chunk(
     read_chunk: ReadChunk,
     k: int,
@@ -337,14 +370,28 @@ def _ground_dtm(
         raise InvalidInputError(f"ground classification needs at least 3 points, got {n_points}")
     low = lowest.points
     _check_has_ground(len(low), len(low), cell_m)  # too small a footprint: skip CSF
-    on_cloth = _run_csf(
-        low,
-        cloth_resolution_m=cloth_resolution_m,
-        class_threshold_m=class_threshold_m,
-        rigidness=rigidness,
-        slope_smooth=slope_smooth,
-        iterations=iterations,
-    )
+    on_cloth = np.zeros(len(low), dtype=bool)
+    islands = _islands(low[:, :2], ISLAND_CELL_M)
+    draped = [islands[0]] + [m for m in islands[1:] if len(m) >= STRAY_ISLAND_SHARE * len(low)]
+    for members in draped:
+        on_cloth[members] = _run_csf(
+            low[members],
+            cloth_resolution_m=cloth_resolution_m,
+            class_threshold_m=class_threshold_m,
+            rigidness=rigidness,
+            slope_smooth=slope_smooth,
+            iterations=iterations,
+        )
+    if len(draped) > 1:
+        logger.info("ground: %d islands more than %.0f m apart, one cloth each", len(draped),
+                    ISLAND_CELL_M)
+    if len(draped) < len(islands):
+        strays = islands[len(draped):]
+        logger.warning(
+            "ground: %d small groups of points (%d lowest points) lie more than %.0f m from the "
+            "rest of the cloud; left out of the ground, their heights come from the nearest "
+            "ground", len(strays), sum(map(len, strays)), ISLAND_CELL_M,
+        )
     _check_has_ground(len(low), int(on_cloth.sum()), cell_m)
     cloth = build_dtm(low[on_cloth], resolution_m=cloth_resolution_m)
     # one refinement from all the points near the cloth (the cloth is stiff at edges and slopes)

@@ -66,11 +66,16 @@ def _as_range(value: Any, name: str) -> tuple[float, float]:
 def _surface_circle(
     xy: FloatArray, grid: SectionGrid, members: list[np.ndarray], z_m: float
 ) -> CircleFit:
-    """Least-squares circle of the section nearest to ``z_m`` that has enough points and fits."""
+    """Least-squares circle of the section nearest to ``z_m`` that has enough points and fits.
+
+    A circle wider than its section's points spread (a near-straight arc of a sparse, one-sided
+    section) is not the stem's surface: a branch started on it once began 690 m from its tree.
+    """
     for k in np.argsort(np.abs(grid.centers_m - z_m), kind="stable"):
         if len(members[k]) >= _MIN_SECTION_POINTS:
-            fit = fit_circle(xy[members[k]], "lsq")
-            if fit:
+            section = xy[members[k]]
+            fit = fit_circle(section, "lsq")
+            if fit and fit.radius_m <= np.ptp(section, axis=0).max():
                 return fit
     raise InvalidInputError(f"no section of the stem could be fitted near z = {z_m:.2f} m")
 
