@@ -24,11 +24,17 @@ from ._jit import JIT, disc_iou_compiled, hyper_points, shell_sort
 BAND_SECTORS = 80
 #: A band stops when the circle moves less than this, metres.
 SETTLED_M = 5e-4
+#: Sectors of more points than this are merge-sorted, not insertion-sorted.
+_INSERTION_SORT_MAX = 64
 
 @njit(**JIT)
 def _stable_sort_by(idx, key):  # pragma: no cover - compiled
     """Sort the indices ``idx`` in place by ``key[idx]``, equal keys keeping their order
-    (insertion sort: a sector holds a few dozen points)."""
+    (insertion sort for the few dozen points of a bark sector; a stable merge sort for the
+    thousands of a sector a branch runs through, where insertion sort took most of a second)."""
+    if len(idx) > _INSERTION_SORT_MAX:
+        idx[:] = idx[np.argsort(key[idx], kind="mergesort")]
+        return
     for i in range(1, len(idx)):
         v = idx[i]
         j = i
