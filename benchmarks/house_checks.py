@@ -38,7 +38,7 @@ LAYERS: dict[str, int] = {
         0,
     ),
     **dict.fromkeys(["geometry", "_geometry_kernel", "fit", "io"], 1),
-    **dict.fromkeys(["isolation", "continuity", "_continuity_kernel"], 2),
+    **dict.fromkeys(["isolation", "_isolation_kernel", "continuity", "_continuity_kernel"], 2),
     **dict.fromkeys(["stem", "segmentation", "simulate"], 3),
     **dict.fromkeys(
         ["inventory", "pipeline", "outputs", "report", "figures", "evaluate", "comparison"], 4

@@ -238,16 +238,13 @@ def _slab_peaks(
     both sides (gradient circle Hough: the centre is where the normals meet); the radius of a peak
     is the median distance of the points whose normal passes within two cells of it.
     """
+    from ._isolation_kernel import vote_centres
+
     nx, ny = grid.shape
-    # in cell units and float32 (a vote only needs its cell): half the memory traffic
+    # positions in cell units and float32 (a vote only needs its cell)
     at = ((xy - grid.origin) / grid.cell_m).astype(np.float32)
-    along = (normal_xy[:, None, :] * (grid.steps_m / grid.cell_m)[None, :, None]).astype(np.float32)
-    acc = np.zeros(nx * ny, dtype=np.float64)
-    for sign in (1.0, -1.0):
-        cells = np.floor(at[:, None, :] + np.float32(sign) * along).astype(np.int32)
-        ix, iy = cells[..., 0], cells[..., 1]
-        inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        acc += np.bincount(ix[inside] * ny + iy[inside], minlength=acc.size)
+    normals = np.ascontiguousarray(normal_xy, dtype=np.float64)
+    acc = vote_centres(at, normals, grid.steps_m / grid.cell_m, nx, ny)
     acc2 = uniform_filter(acc.reshape(nx, ny), size=3, mode="constant") * 9
     peaks = (acc2 == maximum_filter(acc2, size=7, mode="constant")) & (acc2 > 0)
     where = np.flatnonzero(peaks.ravel())
