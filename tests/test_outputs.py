@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import macif.outputs
-from macif.outputs import RING_POINTS, write_outputs
+from macif.outputs import RING_POINTS, TreeCloudWriter, write_outputs
 from macif.parallel import ProcessMap
 from macif.pipeline import PlotConfig, process_plot
 
@@ -78,6 +78,23 @@ def test_a_failing_cloud_is_raised_and_leaves_no_run_json(result, tmp_path, monk
         write_outputs(result, tmp_path)
     assert not (tmp_path / "run.json").exists()
     assert not list(tmp_path.rglob(".*part*"))
+
+
+def test_the_tree_cloud_written_during_the_fits_is_the_same_file(small_plot, result, tmp_path):
+    write_outputs(result, tmp_path / "after", figures=False)
+    with TreeCloudWriter(tmp_path / "early") as early:
+        again = process_plot(small_plot, config=PlotConfig(method="lsq"), segmented=early)
+        write_outputs(again, tmp_path / "early", figures=False, tree_cloud=early)
+    name = f"{result.cloud.name}_trees.laz"
+    assert (tmp_path / "early" / name).read_bytes() == (tmp_path / "after" / name).read_bytes()
+    assert _files(tmp_path / "early") == _files(tmp_path / "after")  # nothing staged is left
+
+
+def test_a_run_that_fails_after_the_trees_are_found_leaves_no_staged_cloud(small_plot, tmp_path):
+    with pytest.raises(RuntimeError, match="stopped"), TreeCloudWriter(tmp_path) as early:
+        process_plot(small_plot, config=PlotConfig(method="lsq"), segmented=early)
+        raise RuntimeError("stopped before the outputs")
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize(

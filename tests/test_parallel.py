@@ -66,6 +66,20 @@ def test_started_pool_warms_each_worker_once_and_serves_every_map(tmp_path):
     assert mapper(_draw, TASKS) == serial_map(_draw, TASKS)  # a pool of its own
 
 
+def test_warm_up_once_runs_in_one_worker_only(tmp_path):
+    (tmp_path / "all").mkdir()
+    (tmp_path / "once").mkdir()
+    mapper = ProcessMap(
+        2,
+        warm_up=partial(_mark_warm, str(tmp_path / "all")),
+        warm_up_once=partial(_mark_warm, str(tmp_path / "once")),
+    )
+    with mapper:
+        assert _wait_for(lambda: len(list((tmp_path / "all").iterdir())) == 2)
+        assert _wait_for(lambda: len(list((tmp_path / "once").iterdir())) == 1)
+    assert len(list((tmp_path / "once").iterdir())) == 1
+
+
 def test_closing_does_not_wait_for_a_warm_up():
     mapper = ProcessMap(2, warm_up=partial(time.sleep, 60))
     start = time.monotonic()

@@ -22,7 +22,7 @@ import numpy as np
 from ._atomic import atomic_write_text
 from ._plotting import import_matplotlib
 from .errors import MacifError
-from .outputs import write_outputs
+from .outputs import TreeCloudWriter, write_outputs
 from .parallel import ProcessMap, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
 from .tiles import DEFAULT_BUFFER_M, process_tiled, write_tiled_outputs
@@ -256,19 +256,27 @@ def _run_one(
 
     # local workers are kept past the stem fits: one draws the figures while the clouds are written
     pool = (
-        ProcessMap(workers, progress=progress, warm_up=partial(warm_up_worker, config, figures))
+        ProcessMap(
+            workers,
+            progress=progress,
+            warm_up=partial(warm_up_worker, config),
+            warm_up_once=import_matplotlib if figures else None,  # one worker draws the figures
+        )
         if workers > 1 and scheduler is None
         else None
     )
     tree_map = make_map(scheduler=scheduler, progress=progress) if scheduler is not None else pool
-    with pool if pool is not None else contextlib.nullcontext():
-        result = process_plot(path, config=config, tree_map=tree_map, progress=progress)
+    # the tree cloud is written while the stems are fitted
+    with pool if pool is not None else contextlib.nullcontext(), TreeCloudWriter(target) as early:
+        result = process_plot(
+            path, config=config, tree_map=tree_map, progress=progress, segmented=early
+        )
         memory = {"main": round(peak_memory_mb(), 1)}
         if pool is not None and pool.worker_peak_memory_mb is not None:
             memory["worker_max"] = round(pool.worker_peak_memory_mb, 1)
         result = replace(result, extra={**result.extra, "peak_memory_mb": memory})
         with _writing(target):
-            write_outputs(result, target, figures=figures, executor=pool)
+            write_outputs(result, target, figures=figures, executor=pool, tree_cloud=early)
     return result
 
 

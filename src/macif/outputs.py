@@ -32,8 +32,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import struct
+import threading
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -190,12 +192,65 @@ def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> 
 
 def write_tree_cloud(result: Any, path: str | Path) -> None:
     """The input points with ``treeID`` and ``HeightAboveGround`` extra dimensions."""
+    _write_tree_cloud(result.cloud, result.tree_id, result.height_above_ground_m, path)
 
+
+def _write_tree_cloud(cloud: PointCloud, tree_id: Any, hag: Any, path: str | Path) -> None:
     extra = {
-        "treeID": np.asarray(result.tree_id, dtype=np.int32),
-        "HeightAboveGround": np.asarray(result.height_above_ground_m, dtype=np.float32),
+        "treeID": np.asarray(tree_id, dtype=np.int32),
+        "HeightAboveGround": np.asarray(hag, dtype=np.float32),
     }
-    write_cloud(result.cloud, path, attributes=extra)
+    write_cloud(cloud, path, attributes=extra)
+
+
+class TreeCloudWriter:
+    """``<name>_trees.laz`` written in a thread while the stems are fitted.
+
+    Give it as ``segmented`` to :func:`macif.process_plot`: it then writes the tree cloud under a
+    hidden temporary name in ``outdir`` as soon as the trees are found, and
+    :func:`write_outputs` (``tree_cloud=``) waits for it and renames it into place. Used as a
+    context manager it deletes the temporary file of a run that did not get that far.
+    """
+
+    def __init__(self, outdir: str | Path) -> None:
+        self.outdir = Path(outdir)
+        self._thread: threading.Thread | None = None
+        self._staged: Path | None = None
+        self._error: BaseException | None = None
+
+    def __call__(self, cloud: PointCloud, tree_id: Any, hag: Any) -> None:
+        self.outdir.mkdir(parents=True, exist_ok=True)
+        self._staged = self.outdir / f".{cloud.name}_trees.staged.laz"
+
+        def write() -> None:
+            try:
+                _write_tree_cloud(cloud, tree_id, hag, self._staged)  # type: ignore[arg-type]
+            except BaseException as exc:  # re-raised by finish
+                self._error = exc
+
+        self._thread = threading.Thread(target=write, name="macif-tree-cloud", daemon=True)
+        self._thread.start()
+
+    def finish(self, path: Path) -> bool:
+        """Wait for the tree cloud and move it to ``path``; False when it was never started."""
+        if self._thread is None or self._staged is None:
+            return False
+        self._thread.join()
+        self._thread = None
+        if self._error is not None:
+            raise self._error
+        os.replace(self._staged, path)
+        self._staged = None
+        return True
+
+    def __enter__(self) -> TreeCloudWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        if self._thread is not None:
+            self._thread.join()
+        if self._staged is not None:
+            self._staged.unlink(missing_ok=True)
 
 
 def circle_cloud(result: Any) -> PointCloud | None:
@@ -255,13 +310,20 @@ def circle_cloud(result: Any) -> PointCloud | None:
 
 
 def write_outputs(
-    result: Any, outdir: str | Path, *, figures: bool = True, executor: Any = None
+    result: Any,
+    outdir: str | Path,
+    *,
+    figures: bool = True,
+    executor: Any = None,
+    tree_cloud: TreeCloudWriter | None = None,
 ) -> dict[str, Path]:
     """Write every output of a :class:`macif.pipeline.PlotResult` into ``outdir``.
 
     With an ``executor`` (``submit(function, *args)`` returning a Future, e.g. a started
     :class:`macif.parallel.ProcessMap`), the figures are drawn there while this process writes
-    the tables and point clouds. ``run.json`` comes last. Returns the written files by kind.
+    the tables and point clouds. A ``tree_cloud`` writer that the run fed (the ``segmented``
+    hook of :func:`macif.process_plot`) supplies ``<name>_trees.laz``. ``run.json`` comes last.
+    Returns the written files by kind.
     """
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
@@ -294,7 +356,8 @@ def write_outputs(
     if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.cloud.crs_wkt):
         written["gpkg"] = out / "trees.gpkg"
     written["trees_laz"] = out / f"{name}_trees.laz"
-    write_tree_cloud(result, written["trees_laz"])
+    if tree_cloud is None or not tree_cloud.finish(written["trees_laz"]):
+        write_tree_cloud(result, written["trees_laz"])
     circles = circle_cloud(result)
     if circles is not None:
         written["circles_laz"] = out / f"{name}_circles.laz"

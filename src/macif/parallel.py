@@ -34,7 +34,9 @@ class ProcessMap:
     """``function(*task)`` over a local pool of ``workers`` processes, results in task order.
 
     :meth:`start` launches the workers ahead of the first map, each running ``warm_up`` once
-    (imports, compiled kernels) while the caller goes on working. Starts nest: the last matching
+    (imports, compiled kernels) while the caller goes on working, and the first of them also
+    ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). Starts
+    nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
     its own.
@@ -51,12 +53,14 @@ class ProcessMap:
         *,
         progress: Callable[[int, int], None] | None = None,
         warm_up: Callable[[], None] | None = None,
+        warm_up_once: Callable[[], None] | None = None,
     ) -> None:
         if workers < 1:
             raise InvalidInputError(f"workers must be at least 1, got {workers}")
         self.workers = workers
         self.progress = progress
         self.warm_up = warm_up
+        self.warm_up_once = warm_up_once
         self.worker_peak_memory_mb: float | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._starts = 0
@@ -126,7 +130,12 @@ class ProcessMap:
                 max_workers=self.workers,
                 mp_context=context,
                 initializer=_start_worker,
-                initargs=(self.warm_up, context.Lock(), os.getpid()),
+                initargs=(
+                    (self.warm_up, self.warm_up_once),
+                    context.Lock(),
+                    context.Value("b", 0, lock=False),  # set by the worker that ran warm_up_once
+                    os.getpid(),
+                ),
             )
             for _ in range(self.workers):  # a spawn pool starts one worker per pending task
                 pool.submit(os.getpid)
@@ -208,11 +217,17 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _start_worker(warm_up: Callable[[], None] | None, turn: Any, parent_pid: int) -> None:
+def _start_worker(
+    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
+    turn: Any,
+    once_done: Any,
+    parent_pid: int,
+) -> None:
     """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
-    run ``warm_up`` in a daemon thread, one worker at a time (holding the lock ``turn``) to leave
-    a core to the caller, so that a pool shut down early does not wait for it; and let the worker
-    skip the interpreter's teardown when it exits.
+    run the pool's ``warm_up`` (and ``warm_up_once`` unless ``once_done`` says another worker
+    did) in a daemon thread, one worker at a time (holding the lock ``turn``) to leave a core to
+    the caller, so that a pool shut down early does not wait for it; and let the worker skip the
+    interpreter's teardown when it exits.
 
     A worker exits when the pool shuts down, its results sent; tearing down numba and
     matplotlib module by module would hold the shutdown up for most of a second.
@@ -220,16 +235,27 @@ def _start_worker(warm_up: Callable[[], None] | None, turn: Any, parent_pid: int
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent_pid)
     atexit.register(os._exit, 0)
-    if warm_up is not None:
-        threading.Thread(target=_warm_up, args=(warm_up, turn), daemon=True).start()
+    if any(w is not None for w in warm_ups):
+        threading.Thread(target=_warm_up, args=(warm_ups, turn, once_done), daemon=True).start()
 
 
-def _warm_up(warm_up: Callable[[], None], turn: Any) -> None:
+def _warm_up(
+    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
+    turn: Any,
+    once_done: Any,
+) -> None:
+    warm_up, once = warm_ups
     with turn:
-        try:
-            warm_up()
-        except Exception:  # the tasks will say what is wrong
-            logger.debug("worker warm-up failed", exc_info=True)
+        if once is not None and not once_done.value:
+            once_done.value = 1
+        else:
+            once = None
+        for step in (warm_up, once):
+            try:
+                if step is not None:
+                    step()
+            except Exception:  # the tasks will say what is wrong
+                logger.debug("worker warm-up failed", exc_info=True)
 
 
 def _with_peak_memory(function: Callable[..., Any], *task: Any) -> tuple[Any, float]:

@@ -72,6 +72,8 @@ TREE_COLUMNS: tuple[str, ...] = (
 )
 
 ProgressCallback = Callable[[int, int], None]
+#: ``segmented(cloud, tree_id, height_above_ground_m)`` of :func:`process_plot`.
+SegmentedCallback = Callable[[PointCloud, np.ndarray, FloatArray], None]
 
 
 @dataclass(frozen=True)
@@ -573,6 +575,7 @@ def process_plot(
     progress: ProgressCallback | None = None,
     tree_map: Callable[..., list[Any]] | None = None,
     dtm: Dtm | None = None,
+    segmented: SegmentedCallback | None = None,
 ) -> PlotResult:
     """Measure every tree of a plot cloud.
 
@@ -597,6 +600,10 @@ def process_plot(
         The terrain, in the cloud's local frame (e.g. :func:`macif.segmentation.dtm_from_file`
         of the plot a tile is cut from); default :func:`macif.segmentation.ground_dtm` of the
         cloud. Unused when heights come from a height field.
+    segmented : callable ``(cloud, tree_id, height_above_ground_m)``, optional
+        Called once the trees are found, before their stems are fitted, with the tree id and the
+        height (metres) of every point: e.g. :class:`macif.outputs.TreeCloudWriter`, which writes
+        the tree cloud meanwhile.
 
     Returns
     -------
@@ -623,7 +630,7 @@ def process_plot(
     if start is not None:  # workers start up while this process filters the ground
         start()
     try:
-        return _process(path_or_cloud, cfg, timings, t_start, tree_map, progress, dtm)
+        return _process(path_or_cloud, cfg, timings, t_start, tree_map, progress, dtm, segmented)
     finally:
         close = getattr(tree_map, "close", None)
         if close is not None:
@@ -638,6 +645,7 @@ def _process(
     tree_map: Callable[..., list[Any]] | None,
     progress: ProgressCallback | None,
     dtm: Dtm | None,
+    segmented: SegmentedCallback | None = None,
 ) -> PlotResult:
     """The stages of :func:`process_plot` after the settings are resolved."""
     if isinstance(path_or_cloud, PointCloud):
@@ -655,6 +663,8 @@ def _process(
     ids, stems, heights, seed_keys = _segment(cloud, hag, cfg, timings)
     if not stems:
         raise NoTreesFoundError(f"{cloud.source or 'cloud'}: no trees in the tree-id field")
+    if segmented is not None:
+        segmented(cloud, np.asarray(ids), hag)
 
     tree_ids = sorted(stems)
     tasks = [(cloud.xyz[stems[t]], hag[stems[t]], t, cfg, seed_keys[t]) for t in tree_ids]
