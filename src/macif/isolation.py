@@ -43,7 +43,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import maximum_filter, uniform_filter
 from scipy.spatial import cKDTree
 
 from ._typing import FloatArray
@@ -238,6 +237,9 @@ def _slab_peaks(
     both sides (gradient circle Hough: the centre is where the normals meet); the radius of a peak
     is the median distance of the points whose normal passes within two cells of it.
     """
+    # scipy.ndimage takes a quarter of a second to import: only the processes that isolate pay it
+    from scipy.ndimage import maximum_filter, uniform_filter
+
     from ._isolation_kernel import vote_centres
 
     nx, ny = grid.shape

@@ -38,6 +38,9 @@ logger = logging.getLogger(__name__)
 DEFAULT_CHUNK_SIZE = 2_000_000
 #: Point format and coordinate quantum of written files without a source header (metres).
 DEFAULT_POINT_FORMAT = 6
+#: Points :func:`write_las` packs and compresses at a time (a multiple of LAZ's 50 000-point
+#: chunks), so writing a cloud needs a few tens of MiB beyond the cloud, whatever its size.
+WRITE_CHUNK_POINTS = 250_000
 DEFAULT_SCALE_M = 0.001
 #: LAZ layers the coordinate readers decompress (LAS 1.4 point formats 6-10 compress each field
 #: on its own; other files are read whole).
@@ -208,16 +211,16 @@ def write_las(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | Non
         dtype = np.float32 if values.dtype == np.float16 else values.dtype
         header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype)))
 
-    mins = xyz_file.min(axis=0) if len(xyz_file) else np.zeros(3)
+    bounds = np.array([xyz_file.min(axis=0), xyz_file.max(axis=0)]) if len(xyz_file) else np.zeros((2, 3))
+    mins = bounds[0]
     header.scales = np.array(source.scales) if source is not None else np.full(3, DEFAULT_SCALE_M)
     header.offsets = np.array(source.offsets) if source is not None else np.floor(mins)
-    ints = np.round((xyz_file - header.offsets) / header.scales)
-    if not _fits_int32(ints) and source is not None:
+    # the integers are monotonic in the coordinates: the bounds' integers tell whether all fit
+    if not _fits_int32(np.round((bounds - header.offsets) / header.scales)) and source is not None:
         logger.warning("%s: points do not fit the source's LAS offsets; using the data minimum",
                        path)
         header.offsets = np.floor(mins)
-        ints = np.round((xyz_file - header.offsets) / header.scales)
-    if not _fits_int32(ints):
+    if not _fits_int32(np.round((bounds - header.offsets) / header.scales)):
         raise InvalidInputError(
             f"{path}: coordinates span more than the LAS integer range at scale "
             f"{header.scales.tolist()} m; split the cloud"
@@ -225,15 +228,21 @@ def write_las(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | Non
     header.vlrs.extend(_crs_vlrs(source, cloud.crs_wkt, path))
     header.global_encoding.wkt = any(isinstance(v, WktCoordinateSystemVlr) for v in header.vlrs)
 
-    las = laspy.LasData(header)
-    las.X, las.Y, las.Z = (ints[:, i].astype(np.int32) for i in range(3))
     for name, values in columns.items():
         dim = standard.get(name.lower())
         if dim is not None:
             _check_fits(header.point_format.dimension_by_name(dim), name, values, path)
-        las[dim or name] = values
-    with atomic_path(path) as tmp:
-        las.write(tmp, do_compress=path.suffix.lower() == ".laz")
+    compress = path.suffix.lower() == ".laz"
+    with atomic_path(path) as tmp, laspy.open(tmp, mode="w", header=header, do_compress=compress) as out:
+        # packed a chunk at a time: the records and integers of the whole cloud are never held
+        for start in range(0, len(xyz_file), WRITE_CHUNK_POINTS):
+            part = slice(start, start + WRITE_CHUNK_POINTS)
+            points = laspy.ScaleAwarePointRecord.zeros(len(xyz_file[part]), header=header)
+            ints = np.round((xyz_file[part] - header.offsets) / header.scales)
+            points.X, points.Y, points.Z = (ints[:, i].astype(np.int32) for i in range(3))
+            for name, values in columns.items():
+                points[standard.get(name.lower()) or name] = values[part]
+            out.write_points(points)
 
 
 def _fits_int32(ints: np.ndarray) -> bool:
