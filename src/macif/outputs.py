@@ -38,6 +38,7 @@ import struct
 import threading
 import warnings
 from collections.abc import Mapping
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,7 @@ from .cloud import PointCloud
 from .figures import write_figures
 from .inventory import PlotArea, dbh_classes, stand_table
 from .io import epsg_code, write_cloud
+from .parallel import release_free_memory
 from .report import write_report
 from .table import Table
 
@@ -338,9 +340,13 @@ def write_outputs(
         result.height_curve,
         result.config.dbh_class_width_m,
     )
-    drawing = None
-    if figures and executor is not None:
-        drawing = executor.submit(write_figures, *figure_args)
+    drawing = layer = None
+    if executor is not None:  # GDAL (pyogrio) then loads in a worker, not in this process
+        layer = executor.submit(
+            partial(write_geopackage, crs_wkt=result.cloud.crs_wkt), result.trees, out / "trees.gpkg"
+        )
+        if figures:
+            drawing = executor.submit(write_figures, *figure_args)
 
     written["trees_csv"] = out / "trees.csv"
     result.trees.to_csv(written["trees_csv"])
@@ -353,15 +359,18 @@ def write_outputs(
     written.update(files)
     written["geojson"] = out / "trees.geojson"
     write_geojson(result.trees, written["geojson"], crs_wkt=result.cloud.crs_wkt)
-    if write_geopackage(result.trees, out / "trees.gpkg", crs_wkt=result.cloud.crs_wkt):
-        written["gpkg"] = out / "trees.gpkg"
     written["trees_laz"] = out / f"{name}_trees.laz"
     if tree_cloud is None or not tree_cloud.finish(written["trees_laz"]):
         write_tree_cloud(result, written["trees_laz"])
+    release_free_memory()
     circles = circle_cloud(result)
     if circles is not None:
         written["circles_laz"] = out / f"{name}_circles.laz"
         write_cloud(circles, written["circles_laz"])
+    if layer.result() if layer is not None else write_geopackage(
+        result.trees, out / "trees.gpkg", crs_wkt=result.cloud.crs_wkt
+    ):
+        written["gpkg"] = out / "trees.gpkg"
     if figures:
         written.update(drawing.result() if drawing is not None else write_figures(*figure_args))
         files = {k: v for k, v in written.items() if not k.startswith("fig_")}

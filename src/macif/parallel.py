@@ -357,6 +357,20 @@ def peak_memory_mb(*, children: bool = False) -> float:
     return rss / (1024 * 1024) if sys.platform == "darwin" else rss / 1024
 
 
+def release_free_memory() -> None:
+    """Hand the memory this process has freed back to the system (glibc's ``malloc_trim``, all
+    arenas; nothing elsewhere), so that large temporaries of one stage do not stay resident
+    under the next stage's."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        logger.debug("malloc_trim unavailable", exc_info=True)
+
+
 def make_map(
     *, workers: int = 1, scheduler: Any = None, progress: Callable[[int, int], None] | None = None
 ) -> TaskMap:

@@ -37,6 +37,7 @@ from .inventory import (
 )
 from .io import crs_is_geographic, read_cloud
 from .isolation import ISOLATE_CHOICES
+from .parallel import release_free_memory
 from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
 from .stem import GOOD_STATUSES, fit_stem, stem_method
 from .table import Table
@@ -671,6 +672,8 @@ def _process(
     t0 = time.perf_counter()
     results = _run_trees(tasks, tree_map, progress)
     timings["stem_fitting"] = time.perf_counter() - t0
+    del tasks  # the trees' point copies
+    release_free_memory()
 
     rows: list[dict[str, Any]] = []
     section_tables: list[Table] = []
