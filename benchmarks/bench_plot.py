@@ -1,6 +1,6 @@
 """Acceptance benchmark of ``macif run`` on synthetic 30 x 30 m plots (TLS and UAV), with 3DFin.
 
-Run: ``python benchmarks/bench_plot.py [--skip-3dfin] [--seed N] [--workers N]``.
+Run: ``python benchmarks/bench_plot.py [--skip-3dfin] [--seed N] [--workers N] [--rounds N]``.
 
 Builds three seeded plots of 25 trees with :func:`macif.simulate.simulate_plot` (presets
 ``tls``, ``uav`` and ``conifer``: whorled, needled crowns from the ground up), caches them as
@@ -10,8 +10,10 @@ the TLS plot), then 3DFin 0.6.0 (``3DFin cli PLOT OUT 3DFinconfig.ini --normaliz
 --export_txt``, its shipped defaults) on the same files in the same run. Trees are matched to the
 truth with :func:`macif.comparison.compare_trees` (the one-to-one matching of
 :func:`macif.evaluate.match_trees`, 0.5 m; ``macif compare`` gives the same figures) in the file
-frame. Prints one summary table
-and the acceptance checks, and writes ``benchmarks/results/bench_plot.md`` and ``.json``.
+frame. On the TLS plot, ``macif run --workers N`` and 3DFin take turns ``--rounds`` times (3):
+wall time and memory are the medians of the rounds, so a change of the machine's load hits both
+alike. Prints one summary table and the acceptance checks, and writes
+``benchmarks/results/bench_plot.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ HERE = Path(__file__).resolve().parent
 DBH_TOL_M = {"tls": 0.02, "uav": 0.03, "conifer": 0.02}
 STATUSES = ("measured", "corrected", "interpolated", "failed")
 MATCH_M = 0.5
+#: Acceptance of issue 12 on the TLS plot: macif's wall time and peak memory (largest process,
+#: ``ru_maxrss``) at most these shares of 3DFin's.
+MAX_TIME_SHARE = 0.4
+MAX_MEMORY_SHARE = 0.5
+#: Measures of a run that are the medians of its rounds.
+MEASURES = ("seconds", "peak_tree_mib", "maxrss_mib")
 
 
 # --------------------------------------------------------------------------------------------
@@ -306,6 +314,9 @@ def main() -> None:
         help="folder for the plots and the run outputs (outside the repository)",
     )
     parser.add_argument("--results", type=Path, default=HERE / "results", help="md/json folder")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="turns of macif and 3DFin on the TLS plot (default 3)"
+    )
     args = parser.parse_args()
     presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     peer = None if args.skip_3dfin else args.peer
@@ -326,40 +337,7 @@ def main() -> None:
         truth = read_csv(truth_path)
         plots[preset] = {"laz": str(laz), "truth": str(truth_path), "n_points": n_points}
         print(f"{preset}: {n_points:,} points, {len(truth)} trees -> {laz}")
-        tol = DBH_TOL_M[preset]
-        worker_list = [args.workers] + ([1] if preset == "tls" and args.workers != 1 else [])
-        for w in worker_list:
-            out = args.cache / f"out_{preset}_seed{args.seed}_w{w}"
-            print(f"  macif run --workers {w} ...", flush=True)
-            run = run_macif(laz, out, w)
-            entry = {"preset": preset, "tool": "macif", "workers": w, "out": str(out), **run}
-            if (out / "run.json").exists():
-                entry["macif_timings_s"] = json.loads((out / "run.json").read_text()).get(
-                    "timings_s"
-                )
-            if "error" not in run:
-                res = score_macif(out, truth, tol)
-                entry["metrics"] = res
-                entry["evidence"] = macif_evidence(
-                    res, truth, out, tol, 5.0 if preset == "tls" else None
-                )
-            runs.append(entry)
-            _print_run(entry)
-        if peer:
-            out = args.cache / f"out_{preset}_seed{args.seed}_3dfin"
-            if out.exists():
-                shutil.rmtree(out)
-            print("  3DFin cli --normalize ...", flush=True)
-            run = run_3dfin(laz, out, executable=peer)
-            entry = {"preset": preset, "tool": "3DFin", "workers": 1, "out": str(out), **run}
-            res = score_3dfin(out, truth, tol)
-            if run["returncode"] or res is None:
-                entry["error"] = first_error_line(run)
-            if res is not None:
-                entry["metrics"] = res
-            runs.append(entry)
-            _print_run(entry)
-
+        runs += run_preset(preset, laz, truth, args, peer)
     checks = acceptance(runs, args.workers)
     report = {
         "date": started.isoformat(timespec="seconds"),
@@ -382,6 +360,70 @@ def main() -> None:
     for c in checks:
         print(f"{'PASS' if c['pass'] else 'FAIL'}  {c['name']}: {c['value']}")
     write_results(args.results, report, table, runs, checks)
+
+
+def run_preset(
+    preset: str, laz: Path, truth: list[dict], args: argparse.Namespace, peer: str | None
+) -> list[dict[str, Any]]:
+    """The runs of one plot: macif (``--workers N``, and 1 on the TLS plot) and 3DFin; on the
+    TLS plot macif N and 3DFin take turns ``args.rounds`` times and keep their medians."""
+    rounds = max(1, args.rounds) if preset == "tls" else 1
+    entries: dict[tuple[str, int], dict[str, Any]] = {}
+    for turn in range(rounds):
+        jobs = [("macif", args.workers)]
+        if turn == 0 and preset == "tls" and args.workers != 1:
+            jobs.append(("macif", 1))
+        jobs += [("3DFin", 1)] if peer else []
+        for tool, w in jobs:
+            entry = (
+                macif_entry(preset, laz, truth, w, args)
+                if tool == "macif"
+                else peer_entry(preset, laz, truth, args, peer)  # type: ignore[arg-type]
+            )
+            kept = entries.setdefault((tool, w), {**entry, "rounds": []})
+            kept["rounds"].append({k: entry[k] for k in (*MEASURES, "load_before", "load_after")})
+            print(f"  round {turn + 1}/{rounds}", end="")
+            _print_run(entry)
+    for entry in entries.values():
+        for key in MEASURES:
+            entry[key] = float(np.median([r[key] for r in entry["rounds"]]))
+    return list(entries.values())
+
+
+def macif_entry(
+    preset: str, laz: Path, truth: list[dict], w: int, args: argparse.Namespace
+) -> dict[str, Any]:
+    """One ``macif run`` of a plot, scored against its truth."""
+    tol = DBH_TOL_M[preset]
+    out = args.cache / f"out_{preset}_seed{args.seed}_w{w}"
+    print(f"  macif run --workers {w} ...", flush=True)
+    run = run_macif(laz, out, w)
+    entry = {"preset": preset, "tool": "macif", "workers": w, "out": str(out), **run}
+    if (out / "run.json").exists():
+        entry["macif_timings_s"] = json.loads((out / "run.json").read_text()).get("timings_s")
+    if "error" not in run:
+        res = score_macif(out, truth, tol)
+        entry["metrics"] = res
+        entry["evidence"] = macif_evidence(res, truth, out, tol, 5.0 if preset == "tls" else None)
+    return entry
+
+
+def peer_entry(
+    preset: str, laz: Path, truth: list[dict], args: argparse.Namespace, peer: str
+) -> dict[str, Any]:
+    """One 3DFin run of a plot, scored against its truth."""
+    out = args.cache / f"out_{preset}_seed{args.seed}_3dfin"
+    if out.exists():
+        shutil.rmtree(out)
+    print("  3DFin cli --normalize ...", flush=True)
+    run = run_3dfin(laz, out, executable=peer)
+    entry = {"preset": preset, "tool": "3DFin", "workers": 1, "out": str(out), **run}
+    res = score_3dfin(out, truth, DBH_TOL_M[preset])
+    if run["returncode"] or res is None:
+        entry["error"] = first_error_line(run)
+    if res is not None:
+        entry["metrics"] = res
+    return entry
 
 
 def _print_run(e: dict) -> None:
@@ -510,14 +552,26 @@ def acceptance(runs: list[dict], workers: int) -> list[dict]:
             )
     if tls is not None:
         peer = get("tls", "3DFin")
+        time_check = f"tls: macif wall time <= {MAX_TIME_SHARE:g}x 3DFin's"
+        memory_check = f"tls: macif peak memory (largest process) <= {MAX_MEMORY_SHARE:g}x 3DFin's"
         if peer is None:
-            add("tls: macif wall time < 3DFin wall time", False, "3DFin not run (--skip-3dfin)")
+            add(time_check, False, "3DFin not run (--skip-3dfin)")
+            add(memory_check, False, "3DFin not run (--skip-3dfin)")
         else:
+            n = len(tls.get("rounds", [])) or 1
             add(
-                "tls: macif wall time < 3DFin wall time",
-                tls["seconds"] < peer["seconds"],
+                time_check,
+                tls["seconds"] <= MAX_TIME_SHARE * peer["seconds"],
                 f"macif {tls['seconds']:.1f} s vs 3DFin {peer['seconds']:.1f} s "
-                f"(ratio {tls['seconds'] / peer['seconds']:.2f})",
+                f"(ratio {tls['seconds'] / peer['seconds']:.2f}; medians of {n} rounds taking turns)",
+            )
+            add(
+                memory_check,
+                tls["maxrss_mib"] <= MAX_MEMORY_SHARE * peer["maxrss_mib"],
+                f"macif {tls['maxrss_mib']:.0f} MiB vs 3DFin {peer['maxrss_mib']:.0f} MiB "
+                f"(ratio {tls['maxrss_mib'] / peer['maxrss_mib']:.2f}; process tree "
+                f"{tls['peak_tree_mib']:.0f} vs {peer['peak_tree_mib']:.0f} MiB, ratio "
+                f"{tls['peak_tree_mib'] / peer['peak_tree_mib']:.2f})",
             )
     return checks
 
@@ -537,10 +591,20 @@ def write_results(
         f"* macif {report['macif_version']}, seed {report['seed']}, workers {report['workers']}",
         "* plots: "
         + "; ".join(f"{k}: {v['n_points']:,} points, 25 trees" for k, v in report["plots"].items()),
-        "* load average before / after each run: "
+        "* load average before / after each run (each round): "
         + "; ".join(
-            f"{r['tool']} {r['preset']} w{r['workers']} {r['load_before']:.2f}/{r['load_after']:.2f}"
+            f"{r['tool']} {r['preset']} w{r['workers']} "
+            + ", ".join(f"{x['load_before']:.2f}/{x['load_after']:.2f}" for x in r["rounds"])
             for r in runs
+        ),
+        "* per round, wall s / peak RSS tree / max proc MiB: "
+        + "; ".join(
+            f"{r['tool']} {r['preset']} w{r['workers']} "
+            + ", ".join(
+                f"{x['seconds']:.1f}/{x['peak_tree_mib']:.0f}/{x['maxrss_mib']:.0f}" for x in r["rounds"]
+            )
+            for r in runs
+            if len(r["rounds"]) > 1
         ),
         "",
         "## Commands",
