@@ -42,6 +42,11 @@ def _pid(_: int) -> int:
     return os.getpid()
 
 
+def _pid_of_task(values: np.ndarray, size: int) -> int:
+    time.sleep(0.2 if size > 100 else 0.0)  # the worker is busy while the caller runs the rest
+    return os.getpid()
+
+
 def _wait_for(condition, seconds=60.0):
     deadline = time.monotonic() + seconds
     while not condition() and time.monotonic() < deadline:
@@ -78,6 +83,16 @@ def test_warm_up_once_runs_in_one_worker_only(tmp_path):
         assert _wait_for(lambda: len(list((tmp_path / "all").iterdir())) == 2)
         assert _wait_for(lambda: len(list((tmp_path / "once").iterdir())) == 1)
     assert len(list((tmp_path / "once").iterdir())) == 1
+
+
+def test_a_caller_that_works_takes_the_small_tasks_and_gets_the_same_results():
+    tasks = [(np.ones(size), size) for size in (5000, 4000, 3000, 20, 10, 1)]
+    with ProcessMap(2, caller_works=True) as mapper:
+        pids = mapper(_pid_of_task, tasks)
+    assert len(set(pids) - {os.getpid()}) == 1  # one process fewer: the caller is a worker
+    assert pids[-1] == os.getpid() and pids[0] != os.getpid()  # the smallest here, the largest there
+    with ProcessMap(2, caller_works=True) as mapper:
+        assert mapper(_draw, TASKS) == serial_map(_draw, TASKS)
 
 
 def test_closing_does_not_wait_for_a_warm_up():

@@ -261,6 +261,7 @@ def _run_one(
             progress=progress,
             warm_up=partial(warm_up_worker, config),
             warm_up_once=import_matplotlib if figures else None,  # one worker draws the figures
+            caller_works=True,  # this process fits trees too, instead of waiting for a worker
         )
         if workers > 1 and scheduler is None
         else None

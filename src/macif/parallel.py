@@ -35,8 +35,10 @@ class ProcessMap:
 
     :meth:`start` launches the workers ahead of the first map, each running ``warm_up`` once
     (imports, compiled kernels) while the caller goes on working, and the first of them also
-    ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). Starts
-    nest: the last matching
+    ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). With
+    ``caller_works``, the calling process is one of the ``workers``: the pool has one process
+    fewer, and during a map the caller takes back the smallest tasks no worker has started and
+    runs them itself (it would only wait otherwise). Starts nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
     its own.
@@ -54,10 +56,12 @@ class ProcessMap:
         progress: Callable[[int, int], None] | None = None,
         warm_up: Callable[[], None] | None = None,
         warm_up_once: Callable[[], None] | None = None,
+        caller_works: bool = False,
     ) -> None:
         if workers < 1:
             raise InvalidInputError(f"workers must be at least 1, got {workers}")
         self.workers = workers
+        self.caller_works = caller_works
         self.progress = progress
         self.warm_up = warm_up
         self.warm_up_once = warm_up_once
@@ -125,9 +129,10 @@ class ProcessMap:
         # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
         # whose locks a forked child would inherit held, and deadlock on
         context = multiprocessing.get_context("spawn")
+        size = self.workers - 1 if self.caller_works else self.workers
         with _single_threaded_children(), _sigint_ignored_by_children():
             pool = ProcessPoolExecutor(
-                max_workers=self.workers,
+                max_workers=size,
                 mp_context=context,
                 initializer=_start_worker,
                 initargs=(
@@ -137,7 +142,7 @@ class ProcessMap:
                     os.getpid(),
                 ),
             )
-            for _ in range(self.workers):  # a spawn pool starts one worker per pending task
+            for _ in range(size):  # a spawn pool starts one worker per pending task
                 pool.submit(os.getpid)
         return pool
 
@@ -152,12 +157,34 @@ class ProcessMap:
         # last worker does not start a big tree when the others are done
         order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
         futures = {pool.submit(_with_peak_memory, function, *tasks[i]): i for i in order}
-        for done, future in enumerate(as_completed(futures), 1):
+        here = self._work_here(function, tasks, futures, results) if self.caller_works else 0
+        for done, future in enumerate(as_completed(futures), here + 1):
             results[futures[future]], memory_mb = future.result()
             self.worker_peak_memory_mb = max(self.worker_peak_memory_mb or 0.0, memory_mb)
             if self.progress:
                 self.progress(done, len(tasks))
         return results
+
+    def _work_here(
+        self,
+        function: Callable[..., Any],
+        tasks: Sequence[tuple[Any, ...]],
+        futures: dict[Future[Any], int],
+        results: list[Any],
+    ) -> int:
+        """Run tasks in this process, smallest first, while the workers take the largest: each
+        task no worker has started yet is taken back (cancelled) and run here, until one has
+        been started. The tasks run here leave ``futures``; returns their number."""
+        done = 0
+        for future in reversed(list(futures)):
+            if not future.cancel():
+                break
+            i = futures.pop(future)
+            results[i] = function(*tasks[i])
+            done += 1
+            if self.progress:
+                self.progress(done, len(tasks))
+        return done
 
 
 def _terminate(pool: ProcessPoolExecutor) -> None:
