@@ -125,23 +125,23 @@ def test_an_input_stopped_while_written_is_marked_and_redone(small_plot, tmp_pat
     out = tmp_path / "out"
     config = PlotConfig(method="lsq")
     run_batch(inputs[1:], out / "b", config=config, figures=False)  # b complete, from before
-    real = macif.outputs.write_tree_cloud
+    real = macif.outputs.write_cloud  # the tree cloud (written in a thread) and the circles
 
     def ctrl_c(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(macif.outputs, "write_tree_cloud", ctrl_c)
+    monkeypatch.setattr(macif.outputs, "write_cloud", ctrl_c)
     with pytest.raises(BatchInterrupted) as stopped:
         run_batch(inputs, out, config=config, figures=False)
     assert str(stopped.value) == "interrupted; 0 of 2 inputs done"
     assert (out / "a" / "trees.csv").exists() and not (out / "a" / "run.json").exists()
     assert (out / "a" / INCOMPLETE_MARKER).exists()
 
-    monkeypatch.setattr(macif.outputs, "write_tree_cloud", real)
+    monkeypatch.setattr(macif.outputs, "write_cloud", real)
     with pytest.raises(BatchInterrupted):  # b redone with --force, stopped: its old record goes
-        monkeypatch.setattr(macif.outputs, "write_tree_cloud", ctrl_c)
+        monkeypatch.setattr(macif.outputs, "write_cloud", ctrl_c)
         run_batch(inputs[1:], out / "b", config=config, figures=False, force=True)
-    monkeypatch.setattr(macif.outputs, "write_tree_cloud", real)
+    monkeypatch.setattr(macif.outputs, "write_cloud", real)
     assert not (out / "b" / "run.json").exists()
 
     again = run_batch(inputs, out, config=config, figures=False)
