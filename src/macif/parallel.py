@@ -34,7 +34,11 @@ class ProcessMap:
     """``function(*task)`` over a local pool of ``workers`` processes, results in task order.
 
     :meth:`start` launches the workers ahead of the first map, each running ``warm_up`` once
-    (imports, compiled kernels) while the caller goes on working. Starts nest: the last matching
+    (imports, compiled kernels) while the caller goes on working, and the first of them also
+    ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). With
+    ``caller_works``, the calling process is one of the ``workers``: the pool has one process
+    fewer, and during a map the caller takes back the smallest tasks no worker has started and
+    runs them itself (it would only wait otherwise). Starts nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
     its own.
@@ -51,12 +55,16 @@ class ProcessMap:
         *,
         progress: Callable[[int, int], None] | None = None,
         warm_up: Callable[[], None] | None = None,
+        warm_up_once: Callable[[], None] | None = None,
+        caller_works: bool = False,
     ) -> None:
         if workers < 1:
             raise InvalidInputError(f"workers must be at least 1, got {workers}")
         self.workers = workers
+        self.caller_works = caller_works
         self.progress = progress
         self.warm_up = warm_up
+        self.warm_up_once = warm_up_once
         self.worker_peak_memory_mb: float | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._starts = 0
@@ -121,14 +129,20 @@ class ProcessMap:
         # spawn, not fork: the parent may hold threads (OpenMP in the ground filter, Dask, BLAS)
         # whose locks a forked child would inherit held, and deadlock on
         context = multiprocessing.get_context("spawn")
+        size = self.workers - 1 if self.caller_works else self.workers
         with _single_threaded_children(), _sigint_ignored_by_children():
             pool = ProcessPoolExecutor(
-                max_workers=self.workers,
+                max_workers=size,
                 mp_context=context,
                 initializer=_start_worker,
-                initargs=(self.warm_up, context.Lock(), os.getpid()),
+                initargs=(
+                    (self.warm_up, self.warm_up_once),
+                    context.Lock(),
+                    context.Value("b", 0, lock=False),  # set by the worker that ran warm_up_once
+                    os.getpid(),
+                ),
             )
-            for _ in range(self.workers):  # a spawn pool starts one worker per pending task
+            for _ in range(size):  # a spawn pool starts one worker per pending task
                 pool.submit(os.getpid)
         return pool
 
@@ -143,12 +157,34 @@ class ProcessMap:
         # last worker does not start a big tree when the others are done
         order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
         futures = {pool.submit(_with_peak_memory, function, *tasks[i]): i for i in order}
-        for done, future in enumerate(as_completed(futures), 1):
+        here = self._work_here(function, tasks, futures, results) if self.caller_works else 0
+        for done, future in enumerate(as_completed(futures), here + 1):
             results[futures[future]], memory_mb = future.result()
             self.worker_peak_memory_mb = max(self.worker_peak_memory_mb or 0.0, memory_mb)
             if self.progress:
                 self.progress(done, len(tasks))
         return results
+
+    def _work_here(
+        self,
+        function: Callable[..., Any],
+        tasks: Sequence[tuple[Any, ...]],
+        futures: dict[Future[Any], int],
+        results: list[Any],
+    ) -> int:
+        """Run tasks in this process, smallest first, while the workers take the largest: each
+        task no worker has started yet is taken back (cancelled) and run here, until one has
+        been started. The tasks run here leave ``futures``; returns their number."""
+        done = 0
+        for future in reversed(list(futures)):
+            if not future.cancel():
+                break
+            i = futures.pop(future)
+            results[i] = function(*tasks[i])
+            done += 1
+            if self.progress:
+                self.progress(done, len(tasks))
+        return done
 
 
 def _terminate(pool: ProcessPoolExecutor) -> None:
@@ -208,11 +244,17 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _start_worker(warm_up: Callable[[], None] | None, turn: Any, parent_pid: int) -> None:
+def _start_worker(
+    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
+    turn: Any,
+    once_done: Any,
+    parent_pid: int,
+) -> None:
     """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
-    run ``warm_up`` in a daemon thread, one worker at a time (holding the lock ``turn``) to leave
-    a core to the caller, so that a pool shut down early does not wait for it; and let the worker
-    skip the interpreter's teardown when it exits.
+    run the pool's ``warm_up`` (and ``warm_up_once`` unless ``once_done`` says another worker
+    did) in a daemon thread, one worker at a time (holding the lock ``turn``) to leave a core to
+    the caller, so that a pool shut down early does not wait for it; and let the worker skip the
+    interpreter's teardown when it exits.
 
     A worker exits when the pool shuts down, its results sent; tearing down numba and
     matplotlib module by module would hold the shutdown up for most of a second.
@@ -220,16 +262,27 @@ def _start_worker(warm_up: Callable[[], None] | None, turn: Any, parent_pid: int
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent_pid)
     atexit.register(os._exit, 0)
-    if warm_up is not None:
-        threading.Thread(target=_warm_up, args=(warm_up, turn), daemon=True).start()
+    if any(w is not None for w in warm_ups):
+        threading.Thread(target=_warm_up, args=(warm_ups, turn, once_done), daemon=True).start()
 
 
-def _warm_up(warm_up: Callable[[], None], turn: Any) -> None:
+def _warm_up(
+    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
+    turn: Any,
+    once_done: Any,
+) -> None:
+    warm_up, once = warm_ups
     with turn:
-        try:
-            warm_up()
-        except Exception:  # the tasks will say what is wrong
-            logger.debug("worker warm-up failed", exc_info=True)
+        if once is not None and not once_done.value:
+            once_done.value = 1
+        else:
+            once = None
+        for step in (warm_up, once):
+            try:
+                if step is not None:
+                    step()
+            except Exception:  # the tasks will say what is wrong
+                logger.debug("worker warm-up failed", exc_info=True)
 
 
 def _with_peak_memory(function: Callable[..., Any], *task: Any) -> tuple[Any, float]:
@@ -329,6 +382,20 @@ def peak_memory_mb(*, children: bool = False) -> float:
     who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
     rss = resource.getrusage(who).ru_maxrss
     return rss / (1024 * 1024) if sys.platform == "darwin" else rss / 1024
+
+
+def release_free_memory() -> None:
+    """Hand the memory this process has freed back to the system (glibc's ``malloc_trim``, all
+    arenas; nothing elsewhere), so that large temporaries of one stage do not stay resident
+    under the next stage's."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        logger.debug("malloc_trim unavailable", exc_info=True)
 
 
 def make_map(
