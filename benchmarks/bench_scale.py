@@ -1,28 +1,36 @@
-"""Scale benchmark: a 100 m x 100 m synthetic plot, untiled vs tiled, 1 vs 2 workers, Dask, 3DFin.
+"""Scale benchmark: a 100 m x 100 m synthetic plot, untiled vs tiled, 1 vs 2 workers, Dask, 3DFin;
+and the cost per point of a 250 m x 250 m plot (~100 million points) against it.
 
 Each configuration runs in a fresh process so its peak memory (``ru_maxrss`` of the process and
-of its pool workers) is its own. The plot is generated once and reused::
+of its pool workers, and the RSS sum of its whole process tree, sampled with psutil) is its own.
+The plots are generated once and reused::
 
     PYTHONPATH=src python benchmarks/bench_scale.py --plot /tmp/scale/plot100_15m.laz \
         --runs untiled2,tiled2,dask2,3dfin
     PYTHONPATH=src python benchmarks/bench_scale.py --plot /tmp/scale/plot100_15m.laz \
         --runs tiled1,tiled2 --rounds 3
+    PYTHONPATH=src python benchmarks/bench_scale.py --plot /tmp/scale/plot250.laz --build 250 \
+        --runs ""                              # simulate the 250 m plot, streamed to the LAZ
+    PYTHONPATH=src python benchmarks/bench_scale.py --runs tiled2 --rounds 3 \
+        --plot /tmp/scale/plot100_15m.laz /tmp/scale/plot250.laz   # cost per point, in turn
 
-Prints one line per run (seconds, peak MiB, trees) and the ratios the acceptance asks for:
-tiled vs untiled trees (positions within 1 cm, DBH within 1 mm), 2 workers vs 1 (per round and
-their median), Dask vs local, and every run's trees against the plot's truth CSV.
+Prints one line per run (seconds, peak MiB, trees, seconds per million points, load) and the
+ratios the acceptance asks for: tiled vs untiled trees (positions within 1 cm, DBH within 1 mm),
+2 workers vs 1 (per round and their median), Dask vs local, every run's trees against the plot's
+truth CSV, and with several plots each run's seconds per million points against the first
+plot's (per round and median; also the ``summary`` of ``WORKDIR/results.json``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _peers import run_measured
 
 RUN_ONE = r"""
 import json, sys, time
@@ -77,40 +85,53 @@ def _table(path: Path) -> Any:
     )
 
 
-def _run(name: str, args: argparse.Namespace) -> dict:
-    out = Path(args.workdir) / name
+def _run(name: str, plot: str, args: argparse.Namespace) -> dict:
+    out = Path(args.workdir) / (Path(plot).stem if len(args.plot) > 1 else "") / name
     out.mkdir(parents=True, exist_ok=True)
     if name == "3dfin":
-        return _run_3dfin(out, args)
+        return _run_3dfin(plot, out, args)
     kind, workers = RUNS[name]
     cmd = [
         sys.executable,
         "-c",
         RUN_ONE,
         kind,
-        args.plot,
+        plot,
         str(out),
         args.method,
         str(workers),
         str(args.tile_size),
         str(args.buffer),
     ]
-    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if res.returncode:
-        raise SystemExit(f"{name} failed:\n{res.stderr[-3000:]}")
-    return {**json.loads(res.stdout.strip().splitlines()[-1]), "dir": str(out)}
+    res = run_measured(cmd, poll_s=0.1)
+    if res["returncode"]:
+        raise SystemExit(f"{name} failed:\n{res['stderr'][-3000:]}")
+    return {
+        **json.loads(res["stdout"].strip().splitlines()[-1]),
+        "tree_mb": res["peak_tree_mib"],
+        "load": [res["load_before"], res["load_after"]],
+        "n_points": _n_points(plot),
+        "dir": str(out),
+    }
 
 
-def _run_3dfin(out: Path, args: argparse.Namespace) -> dict:
+def _n_points(path: str) -> int:
+    from macif.io import read_bounds
+
+    return int(read_bounds(path)[4])
+
+
+def _run_3dfin(plot: str, out: Path, args: argparse.Namespace) -> dict:
     from _peers import run_3dfin
 
     exe = Path(args.peer)
     if not exe.exists():
         return {"skipped": f"{exe} not found"}
-    run = run_3dfin(args.plot, out, executable=str(exe), params=args.params)
+    run = run_3dfin(plot, out, executable=str(exe), params=args.params)
     return {
         "seconds": run["seconds"],
         "main_mb": run["peak_tree_mib"],
+        "tree_mb": run["peak_tree_mib"],
         "worker_mb": 0.0,
         "returncode": run["returncode"],
         "tail": run["stderr"][-400:] if run["returncode"] else "",
@@ -134,10 +155,46 @@ def _score(name: str, result: dict, truth_csv: Path) -> str:
     )
 
 
+#: Trees per hectare of the benchmark plots (330 on the 100 m x 100 m plot).
+TREES_PER_HA = 330.0
+
+
+def build_plot(path: str, side_m: float, seed: int = 2024) -> dict:
+    """Simulate a ``side_m`` square TLS plot straight into ``path`` (and its truth CSV), chunk
+    by chunk (:func:`macif.simulate.plots.write_plot_streamed`); seconds, peak MiB, points."""
+    import resource
+    import time
+
+    from macif.io import read_bounds
+    from macif.simulate.plots import write_plot_streamed
+
+    t0 = time.perf_counter()
+    n_trees = round(TREES_PER_HA * side_m * side_m / 1e4)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_plot_streamed(path, rng=seed, size_m=(side_m, side_m), n_trees=n_trees)
+    return {
+        "seconds": time.perf_counter() - t0,
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "n_points": int(read_bounds(path)[4]),
+        "n_trees": n_trees,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--plot", required=True, help="LAZ of the plot (simulate_plot + write_plot)"
+        "--plot",
+        required=True,
+        nargs="+",
+        help="LAZ of the plot (simulate_plot + write_plot, or --build); with several, every "
+        "round runs the list on each in turn and the cost per million points is compared",
+    )
+    parser.add_argument(
+        "--build",
+        type=float,
+        metavar="SIDE_M",
+        help="first simulate a SIDE_M x SIDE_M TLS plot (330 trees/ha, seed 2024) into the last "
+        "--plot, streamed chunk by chunk (e.g. 250: about 100 million points)",
     )
     parser.add_argument("--method", default="macif")
     parser.add_argument("--tile-size", type=float, default=50.0)
@@ -158,24 +215,65 @@ def main() -> None:
         "also given per round and as the median of the rounds)",
     )
     args = parser.parse_args()
-    results: dict[str, dict] = {}
-    rounds: list[dict[str, dict]] = []
+    if args.build:
+        built = build_plot(args.plot[-1], args.build)
+        print(
+            f"built {args.plot[-1]}: {built['n_points']} points, {built['n_trees']} trees, "
+            f"{built['seconds']:.1f} s, peak {built['peak_mb']:.0f} MiB",
+            flush=True,
+        )
+        if not args.runs:
+            return
+    rounds: list[dict[str, dict[str, dict]]] = []  # round -> plot -> run -> result
     for round_no in range(args.rounds):
         rounds.append({})
-        for name in args.runs.split(","):
-            rounds[-1][name] = r = _run(name, args)
-            results.setdefault(name, r)
-            if "skipped" in r:
-                print(f"{name:9s} skipped: {r['skipped']}", flush=True)
-                continue
-            print(
-                f"{name:9s} {r['seconds']:8.1f} s  main {r['main_mb']:7.0f} MiB  "
-                f"worker {r['worker_mb']:7.0f} MiB  trees {r.get('n_trees', '-')}"
-                + (f"  (round {round_no + 1})" if args.rounds > 1 else ""),
-                flush=True,
-            )
+        for plot in args.plot:
+            rounds[-1][plot] = {}
+            for name in args.runs.split(","):
+                rounds[-1][plot][name] = r = _run(name, plot, args)
+                _print_run(name, r, round_no if args.rounds > 1 else None, plot, args)
+    for plot in args.plot:
+        _report_plot(plot, [r[plot] for r in rounds], args)
+    if len(args.plot) > 1:
+        record: Any = {"summary": _cost_per_point(rounds, args.plot), "rounds": rounds}
+    else:
+        only = [r[args.plot[0]] for r in rounds]
+        record = only if args.rounds > 1 else only[0]
+    Path(args.workdir).mkdir(parents=True, exist_ok=True)
+    Path(args.workdir, "results.json").write_text(json.dumps(record, indent=2))
+
+
+def _print_run(
+    name: str, r: dict, round_no: int | None, plot: str, args: argparse.Namespace
+) -> None:
+    """One line of a run: wall time, memory, trees, seconds per million points, load."""
+    label = f"{name:9s}" + (f" {Path(plot).stem}" if len(args.plot) > 1 else "")
+    if "skipped" in r:
+        print(f"{label} skipped: {r['skipped']}", flush=True)
+        return
+    print(
+        f"{label} {r['seconds']:8.1f} s  main {r['main_mb']:7.0f} MiB  "
+        f"worker {r['worker_mb']:7.0f} MiB  process tree {r.get('tree_mb', 0):7.0f} MiB"
+        f"  trees {r.get('n_trees', '-')}"
+        + (f"  {_per_mpt(r):.2f} s per million points" if "n_points" in r else "")
+        + (f"  load {r['load'][0]:.1f}-{r['load'][1]:.1f}" if "load" in r else "")
+        + (f"  (round {round_no + 1})" if round_no is not None else ""),
+        flush=True,
+    )
+
+
+def _per_mpt(r: dict) -> float:
+    """Seconds per million points of a run."""
+    return r["seconds"] / r["n_points"] * 1e6
+
+
+def _report_plot(plot: str, rounds: list[dict[str, dict]], args: argparse.Namespace) -> None:
+    """Agreement tiled vs untiled, speed-ups, and scores against the truth of one plot."""
+    results = rounds[0]
+    if len(args.plot) > 1:
+        print(f"-- {plot}")
     _compare(results)
-    truth_csv = Path(args.plot).with_name(Path(args.plot).stem + "_truth.csv")
+    truth_csv = Path(plot).with_name(Path(plot).stem + "_truth.csv")
     if truth_csv.exists():
         for name, r in results.items():
             if "skipped" not in r:
@@ -191,8 +289,40 @@ def main() -> None:
             + ", ".join(f"{x:.2f}" for x in ratios)
             + f"; median {np.median(ratios):.2f} x"
         )
-    record = rounds if args.rounds > 1 else results
-    Path(args.workdir, "results.json").write_text(json.dumps(record, indent=2))
+
+
+def _cost_per_point(rounds: list[dict[str, dict[str, dict]]], plots: list[str]) -> dict:
+    """Seconds per million points of every run on every plot (median of the rounds), their
+    ratio to the first plot's (per round, the runs taking turns, and median), peak memory."""
+    summary: dict[str, dict] = {}
+    names = [
+        n for n in rounds[0][plots[0]] if all("seconds" in r[p][n] for r in rounds for p in plots)
+    ]
+    for name in names:
+        per = {p: [_per_mpt(r[p][name]) for r in rounds] for p in plots}
+        summary[name] = {}
+        for p in plots:
+            runs = [r[p][name] for r in rounds]
+            ratio = [a / b for a, b in zip(per[p], per[plots[0]])]
+            summary[name][p] = {
+                "n_points": runs[0]["n_points"],
+                "seconds": [r["seconds"] for r in runs],
+                "s_per_million_points": float(np.median(per[p])),
+                "ratio_to_first": float(np.median(ratio)),
+                "tree_mb_max": max(r.get("tree_mb", 0.0) for r in runs),
+                "main_mb_max": max(r["main_mb"] for r in runs),
+                "worker_mb_max": max(r["worker_mb"] for r in runs),
+                "timings_s": runs[0].get("timings_s", {}),
+            }
+            print(
+                f"{name:9s} {Path(p).stem}: {runs[0]['n_points'] / 1e6:.1f} M points, "
+                f"{summary[name][p]['s_per_million_points']:.2f} s per million points (median), "
+                f"per round " + ", ".join(f"{x:.2f}" for x in per[p])
+                + f"; vs {Path(plots[0]).stem}: " + ", ".join(f"{x:.3f}" for x in ratio)
+                + f", median {summary[name][p]['ratio_to_first']:.3f} x; process tree peak "
+                f"{summary[name][p]['tree_mb_max']:.0f} MiB"
+            )
+    return summary
 
 
 def _compare(results: dict) -> None:

@@ -449,3 +449,23 @@ def test_plot_preset_conifer():
     stem = xyz_file[labels == LABEL_STEM]
     hag = stem[:, 2] - plot.ground_height(stem[:, 0], stem[:, 1])
     assert hag.max() > 0.9 * truth["height_m"].min()
+
+
+def test_streamed_plot_is_the_written_plot(tmp_path):
+    # the same points, labels, order and truth as write_plot(simulate_plot(...)), chunk by chunk
+    from macif.io import read_cloud
+    from macif.simulate.plots import write_plot_streamed
+
+    kwargs = {"rng": 5, "size_m": (10.0, 8.0), "n_trees": 3, "crowns": False}
+    whole = write_plot(simulate_plot(**kwargs), tmp_path / "whole.laz")
+    streamed = write_plot_streamed(tmp_path / "streamed.laz", chunk_points=5000, **kwargs)
+    a, b = read_cloud(whole[0]), read_cloud(streamed[0])
+    assert len(a) == len(b) > 5000
+    assert_allclose(b.xyz, a.xyz, rtol=0, atol=1e-9)  # other LAS offsets, the same millimetres
+    assert_array_equal(b.attributes["sim_label"], a.attributes["sim_label"])
+    assert b.crs_wkt == a.crs_wkt
+    assert streamed[1].read_text() == whole[1].read_text()
+    with pytest.raises(InvalidInputError):
+        write_plot_streamed(tmp_path / "plot.ply", **kwargs)
+    with pytest.raises(TypeError):
+        write_plot_streamed(tmp_path / "plot.laz", n_tree=3)

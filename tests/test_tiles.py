@@ -179,3 +179,39 @@ def test_tiling_refuses_to_fill_the_disk(small_plot, tmp_path, monkeypatch):
         process_tiled(small_plot, tile_size_m=8.0, buffer_m=4.0, outdir=tmp_path)
     assert not list(tmp_path.glob(".macif-tiles-*"))
 
+
+
+def test_a_tile_fits_only_the_trees_standing_by_its_core(small_plot, monkeypatch):
+    # the buffer's trees are context, fitted only by the tile that owns them: the fits follow
+    # the plot's trees, not the tiles' windows, and the trees are still the untiled ones
+    import macif.pipeline as pipeline
+
+    fits: list[int] = []
+    measure = pipeline.measure_tree
+
+    def counted(*args):
+        fits.append(args[2])
+        return measure(*args)
+
+    monkeypatch.setattr(pipeline, "measure_tree", counted)
+    config = PlotConfig(method="lsq")
+    whole = process_plot(small_plot, config=config)
+    fits.clear()
+    # 8 tiles of 4 m, each window (4 + 2 x 3.5 m) holding most of the 16 m x 8 m plot's 4 trees
+    tiled = process_tiled(small_plot, tile_size_m=4.0, buffer_m=3.5, config=config)
+    assert len(tiled.tiles) == 8 and not tiled.failures
+
+    def holding(grow_m: float) -> int:  # (tile, tree) pairs, trees in the core grown by grow_m
+        x, y = np.asarray(whole.trees["x_m"]), np.asarray(whole.trees["y_m"])
+        return sum(
+            int(np.sum((x >= c[0] - grow_m) & (x < c[2] + grow_m)
+                       & (y >= c[1] - grow_m) & (y < c[3] + grow_m)))
+            for c in (t.tile.core for t in tiled.tiles)
+        )  # fmt: skip
+
+    assert len(whole.trees) <= len(fits) <= holding(1.5) < holding(3.5)
+    ia, ib, dist = pair_trees_by_position(whole.trees, tiled.trees)
+    assert len(ia) == len(whole.trees) and dist.max() < 1e-9
+    np.testing.assert_array_equal(
+        np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia]
+    )

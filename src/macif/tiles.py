@@ -25,7 +25,10 @@ their trees differently; match them by position (:func:`pair_trees_by_position`)
 Tiles, not trees, are the unit of parallel work: stem detection and tree individualisation take
 much of a plot's time and run inside one tile, so only a map over tiles keeps every core busy, and
 the memory of a worker is that of one buffered tile whatever the input's size. Trees inside a
-tile are fitted serially (nesting a second pool would only oversubscribe the cores).
+tile are fitted serially (nesting a second pool would only oversubscribe the cores), and only
+those standing in or next to its core: the buffer's trees are segmented, as the context of the
+core's, but fitted by the tile that owns them, so the fitting work follows the plot's trees, not
+its buffered area.
 """
 
 from __future__ import annotations
@@ -78,6 +81,10 @@ DEFAULT_BUFFER_M = 10.0
 TILE_ID_STRIDE = 100_000
 #: Half-height of the band around breast height whose points place a tree with no fitted centre.
 _BASE_BAND_M = 0.25
+#: A tile fits the trees whose stem points at breast height lie within this of its core, metres:
+#: a fitted centre stays within a stem radius (< 0.5 m) of those points, so a tree the core owns
+#: is never left unfitted.
+_FIT_MARGIN_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -215,16 +222,53 @@ def _base_xy(result: PlotResult) -> dict[int, tuple[float, float]]:
     missing = {f.tree_id for f in result.failures} | {
         int(t) for t in trees["tree_id"] if int(t) not in base
     }
-    if missing:
-        bh = result.config.breast_height_m
-        near = np.abs(result.height_above_ground_m - bh) <= _BASE_BAND_M
-        for t in sorted(missing - set(base)):
-            sel = near & (result.tree_id == t)
-            if not sel.any():
-                sel = result.tree_id == t
-            xy = np.median(result.cloud.xyz[sel, :2], axis=0) + result.cloud.offset[:2]
-            base[t] = (float(xy[0]), float(xy[1]))
+    ids = np.asarray(result.tree_id)
+    rows = np.flatnonzero(np.isin(ids, sorted(missing - set(base))))
+    rows = rows[np.argsort(ids[rows], kind="stable")]  # the points of each tree together
+    found, starts = np.unique(ids[rows], return_index=True)
+    for t, sel in zip(found.tolist(), np.split(rows, starts[1:])):
+        xy = _points_base(
+            result.cloud.xyz[sel], result.height_above_ground_m[sel], result.config.breast_height_m
+        ) + result.cloud.offset[:2]
+        base[int(t)] = (float(xy[0]), float(xy[1]))
     return base
+
+
+def _points_base(xyz: FloatArray, hag: FloatArray, breast_height_m: float) -> FloatArray:
+    """Base of a tree from its points ``(n, 3)`` and their heights above ground, same frame: the
+    median x, y of those within ``_BASE_BAND_M`` of breast height, else of them all, metres."""
+    near = np.abs(hag - breast_height_m) <= _BASE_BAND_M
+    return np.median(xyz[near, :2] if near.any() else xyz[:, :2], axis=0)
+
+
+class OutsideCoreError(Exception):
+    """A tree a tile did not fit: its stem stands outside the tile's core (another tile's)."""
+
+
+def _core_tree_map(tile: Tile, offset: FloatArray, breast_height_m: float) -> Callable[..., list]:
+    """A ``tree_map`` for :func:`macif.process_plot` that fits only the trees the tile may own.
+
+    A task is :func:`macif.pipeline.measure_tree`'s arguments (stem points in the local frame
+    at ``offset``, their heights, ...). A stem whose points at breast height
+    (:func:`_points_base`) lie more than ``_FIT_MARGIN_M`` outside the core belongs to another
+    tile: it gets an :class:`OutsideCoreError` instead of a fit, which :func:`_core_only` drops
+    (its base, from the same points, is outside the core too). The buffer's trees are
+    segmented, as context for the core's, but not fitted.
+    """
+    xmin, ymin, xmax, ymax = tile.core
+    m = _FIT_MARGIN_M
+
+    def tree_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list:
+        out: list[Any] = []
+        for task in tasks:
+            x, y = _points_base(task[0], task[1], breast_height_m) + offset[:2]
+            if xmin - m <= x < xmax + m and ymin - m <= y < ymax + m:
+                out.append(function(*task))
+            else:
+                out.append(OutsideCoreError(f"tree {task[2]} stands outside {tile.name}'s core"))
+        return out
+
+    return tree_map
 
 
 def _core_only(result: PlotResult, tile: Tile) -> tuple[Table, Table, tuple[TreeFailure, ...]]:
@@ -259,7 +303,9 @@ def process_tile(
     The unit of work of :func:`process_tiled`; it depends only on its arguments. The tile's
     points are read from ``points`` (the file :func:`process_tiled` cut for it) if given, else
     from its window of ``path``. Heights are measured above ``dtm`` (the plot's, in the file's
-    local frame), else above the tile's own DTM. A tile without trees gives empty tables; any
+    local frame), else above the tile's own DTM. Only the trees standing within
+    ``_FIT_MARGIN_M`` of the core are fitted (:func:`_core_tree_map`). A tile without trees
+    gives empty tables; any
     other failure is returned in ``error``, never raised. With ``outdir``, the tile's
     ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
     """
@@ -274,7 +320,8 @@ def process_tile(
         timings["read"] = time.perf_counter() - t0
         n_points, crs_wkt = len(cloud), cloud.crs_wkt
         try:
-            result = process_plot(cloud, config=tile_config, dtm=dtm)
+            fit_map = _core_tree_map(tile, cloud.offset, config.breast_height_m)
+            result = process_plot(cloud, config=tile_config, dtm=dtm, tree_map=fit_map)
         except (NoTreesFoundError, InvalidInputError) as exc:
             if n_points >= 100 and not isinstance(exc, NoTreesFoundError):
                 raise

@@ -7,8 +7,10 @@ million points needs roughly two copies of its coordinates in memory.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,6 +18,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from .._atomic import atomic_path
 from .._typing import FloatArray, RNGLike
 from .._validation import check_choice, check_positive
 from ..cloud import PointCloud
@@ -215,16 +218,28 @@ def _crown(
 
 
 class _Points:
-    """The plot's points as they are made: chunks of points and their labels."""
+    """The plot's points as they are made: chunks of points and their labels.
 
-    def __init__(self) -> None:
+    With a ``sink``, every ``chunk_points`` points or so are concatenated and handed to
+    ``sink(xyz, labels)`` (plot frame) as soon as they are made, instead of being kept.
+    """
+
+    def __init__(
+        self,
+        sink: Callable[[FloatArray, np.ndarray], None] | None = None,
+        chunk_points: int = 0,
+    ) -> None:
         self.chunks: list[FloatArray] = []
         self.labels: list[np.ndarray] = []
+        self.sink, self.chunk_points, self.n_held = sink, chunk_points, 0
 
     def add(self, points: FloatArray, label: int | np.ndarray, dz_m: float = 0.0) -> None:
         """Add ``points`` (raised by ``dz_m``) with one label or a label per point."""
         self.chunks.append(points + np.array([0.0, 0.0, dz_m]) if dz_m else points)
         self.labels.append(np.broadcast_to(np.asarray(label, np.int8), (len(points),)))
+        self.n_held += len(points)
+        if self.sink is not None and self.n_held >= self.chunk_points:
+            self.flush()
 
     def take(self) -> tuple[FloatArray, np.ndarray]:
         """All points and labels, concatenated; the chunks are released."""
@@ -232,7 +247,13 @@ class _Points:
         self.chunks.clear()
         labels = np.concatenate(self.labels)
         self.labels.clear()
+        self.n_held = 0
         return xyz, labels
+
+    def flush(self) -> None:
+        """Hand the points held to the sink."""
+        if self.sink is not None and self.chunks:
+            self.sink(*self.take())
 
 
 def _ground_and_understory(
@@ -354,6 +375,32 @@ def _tree(
     }
 
 
+def _draw_plot(
+    acc: _Points, rng: RNGLike, params: dict[str, Any]
+) -> tuple[list[dict[str, Any]], _Ground, FloatArray]:
+    """Draw the ground, understory and trees of :func:`simulate_plot` ``params`` into ``acc``;
+    the truth rows, the ground and the origin (file frame, metres)."""
+    setting = PRESETS[check_choice(params["preset"], tuple(PRESETS), "preset")]
+    size = np.array([check_positive(s, "size_m") for s in params["size_m"]])
+    origin = np.asarray(params["origin_m"], dtype=np.float64).reshape(3)
+    rng = np.random.default_rng(rng)
+    ground = _Ground.random(rng, size, origin[2], params["slope_deg"], params["relief_m"])
+    positions = _place_trees(rng, int(params["n_trees"]), size, float(params["min_spacing_m"]))
+    one_sided = one_sided_half(rng, len(positions)) if setting.conifer else None
+    _ground_and_understory(acc, rng, setting, ground, size, params["understory"])
+    rows = [
+        _tree(
+            acc, rng, setting, ground, tree_id, bx, by,
+            one_sided=None if one_sided is None else bool(one_sided[tree_id - 1]),
+            origin=origin, dbh_range_m=params["dbh_range_m"],
+            occluded_fraction=params["occluded_fraction"],
+            branch_fraction=params["branch_fraction"], crowns=params["crowns"],
+        )
+        for tree_id, (bx, by) in enumerate(positions, start=1)
+    ]  # fmt: skip
+    return rows, ground, origin
+
+
 def simulate_plot(
     *,
     rng: RNGLike = None,
@@ -419,26 +466,10 @@ def simulate_plot(
     """
     params = {k: v for k, v in locals().items() if k != "rng"}
     params["seed"] = rng if isinstance(rng, int) else None
-    setting = PRESETS[check_choice(preset, tuple(PRESETS), "preset")]
-    size = np.array([check_positive(s, "size_m") for s in size_m])
-    origin = np.asarray(origin_m, dtype=np.float64).reshape(3)
     wkt = crs_wkt(crs_epsg)
-    rng = np.random.default_rng(rng)
-    ground = _Ground.random(rng, size, origin[2], slope_deg, relief_m)
-    positions = _place_trees(rng, int(n_trees), size, float(min_spacing_m))
-    one_sided = one_sided_half(rng, len(positions)) if setting.conifer else None
-
     acc = _Points()
-    _ground_and_understory(acc, rng, setting, ground, size, understory)
-    rows = [
-        _tree(
-            acc, rng, setting, ground, tree_id, bx, by,
-            one_sided=None if one_sided is None else bool(one_sided[tree_id - 1]),
-            origin=origin, dbh_range_m=dbh_range_m, occluded_fraction=occluded_fraction,
-            branch_fraction=branch_fraction, crowns=crowns,
-        )
-        for tree_id, (bx, by) in enumerate(positions, start=1)
-    ]
+    rows, ground, origin = _draw_plot(acc, rng, params)
+    size = np.asarray(size_m, dtype=np.float64)
 
     xyz, sim_label = acc.take()
     # the local frame PointCloud.from_xyz would choose (floor of the file minimum), shifted in
@@ -475,4 +506,69 @@ def write_plot(plot: SyntheticPlot | SyntheticStem, path: str | Path) -> tuple[P
     truth_path = cloud_path.with_name(f"{cloud_path.stem}_truth.csv")
     write_cloud(cloud, cloud_path)
     plot.truth.to_csv(truth_path)
+    return cloud_path, truth_path
+
+
+#: Points handed to the file at a time by :func:`write_plot_streamed` (about 120 MB of xyz).
+STREAM_CHUNK_POINTS = 5_000_000
+
+
+def write_plot_streamed(
+    path: str | Path, *, chunk_points: int = STREAM_CHUNK_POINTS, **kwargs: Any
+) -> tuple[Path, Path]:
+    """Simulate a plot straight into a LAS/LAZ file and write its truth CSV, never whole in memory.
+
+    The points, labels, their order and the truth are those of
+    ``write_plot(simulate_plot(**kwargs), path)``, but they go to the file (LAS 1.4, point format
+    6, 1 mm scale, the CRS as a WKT VLR, ``sim_label`` as an extra dimension) about
+    ``chunk_points`` at a time as the trees are drawn: memory follows the chunk and the plot's
+    ground points, not the plot (for plots of hundreds of millions of points).
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.las`` or ``.laz`` file; the truth goes to ``<stem>_truth.csv`` beside it.
+    chunk_points : int, default=5_000_000
+        Points written at a time.
+    **kwargs
+        The keyword arguments of :func:`simulate_plot`.
+
+    Returns
+    -------
+    (Path, Path)
+        The cloud path and the truth CSV path.
+    """
+    import laspy
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+
+    bound = inspect.signature(simulate_plot).bind(**kwargs)
+    bound.apply_defaults()
+    params = dict(bound.arguments)
+    rng = params.pop("rng")
+    cloud_path = Path(path)
+    if cloud_path.suffix.lower() not in (".las", ".laz"):
+        raise InvalidInputError(f"{cloud_path}: write_plot_streamed writes .las or .laz files")
+    header = laspy.LasHeader(version="1.4", point_format=6)
+    header.add_extra_dim(laspy.ExtraBytesParams(name="sim_label", type=np.int8))
+    origin = np.asarray(params["origin_m"], dtype=np.float64).reshape(3)
+    header.scales, header.offsets = np.full(3, 0.001), np.floor(origin)
+    header.vlrs.append(WktCoordinateSystemVlr(crs_wkt(params["crs_epsg"])))
+    header.global_encoding.wkt = True
+    with atomic_path(cloud_path) as tmp, laspy.open(
+        tmp, mode="w", header=header, do_compress=cloud_path.suffix.lower() == ".laz"
+    ) as writer:
+
+        def sink(xyz: FloatArray, labels: np.ndarray) -> None:
+            record = laspy.ScaleAwarePointRecord.zeros(len(xyz), header=header)
+            record.x, record.y = xyz[:, 0] + origin[0], xyz[:, 1] + origin[1]
+            record.z = xyz[:, 2]
+            record["sim_label"] = labels
+            writer.write_points(record)
+
+        acc = _Points(sink, max(1, int(chunk_points)))
+        rows, _, _ = _draw_plot(acc, rng, params)
+        acc.flush()
+    truth_path = cloud_path.with_name(f"{cloud_path.stem}_truth.csv")
+    Table.from_rows(rows).to_csv(truth_path)
+    logger.info("streamed a %g x %g m plot: %d trees to %s", *params["size_m"], len(rows), path)
     return cloud_path, truth_path
