@@ -27,7 +27,9 @@ def run_measured(cmd: list[str], *, poll_s: float = 0.05, **popen: Any) -> dict[
     ``peak_tree_mib`` is the largest sum of RSS over the child and all its descendants seen while
     polling with psutil (pages shared between forked workers are counted once per process);
     ``maxrss_mib`` is the kernel's ``ru_maxrss`` from ``wait4`` (the largest single process among
-    the child and the descendants it waited for). stdout/stderr are captured as text.
+    the child and the descendants it waited for); ``cpu_s`` is its user + system CPU time, of
+    the child and the descendants it waited for (pool workers joined at exit), from the same
+    ``wait4``. stdout/stderr are captured as text.
     """
     import psutil
 
@@ -73,6 +75,7 @@ def run_measured(cmd: list[str], *, poll_s: float = 0.05, **popen: Any) -> dict[
         "seconds": seconds,
         "peak_tree_mib": peak / 2**20,
         "maxrss_mib": usage.ru_maxrss / 1024,
+        "cpu_s": usage.ru_utime + usage.ru_stime,
         "load_before": load_before,
         "load_after": os.getloadavg()[0],
         "stdout": "".join(chunks["out"]),

@@ -109,6 +109,7 @@ def _run(name: str, plot: str, args: argparse.Namespace) -> dict:
     return {
         **json.loads(res["stdout"].strip().splitlines()[-1]),
         "tree_mb": res["peak_tree_mib"],
+        "cpu_s": res["cpu_s"],
         "load": [res["load_before"], res["load_after"]],
         "n_points": _n_points(plot),
         "dir": str(out),
@@ -161,12 +162,12 @@ TREES_PER_HA = 330.0
 
 def build_plot(path: str, side_m: float, seed: int = 2024) -> dict:
     """Simulate a ``side_m`` square TLS plot straight into ``path`` (and its truth CSV), chunk
-    by chunk (:func:`macif.simulate.plots.write_plot_streamed`); seconds, peak MiB, points."""
+    by chunk (:func:`macif.simulate.write_plot_streamed`); seconds, peak MiB, points."""
     import resource
     import time
 
     from macif.io import read_bounds
-    from macif.simulate.plots import write_plot_streamed
+    from macif.simulate import write_plot_streamed
 
     t0 = time.perf_counter()
     n_trees = round(TREES_PER_HA * side_m * side_m / 1e4)
@@ -256,15 +257,16 @@ def _print_run(
         f"worker {r['worker_mb']:7.0f} MiB  process tree {r.get('tree_mb', 0):7.0f} MiB"
         f"  trees {r.get('n_trees', '-')}"
         + (f"  {_per_mpt(r):.2f} s per million points" if "n_points" in r else "")
+        + (f" (CPU {_per_mpt(r, 'cpu_s'):.2f} s)" if "cpu_s" in r else "")
         + (f"  load {r['load'][0]:.1f}-{r['load'][1]:.1f}" if "load" in r else "")
         + (f"  (round {round_no + 1})" if round_no is not None else ""),
         flush=True,
     )
 
 
-def _per_mpt(r: dict) -> float:
-    """Seconds per million points of a run."""
-    return r["seconds"] / r["n_points"] * 1e6
+def _per_mpt(r: dict, key: str = "seconds") -> float:
+    """Seconds (wall, or ``key``: ``cpu_s``) per million points of a run."""
+    return r[key] / r["n_points"] * 1e6
 
 
 def _report_plot(plot: str, rounds: list[dict[str, dict]], args: argparse.Namespace) -> None:
@@ -292,36 +294,40 @@ def _report_plot(plot: str, rounds: list[dict[str, dict]], args: argparse.Namesp
 
 
 def _cost_per_point(rounds: list[dict[str, dict[str, dict]]], plots: list[str]) -> dict:
-    """Seconds per million points of every run on every plot (median of the rounds), their
-    ratio to the first plot's (per round, the runs taking turns, and median), peak memory."""
+    """Seconds (wall and CPU of the process tree) per million points of every run on every plot
+    (median of the rounds), their ratio to the first plot's (per round, the runs taking turns,
+    and median), peak memory."""
     summary: dict[str, dict] = {}
     names = [
         n for n in rounds[0][plots[0]] if all("seconds" in r[p][n] for r in rounds for p in plots)
     ]
     for name in names:
-        per = {p: [_per_mpt(r[p][name]) for r in rounds] for p in plots}
         summary[name] = {}
         for p in plots:
             runs = [r[p][name] for r in rounds]
-            ratio = [a / b for a, b in zip(per[p], per[plots[0]])]
-            summary[name][p] = {
-                "n_points": runs[0]["n_points"],
-                "seconds": [r["seconds"] for r in runs],
-                "s_per_million_points": float(np.median(per[p])),
-                "ratio_to_first": float(np.median(ratio)),
-                "tree_mb_max": max(r.get("tree_mb", 0.0) for r in runs),
-                "main_mb_max": max(r["main_mb"] for r in runs),
-                "worker_mb_max": max(r["worker_mb"] for r in runs),
-                "timings_s": runs[0].get("timings_s", {}),
-            }
-            print(
-                f"{name:9s} {Path(p).stem}: {runs[0]['n_points'] / 1e6:.1f} M points, "
-                f"{summary[name][p]['s_per_million_points']:.2f} s per million points (median), "
-                f"per round " + ", ".join(f"{x:.2f}" for x in per[p])
-                + f"; vs {Path(plots[0]).stem}: " + ", ".join(f"{x:.3f}" for x in ratio)
-                + f", median {summary[name][p]['ratio_to_first']:.3f} x; process tree peak "
-                f"{summary[name][p]['tree_mb_max']:.0f} MiB"
+            row: dict[str, Any] = {"n_points": runs[0]["n_points"]}
+            for key, label in (("seconds", "wall"), ("cpu_s", "CPU")):
+                per = [_per_mpt(r[p][name], key) for r in rounds]
+                ratio = [a / _per_mpt(r[plots[0]][name], key) for a, r in zip(per, rounds)]
+                row[key] = [r[key] for r in runs]
+                row[f"{key}_per_million_points"] = float(np.median(per))
+                row[f"{key}_ratio_to_first"] = float(np.median(ratio))
+                print(
+                    f"{name:9s} {Path(p).stem}: {runs[0]['n_points'] / 1e6:.1f} M points, {label} "
+                    f"{np.median(per):.2f} s per million points (median; per round "
+                    + ", ".join(f"{x:.2f}" for x in per)
+                    + f"); vs {Path(plots[0]).stem}: "
+                    + ", ".join(f"{x:.3f}" for x in ratio)
+                    + f", median {np.median(ratio):.3f} x"
+                )
+            row.update(
+                tree_mb_max=max(r.get("tree_mb", 0.0) for r in runs),
+                main_mb_max=max(r["main_mb"] for r in runs),
+                worker_mb_max=max(r["worker_mb"] for r in runs),
+                timings_s=runs[0].get("timings_s", {}),
             )
+            print(f"{name:9s} {Path(p).stem}: process tree peak {row['tree_mb_max']:.0f} MiB")
+            summary[name][p] = row
     return summary
 
 

@@ -11,6 +11,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from macif import fit_circle
 from macif.errors import InvalidInputError
+from macif.io import read_cloud
 from macif.simulate import (
     LABEL_BRANCH,
     LABEL_CLUTTER,
@@ -24,6 +25,7 @@ from macif.simulate import (
     with_branches,
     with_conifer_crown,
     write_plot,
+    write_plot_streamed,
 )
 
 SMALL = {"height_m": 3.0, "points_per_m2": 3000.0}
@@ -453,9 +455,6 @@ def test_plot_preset_conifer():
 
 def test_streamed_plot_is_the_written_plot(tmp_path):
     # the same points, labels, order and truth as write_plot(simulate_plot(...)), chunk by chunk
-    from macif.io import read_cloud
-    from macif.simulate.plots import write_plot_streamed
-
     kwargs = {"rng": 5, "size_m": (10.0, 8.0), "n_trees": 3, "crowns": False}
     whole = write_plot(simulate_plot(**kwargs), tmp_path / "whole.laz")
     streamed = write_plot_streamed(tmp_path / "streamed.laz", chunk_points=5000, **kwargs)

@@ -3,7 +3,8 @@
 ``simulate_stem`` makes one stem (taper, butt swell, lean, sweep, elliptical and ridged sections,
 occlusion, outliers, clutter, forks); ``add_branches`` adds branches as the paper's section 3.3
 does; ``with_conifer_crown`` puts a stem inside a whorled, needled conifer crown seen by TLS;
-``simulate_plot`` and ``write_plot`` make and write whole plots; ``paper_datasets`` builds the
+``simulate_plot`` and ``write_plot`` make and write whole plots (``write_plot_streamed`` writes
+one as it is made, for plots larger than memory); ``paper_datasets`` builds the
 evaluation datasets.
 """
 
@@ -12,7 +13,14 @@ from __future__ import annotations
 from .branches import BranchedStem, add_branches, with_branches
 from .conifer import with_conifer_crown
 from .datasets import KINDS, paper_datasets
-from .plots import LABEL_CROWN, LABEL_GROUND, SyntheticPlot, simulate_plot, write_plot
+from .plots import (
+    LABEL_CROWN,
+    LABEL_GROUND,
+    SyntheticPlot,
+    simulate_plot,
+    write_plot,
+    write_plot_streamed,
+)
 from .stems import (
     LABEL_BRANCH,
     LABEL_CLUTTER,
@@ -40,4 +48,5 @@ __all__ = [
     "with_branches",
     "with_conifer_crown",
     "write_plot",
+    "write_plot_streamed",
 ]
