@@ -78,6 +78,8 @@ _MAX_CELL_INDEX = 2**31 - 1
 ReadChunk = Callable[[int], FloatArray]
 #: Chunk results merged at once: bounds the memory of a pass run as a parallel map.
 _CHUNKS_PER_MERGE = 16
+#: Points of reduced chunks :class:`_LowestPerCell` keeps aside at least before merging them.
+_MIN_MERGE_POINTS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -172,13 +174,18 @@ class _LowestPerCell:
     chunk.
 
     Of equal heights in a cell the point added first wins, so chunks added in file order give
-    the same points, in the same order (by cell), however the cloud was cut.
+    the same points, in the same order (by cell), however the cloud was cut. Each chunk is
+    reduced when added and kept aside; the kept chunks are merged into the cells once they hold
+    as many points as the cells so far (one stable sort of the merged cells, then the chunks, in
+    the order added), so the work grows with the points, not with chunks x cells.
     """
 
     def __init__(self, size_m: float) -> None:
         self.size_m = size_m
         self._key = np.empty(0, dtype=np.int64)  # sorted, one per cell
         self._xyz = np.empty((0, 3))
+        self._pending: list[tuple[np.ndarray, FloatArray]] = []
+        self._n_pending = 0
 
     def add(self, xyz: FloatArray) -> None:
         """Merge points ``(n, 3)``, metres, that come after every point added so far."""
@@ -187,19 +194,25 @@ class _LowestPerCell:
         ix, iy = _cell_ij(xyz[:, :2], self.size_m)
         key = ix * 2**32 + iy  # sorts by column, then row
         first = _first_lowest(key, xyz[:, 2])
-        key, xyz = key[first], xyz[first]
-        at = np.searchsorted(self._key, key)
-        known = at < len(self._key)
-        known[known] = self._key[at[known]] == key[known]
-        lower = known.copy()
-        lower[known] = xyz[known, 2] < self._xyz[at[known], 2]  # a tie keeps the earlier point
-        self._xyz[at[lower]] = xyz[lower]
-        self._key = np.insert(self._key, at[~known], key[~known])
-        self._xyz = np.insert(self._xyz, at[~known], xyz[~known], axis=0)
+        self._pending.append((key[first], xyz[first]))
+        self._n_pending += len(first)
+        if self._n_pending >= max(len(self._key), _MIN_MERGE_POINTS):
+            self._merge()
+
+    def _merge(self) -> None:
+        """Fold the kept chunks into the cells (a tie keeps the earlier point)."""
+        if not self._pending:
+            return
+        key = np.concatenate([self._key, *(k for k, _ in self._pending)])
+        xyz = np.concatenate([self._xyz, *(p for _, p in self._pending)])
+        self._pending, self._n_pending = [], 0
+        first = _first_lowest(key, xyz[:, 2])
+        self._key, self._xyz = key[first], xyz[first]
 
     @property
     def points(self) -> FloatArray:
         """The lowest point of every occupied cell, ``(n_cells, 3)``, ordered by cell."""
+        self._merge()
         return self._xyz
 
 
