@@ -227,9 +227,9 @@ def _base_xy(result: PlotResult) -> dict[int, tuple[float, float]]:
     rows = rows[np.argsort(ids[rows], kind="stable")]  # the points of each tree together
     found, starts = np.unique(ids[rows], return_index=True)
     for t, sel in zip(found.tolist(), np.split(rows, starts[1:])):
-        xy = _points_base(
-            result.cloud.xyz[sel], result.height_above_ground_m[sel], result.config.breast_height_m
-        ) + result.cloud.offset[:2]
+        hag = result.height_above_ground_m[sel]
+        xy = _points_base(result.cloud.xyz[sel], hag, result.config.breast_height_m)
+        xy = xy + result.cloud.offset[:2]
         base[int(t)] = (float(xy[0]), float(xy[1]))
     return base
 
@@ -241,7 +241,7 @@ def _points_base(xyz: FloatArray, hag: FloatArray, breast_height_m: float) -> Fl
     return np.median(xyz[near, :2] if near.any() else xyz[:, :2], axis=0)
 
 
-class OutsideCoreError(Exception):
+class _OutsideCoreError(Exception):
     """A tree a tile did not fit: its stem stands outside the tile's core (another tile's)."""
 
 
@@ -251,9 +251,9 @@ def _core_tree_map(tile: Tile, offset: FloatArray, breast_height_m: float) -> Ca
     A task is :func:`macif.pipeline.measure_tree`'s arguments (stem points in the local frame
     at ``offset``, their heights, ...). A stem whose points at breast height
     (:func:`_points_base`) lie more than ``_FIT_MARGIN_M`` outside the core belongs to another
-    tile: it gets an :class:`OutsideCoreError` instead of a fit, which :func:`_core_only` drops
-    (its base, from the same points, is outside the core too). The buffer's trees are
-    segmented, as context for the core's, but not fitted.
+    tile: it gets an exception instead of a fit, and :func:`_core_only` drops it, its base (the
+    median of all its points at breast height, mostly these stem points) being outside the core
+    too. The buffer's trees are segmented, as context for the core's, but not fitted.
     """
     xmin, ymin, xmax, ymax = tile.core
     m = _FIT_MARGIN_M
@@ -265,7 +265,7 @@ def _core_tree_map(tile: Tile, offset: FloatArray, breast_height_m: float) -> Ca
             if xmin - m <= x < xmax + m and ymin - m <= y < ymax + m:
                 out.append(function(*task))
             else:
-                out.append(OutsideCoreError(f"tree {task[2]} stands outside {tile.name}'s core"))
+                out.append(_OutsideCoreError(f"tree {task[2]} stands outside {tile.name}'s core"))
         return out
 
     return tree_map
@@ -305,9 +305,9 @@ def process_tile(
     from its window of ``path``. Heights are measured above ``dtm`` (the plot's, in the file's
     local frame), else above the tile's own DTM. Only the trees standing within
     ``_FIT_MARGIN_M`` of the core are fitted (:func:`_core_tree_map`). A tile without trees
-    gives empty tables; any
-    other failure is returned in ``error``, never raised. With ``outdir``, the tile's
-    ``trees.csv`` and ``sections.csv`` go to ``outdir/tiles/<tile.name>/``.
+    gives empty tables; any other failure is returned in ``error``, never raised. With
+    ``outdir``, the tile's ``trees.csv`` and ``sections.csv`` go to
+    ``outdir/tiles/<tile.name>/``.
     """
     timings: dict[str, float] = {}
     empty = Table.from_rows([], columns=TREE_COLUMNS)

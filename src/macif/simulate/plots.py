@@ -2,7 +2,9 @@
 
 The plot is generated tree by tree in its own frame (origin at the south-west corner), the chunks
 are concatenated once and shifted in place to the file frame, so a 100 x 100 m plot of about 15
-million points needs roughly two copies of its coordinates in memory.
+million points needs roughly two copies of its coordinates in memory. :func:`write_plot_streamed`
+instead hands the chunks to a LAS/LAZ writer as they are made (the same points), so a 250 x 250 m
+plot of 100 million points needs only its ground points and a chunk in memory.
 """
 
 from __future__ import annotations
