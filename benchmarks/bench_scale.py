@@ -298,8 +298,8 @@ def _cost_per_point(rounds: list[dict[str, dict[str, dict]]], plots: list[str]) 
     (median of the rounds), their ratio to the first plot's (per round, the runs taking turns,
     and median), peak memory."""
     summary: dict[str, dict] = {}
-    names = [
-        n for n in rounds[0][plots[0]] if all("seconds" in r[p][n] for r in rounds for p in plots)
+    names = [  # macif's runs (3DFin's have no point count)
+        n for n in rounds[0][plots[0]] if all("cpu_s" in r[p][n] for r in rounds for p in plots)
     ]
     for name in names:
         summary[name] = {}
