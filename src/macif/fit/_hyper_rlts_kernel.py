@@ -24,7 +24,8 @@ import math
 import numpy as np
 from numba import njit
 
-from .._jit import JIT, circumcircle_compiled, hyper_points, shell_sort, sum4
+from .._geometry_kernel import triple_circles
+from .._jit import JIT, hyper_points, shell_sort, sum4
 from ..robust import MAD_NORMAL_SCALE
 
 
@@ -376,8 +377,7 @@ def fit_triples(pts, limit, keep, idx, n_need, n_runs, h, trimmed, r_max, n_keep
 
     ``pts`` (n, 2): the points, metres; ``keep``: the indices the LTS search sees (empty: all);
     ``idx`` (k, 3): point triples (indices into the kept points); the first ``n_need``
-    non-degenerate ones are the candidates (repeated indices and collinear triples are skipped,
-    as :func:`macif._geometry_kernel.triple_circles` does). Returns ``(out, ox, oy, status)``:
+    non-degenerate ones (:func:`macif._geometry_kernel.triple_circles`) are the candidates. Returns ``(out, ox, oy, status)``:
     :func:`fit_seeds`' array, the centroid the fit is relative to, and 0 (done), 1 (a
     coordinate is not finite or beyond ``limit``: nothing computed) or 2 (fewer than
     ``n_need`` good triples: nothing computed).
@@ -386,22 +386,10 @@ def fit_triples(pts, limit, keep, idx, n_need, n_runs, h, trimmed, r_max, n_keep
     if not ok:
         return np.empty((0, 10)), ox, oy, 1
     x, y = (x_all[keep], y_all[keep]) if len(keep) else (x_all, y_all)
-    seeds = np.empty((n_need, 3))
-    n_found = 0
-    for i in range(idx.shape[0]):
-        if n_found == n_need:
-            break
-        i1, i2, i3 = idx[i, 0], idx[i, 1], idx[i, 2]
-        if i1 in (i2, i3) or i2 == i3:
-            continue
-        a, b, r, good = circumcircle_compiled(x[i1], y[i1], x[i2], y[i2], x[i3], y[i3])
-        if good:
-            seeds[n_found, 0] = a
-            seeds[n_found, 1] = b
-            seeds[n_found, 2] = r
-            n_found += 1
-    if n_found < n_need:
+    circles = triple_circles(x, y, idx)
+    if circles.shape[0] < n_need:
         return np.empty((0, 10)), ox, oy, 2
+    seeds = circles[:n_need]
     out = fit_seeds(x_all, y_all, x, y, seeds, n_runs, h, trimmed, r_max, n_keep, rank_points,
                     cutoff)
     return out, ox, oy, 0
