@@ -22,7 +22,9 @@ from macif.pipeline import PlotConfig
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
 #: Runs ``macif`` (argv[2:]) with the plot's processing replaced by two 60 s tasks in the
-#: workers; writes the workers' pids to argv[1] once they are busy.
+#: workers; writes the workers' pids to argv[1] once they are busy. The kernels are compiled
+#: first, so a fresh install's one-off compile (its own lines, tens of seconds in the workers
+#: when the cache is partial) is not what the test times.
 _BUSY_WORKERS = """
 import json, pathlib, sys, time
 import macif.pipeline
@@ -33,6 +35,8 @@ def busy(path, *, tree_map, **kwargs):
     started.write_text(json.dumps([p.pid for p in tree_map._pool._processes.values()]))
     [f.result() for f in futures]
 macif.pipeline.process_plot = busy
+from macif.batch import warm_up_worker  # after the patch: batch takes process_plot at import
+warm_up_worker(macif.pipeline.PlotConfig())  # every kernel compiled and cached before the run
 from macif.cli import main
 main(sys.argv[2:])
 """
