@@ -24,11 +24,11 @@ linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="re
 #: Runs ``macif`` (argv[2:]) with the plot's processing replaced by two 60 s tasks in the
 #: workers; writes the workers' pids to argv[1] once they are busy. The kernels are compiled
 #: first, so a fresh install's one-off compile (its own lines, tens of seconds in the workers
-#: when the cache is partial) is not what the test times. Ctrl-C is made to raise as in a
-#: terminal: a test run started with nohup or ``&`` passes SIGINT ignored to its children.
+#: when the cache is partial) is not what the test times. Ctrl-C raises as in a terminal,
+#: whatever SIGINT disposition the test run inherited (``nohup ... &`` leaves it ignored).
 _BUSY_WORKERS = """
 import json, pathlib, signal, sys, time
-signal.signal(signal.SIGINT, signal.default_int_handler)  # a terminal's job, even under nohup
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal's foreground job
 import macif.pipeline
 started = pathlib.Path(sys.argv[1])
 def busy(path, *, tree_map, **kwargs):
