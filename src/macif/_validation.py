@@ -24,6 +24,15 @@ def check_points(points: Any, *, n_columns: int, name: str = "points") -> FloatA
 
     Raises :class:`~macif.errors.InvalidInputError` on a wrong shape or non-finite values.
     """
+    array = _converted(points, n_columns, name)
+    if not np.isfinite(array).all():
+        _refuse_non_finite(array, name)
+    return array
+
+
+def _converted(points: Any, n_columns: int, name: str) -> FloatArray:
+    """``points`` as a new C-contiguous float64 array of shape ``(n, n_columns)`` (not yet
+    checked for finiteness)."""
     try:
         array = np.array(points, dtype=np.float64, copy=True, order="C")
     except (TypeError, ValueError) as exc:
@@ -35,13 +44,15 @@ def check_points(points: Any, *, n_columns: int, name: str = "points") -> FloatA
         raise InvalidInputError(
             f"{name} must have shape (n_points, {n_columns}), got {array.shape}"
         )
-    if not np.isfinite(array).all():
-        n_bad = int((~np.isfinite(array)).any(axis=1).sum())
-        raise InvalidInputError(
-            f"{name} holds {n_bad} point(s) with NaN or infinite coordinates; "
-            "remove them before fitting"
-        )
     return array
+
+
+def _refuse_non_finite(array: FloatArray, name: str) -> None:
+    n_bad = int((~np.isfinite(array)).any(axis=1).sum())
+    raise InvalidInputError(
+        f"{name} holds {n_bad} point(s) with NaN or infinite coordinates; "
+        "remove them before fitting"
+    )
 
 
 def check_bounded(points: FloatArray, *, name: str = "points",
@@ -88,8 +99,17 @@ the fits handle without overflow; subtract a local origin (e.g. the minimum) fir
 
 def check_xy(xy: Any, *, name: str = "xy") -> FloatArray:
     """Planar points, shape ``(n, 2)``, metres, finite and within :data:`MAX_COORDINATE_M`: a
-    float64 copy."""
-    return check_bounded(check_points(xy, n_columns=2, name=name), name=name)
+    float64 copy.
+
+    One pass over the points when they are fine: their largest magnitude is NaN or infinite
+    exactly when some coordinate is, and the finiteness check (and its message) comes first.
+    """
+    array = _converted(xy, 2, name)
+    if not (float(np.abs(array).max()) if array.size else 0.0) <= MAX_COORDINATE_M:
+        if not np.isfinite(array).all():
+            _refuse_non_finite(array, name)
+        check_bounded(array, name=name)
+    return array
 
 
 def check_xyz(xyz: Any, *, name: str = "xyz") -> FloatArray:

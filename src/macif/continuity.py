@@ -443,9 +443,11 @@ class _Chain:
         span = np.abs(zs - zs[-1]) <= self.params.prediction_span_m
         z_span, c_span = zs[span], cs[span]
         slope = np.zeros(3)
-        if len(z_span) >= 2 and np.ptp(z_span) > 0:  # as _line, for the three columns at once
-            dz = z_span - z_span.mean()
-            slope = dz @ (c_span - c_span.mean(axis=0)) / (dz @ dz)
+        n_span = len(z_span)
+        if n_span >= 2 and z_span.max() > z_span.min():  # as _line, for the three columns at once
+            # the means as numpy's mean computes them (sum / count), without its overhead
+            dz = z_span - np.add.reduce(z_span) / n_span
+            slope = dz @ (c_span - np.add.reduce(c_span, axis=0) / n_span) / (dz @ dz)
             if self.params.max_radius_slope is not None:
                 bound = self.params.max_radius_slope
                 slope[2] = min(max(slope[2], -bound), bound)

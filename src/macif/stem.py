@@ -32,7 +32,7 @@ from .continuity import MacifParams, correct_sections
 from .errors import InvalidInputError
 from .fit import CircleFit, canonical_method, fit_circle
 from .fit.hyper_rlts import fit_circle_hyper_rlts
-from .fit.quality import section_quality
+from .fit.quality import checked_section_quality, section_quality
 from .isolation import ISOLATE_CHOICES, MIN_RIM_CONTRAST, StemIsolation, isolate_stem, rim_contrast
 from .robust import robust_line
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M, SECTION_THICKNESS_M, section_grid
@@ -141,8 +141,9 @@ def _rotation_to_z(direction: FloatArray) -> FloatArray:
 
 
 def _section_rng(entropy: int, stream: int, key: int) -> np.random.Generator:
-    return np.random.default_rng(
-        np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET))
+    # what np.random.default_rng(seed_sequence) builds, without its argument dispatch (~5 us)
+    return np.random.Generator(
+        np.random.PCG64(np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET)))
     )
 
 
@@ -838,12 +839,13 @@ def _initial_fits(
     mparams = s.mparams
     initial: list[CircleFit] = []
     for xy, key in zip(sections_xy, keys):
-        rng = _section_rng(s.seed, _STREAM_INITIAL, int(key))
         if len(xy) < mparams.min_points:
             initial.append(
                 CircleFit.failure(s.method, len(xy), f"fewer than {mparams.min_points} points")
             )
-        elif s.method == "macif":
+            continue
+        rng = _section_rng(s.seed, _STREAM_INITIAL, int(key))
+        if s.method == "macif":
             initial.append(
                 fit_circle_hyper_rlts(
                     xy,
@@ -876,7 +878,7 @@ def _corrected(
     (:func:`macif.continuity.correct_sections`), or a baseline's circles as they are."""
     if s.method == "macif":
         coverage = np.array([
-            section_quality(xy, *c)["arc_coverage"] if ok else np.nan
+            checked_section_quality(xy, *c)["arc_coverage"] if ok else np.nan
             for xy, c, ok in zip(sections_xy, init, init_ok)
         ])  # fmt: skip
         rngs = _LazySectionRngs(s.seed, _STREAM_MC, keys)
@@ -901,13 +903,15 @@ def _section_quality(
     quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
                "arc_coverage": np.full(n_sec, np.nan), "rim_contrast": np.full(n_sec, np.nan)}  # fmt: skip
     rmse = np.full(n_sec, np.nan)
-    for i, (xy, c) in enumerate(zip(sections_xy, final)):
-        if np.isfinite(c).all() and len(xy):
-            for k, v in section_quality(xy, *c).items():
+    for i in np.flatnonzero(np.isfinite(final).all(axis=1)):
+        xy, (x, y, r) = sections_xy[i], final[i].tolist()
+        if len(xy):
+            for k, v in checked_section_quality(xy, x, y, r).items():
                 quality[k][i] = v
-            quality["rim_contrast"][i] = rim_contrast(xy, *c)
-            resid2 = np.sort((np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - c[2]) ** 2)
-            rmse[i] = math.sqrt(resid2[: max(1, math.ceil(h_frac * len(xy)))].mean())
+            quality["rim_contrast"][i] = rim_contrast(xy, x, y, r)
+            resid2 = np.sort((np.hypot(xy[:, 0] - x, xy[:, 1] - y) - r) ** 2)
+            n_best = max(1, math.ceil(h_frac * len(xy)))
+            rmse[i] = math.sqrt(np.add.reduce(resid2[:n_best]) / n_best)  # the mean, less overhead
     return quality, rmse
 
 

@@ -21,6 +21,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from .._typing import FloatArray
 from .._validation import check_xy
 
 #: FSCT's circumferential completeness index: 80 sectors of 4.5 degrees ...
@@ -82,9 +83,26 @@ def section_quality(
     >>> q["sector_occupancy_pct"], q["inner_points"], round(q["arc_coverage"], 3)
     (56.25, 0.0, 0.533)
     """
+    return checked_section_quality(
+        check_xy(xy), x_m, y_m, radius_m, n_sectors=n_sectors, width_m=width_m, times_r=times_r
+    )
+
+
+def checked_section_quality(
+    pts: FloatArray,
+    x_m: float,
+    y_m: float,
+    radius_m: float,
+    *,
+    n_sectors: int = 16,
+    width_m: float = 0.02,
+    times_r: float = 0.5,
+) -> dict[str, float]:
+    """:func:`section_quality` of points macif already checked: a float64 array of shape
+    ``(n_points, 2)``, finite, metres (e.g. a section's points inside a stem fit), not
+    validated again; the other parameters and the result are :func:`section_quality`'s."""
     from ._quality_kernel import quality_values
 
-    pts = check_xy(xy)
     if not (math.isfinite(radius_m) and radius_m > 0 and math.isfinite(x_m) and math.isfinite(y_m)):
         nan = math.nan
         return {"sector_occupancy_pct": nan, "inner_points": nan, "arc_coverage": nan}
@@ -106,4 +124,4 @@ def section_quality(
     return {"sector_occupancy_pct": occupancy, "inner_points": inner, "arc_coverage": coverage}
 
 
-__all__ = ["CCI_BAND", "CCI_SECTORS", "section_quality"]
+__all__ = ["CCI_BAND", "CCI_SECTORS", "checked_section_quality", "section_quality"]
