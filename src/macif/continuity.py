@@ -287,6 +287,10 @@ class Correction:
         circle; NaN inside the reference group, for failed and for empty sections.
     reference : tuple of int
         Indices of the reference window's sections.
+    quality : tuple of (dict or None)
+        Per section, the :func:`~macif.fit.quality.section_quality` values of its final circle
+        when the coverage guard computed them (accepted and corrected sections), else None; so
+        a caller needs not compute them again.
     """
 
     x_m: FloatArray
@@ -295,6 +299,7 @@ class Correction:
     status: np.ndarray
     iou_ref: FloatArray
     reference: tuple[int, ...]
+    quality: tuple[dict[str, float] | None, ...] = ()
 
 
 def _line(z: FloatArray, v: FloatArray) -> tuple[float, float]:
@@ -467,17 +472,18 @@ def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:
 
 def _plausible(
     xy: FloatArray, circle: Sequence[float], predicted: Sequence[float], params: MacifParams
-) -> bool:
-    """The taper and coverage guards (always True without them)."""
+) -> tuple[bool, dict[str, float] | None]:
+    """The taper and coverage guards (always passed without them): whether the circle passes,
+    and its :func:`~macif.fit.quality.section_quality` values if the coverage guard computed
+    them (None otherwise)."""
     if "taper" in params.guards:
         tol = max(params.radius_tolerance * predicted[2], params.radius_tolerance_m)
         if abs(circle[2] - predicted[2]) > tol:
-            return False
+            return False, None
     if "coverage" in params.guards:
-        cov = section_quality(xy, circle[0], circle[1], circle[2])["arc_coverage"]
-        if not cov >= params.min_arc_coverage:
-            return False
-    return True
+        quality = section_quality(xy, circle[0], circle[1], circle[2])
+        return bool(quality["arc_coverage"] >= params.min_arc_coverage), quality
+    return True, None
 
 
 def _monte_carlo(
@@ -486,8 +492,9 @@ def _monte_carlo(
     predicted: Sequence[float],
     rng: np.random.Generator,
     params: MacifParams,
-) -> tuple[float, float, float] | None:
-    """The paper's Monte Carlo cropping for one section; None when no candidate is usable.
+) -> tuple[tuple[float, float, float], dict[str, float] | None] | None:
+    """The paper's Monte Carlo cropping for one section: the circle and its quality values (see
+    :func:`_plausible`); None when no candidate is usable.
 
     Candidates are the HyperRLTS refits of the crops; the ``top_k`` lowest-MSE ones are ranked by
     IoU (against the prediction with the ``"prediction"`` guard, else the last reference circle).
@@ -519,8 +526,9 @@ def _monte_carlo(
     ranked = sorted(cands[: params.top_k], key=lambda c: -_iou(target, c[1:]))
     for cand in ranked:
         circle = _refine(xy, cand[1:], params) if params.refine else cand[1:]
-        if _plausible(xy, circle, predicted, params):
-            return circle[0], circle[1], circle[2]
+        passed, quality = _plausible(xy, circle, predicted, params)
+        if passed:
+            return (circle[0], circle[1], circle[2]), quality
     return None
 
 
@@ -606,13 +614,14 @@ def correct_sections(
         ref = reference_window(z_m, init, eligible, params) or ref
     if not ref:
         logger.info("no section is eligible for a reference group: nothing to correct from")
-        return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ())
+        return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, (), (None,) * n)
     ref_idx = np.array(ref)
     repaired, changed = repair_reference(z_m[ref_idx], init[ref_idx], rz_cutoff=params.rz_cutoff)
     if params.refine:
         repaired = np.array([_refine(sections_xy[i], c, params) for i, c in zip(ref, repaired)])
     out[ref_idx] = repaired
     status[ref_idx] = np.where(changed, "corrected", "reference")
+    quality: list[dict[str, float] | None] = [None] * n
     for direction in (1, -1):
         chain = _Chain(z_m[ref_idx][::direction], repaired[::direction], params)
         j = (ref[-1] + 1) if direction == 1 else (ref[0] - 1)
@@ -629,11 +638,14 @@ def correct_sections(
                         c = _refine(xy, c, params)
                     iou_ref[j] = _iou(last, c)
                     iou = _iou(predicted, c) if "prediction" in params.guards else iou_ref[j]
-                    if iou >= params.iou_threshold and _plausible(xy, c, predicted, params):
-                        circle = c
-                        status[j] = "accepted"
+                    if iou >= params.iou_threshold:
+                        passed, quality[j] = _plausible(xy, c, predicted, params)
+                        if passed:
+                            circle = c
+                            status[j] = "accepted"
                 if circle is None:
-                    circle = _monte_carlo(xy, last, predicted, rngs[j], params)
+                    found = _monte_carlo(xy, last, predicted, rngs[j], params)
+                    circle, quality[j] = found if found is not None else (None, None)
                     status[j] = "corrected"
                 if circle is None:
                     out[j] = predicted if "prediction" in params.guards else last
@@ -644,7 +656,7 @@ def correct_sections(
                     out[j] = circle
                     chain.append(float(z_m[j]), circle)
             j += direction
-    return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ref)
+    return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ref, tuple(quality))
 
 
 __all__ = [

@@ -726,8 +726,8 @@ def fit_stem(
     )
     init_ok = np.isfinite(init).all(axis=1) & (init[:, 2] > 0)
     init[~init_ok] = np.nan
-    final, status, iou_ref = _corrected(sections_xy, centers, keys, initial, init, init_ok, s)
-    quality, rmse = _section_quality(sections_xy, final, s.mparams.h_frac)
+    final, status, iou_ref, known = _corrected(sections_xy, centers, keys, initial, init, init_ok, s)
+    quality, rmse = _section_quality(sections_xy, final, s.mparams.h_frac, known)
 
     # back to the input frame (and the file frame for a PointCloud)
     fx, fy = _to_input_frame(final[:, :2], centers, axis, offset)
@@ -873,8 +873,9 @@ def _corrected(
     init: FloatArray,
     init_ok: np.ndarray,
     s: _StemSettings,
-) -> tuple[FloatArray, np.ndarray, FloatArray]:
-    """Final circles ``(n, 3)``, section statuses and IoU with the reference: MACiF's correction
+) -> tuple[FloatArray, np.ndarray, FloatArray, Sequence[dict[str, float] | None]]:
+    """Final circles ``(n, 3)``, section statuses, IoU with the reference and the quality values
+    of the final circles already known (None where not): MACiF's correction
     (:func:`macif.continuity.correct_sections`), or a baseline's circles as they are."""
     if s.method == "macif":
         coverage = np.array([
@@ -886,19 +887,23 @@ def _corrected(
             sections_xy, centers, initial, arc_coverage=coverage, rngs=rngs, params=s.mparams
         )
         final = np.c_[corr.x_m, corr.y_m, corr.radius_m]
-        return final, corr.status.astype(object), corr.iou_ref
+        return final, corr.status.astype(object), corr.iou_ref, corr.quality
     n_pts = np.array([len(xy) for xy in sections_xy])
     status = np.where(
         n_pts < s.mparams.min_points, "empty", np.where(init_ok, "fitted", "failed")
     ).astype(object)
-    return init.copy(), status, np.full(len(centers), np.nan)
+    return init.copy(), status, np.full(len(centers), np.nan), (None,) * len(centers)
 
 
 def _section_quality(
-    sections_xy: list[FloatArray], final: FloatArray, h_frac: float
+    sections_xy: list[FloatArray],
+    final: FloatArray,
+    h_frac: float,
+    known: Sequence[dict[str, float] | None],
 ) -> tuple[dict[str, FloatArray], FloatArray]:
-    """The quality columns of the section table (NaN where a section has no circle) and the
-    RMSE of the ``h_frac`` best-fitting points of each section, metres."""
+    """The quality columns of the section table (NaN where a section has no circle; ``known``
+    holds the section_quality values already computed, or None) and the RMSE of the ``h_frac``
+    best-fitting points of each section, metres."""
     n_sec = len(final)
     quality = {"sector_occupancy_pct": np.full(n_sec, np.nan), "inner_points": np.full(n_sec, np.nan),
                "arc_coverage": np.full(n_sec, np.nan), "rim_contrast": np.full(n_sec, np.nan)}  # fmt: skip
@@ -906,7 +911,10 @@ def _section_quality(
     for i in np.flatnonzero(np.isfinite(final).all(axis=1)):
         xy, (x, y, r) = sections_xy[i], final[i].tolist()
         if len(xy):
-            for k, v in checked_section_quality(xy, x, y, r).items():
+            values = known[i]
+            if values is None:
+                values = checked_section_quality(xy, x, y, r)
+            for k, v in values.items():
                 quality[k][i] = v
             quality["rim_contrast"][i] = rim_contrast(xy, x, y, r)
             resid2 = np.sort((np.hypot(xy[:, 0] - x, xy[:, 1] - y) - r) ** 2)
