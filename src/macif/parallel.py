@@ -38,7 +38,10 @@ class ProcessMap:
     ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). With
     ``caller_works``, the calling process is one of the ``workers``: the pool has one process
     fewer, and during a map the caller takes back the smallest tasks no worker has started and
-    runs them itself (it would only wait otherwise). Starts nest: the last matching
+    runs them itself (it would only wait otherwise); it then also runs ``warm_up``, in a thread
+    started by :meth:`start`, so its own first task does not pay for the imports and kernels
+    either (the thread mostly waits on the disk and in compiled code, beside the caller's work
+    before the map, e.g. reading the cloud and filtering the ground). Starts nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
     its own.
@@ -68,12 +71,18 @@ class ProcessMap:
         self.worker_peak_memory_mb: float | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._starts = 0
+        self._caller_warm_up: threading.Thread | None = None
 
     def start(self) -> None:
         """Launch the worker processes, unless started already (no-op with one worker)."""
         self._starts += 1
         if self._pool is None and self.workers > 1:
             self._pool = self._new_pool()
+            if self.caller_works and self.warm_up is not None:
+                self._caller_warm_up = threading.Thread(
+                    target=_warm_up_quietly, args=(self.warm_up,), name="macif-warm-up", daemon=True
+                )
+                self._caller_warm_up.start()
 
     def close(self) -> None:
         """End one :meth:`start`; the last shuts the workers down (waiting for their work)."""
@@ -157,6 +166,9 @@ class ProcessMap:
         # last worker does not start a big tree when the others are done
         order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
         futures = {pool.submit(_with_peak_memory, function, *tasks[i]): i for i in order}
+        if self._caller_warm_up is not None:
+            self._caller_warm_up.join()
+            self._caller_warm_up = None
         here = self._work_here(function, tasks, futures, results) if self.caller_works else 0
         for done, future in enumerate(as_completed(futures), here + 1):
             results[futures[future]], memory_mb = future.result()
@@ -185,6 +197,15 @@ class ProcessMap:
             if self.progress:
                 self.progress(done, len(tasks))
         return done
+
+
+def _warm_up_quietly(warm_up: Callable[[], None]) -> None:
+    """Run ``warm_up``; a failure is logged, not raised (the work it prepares for then pays for
+    its imports itself, or reports the real error)."""
+    try:
+        warm_up()
+    except Exception as exc:
+        logger.warning("warm-up failed: %s: %s", type(exc).__name__, exc)
 
 
 def _terminate(pool: ProcessPoolExecutor) -> None:
