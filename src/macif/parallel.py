@@ -30,6 +30,28 @@ def serial_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -
     return [function(*task) for task in tasks]
 
 
+def cpu_threads() -> int:
+    """Threads this process may run numeric work on: ``OMP_NUM_THREADS`` when set (1 in macif's
+    pool workers, whose pool already uses every core), else the cores it may run on."""
+    value = os.environ.get("OMP_NUM_THREADS", "")
+    if value.isdigit() and int(value) > 0:
+        return int(value)
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+
+
+def thread_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
+    """``function(*task)`` for every task on :func:`cpu_threads` threads, results in task
+    order: for work that releases the GIL (numpy on large arrays, nogil kernels)."""
+    threads = min(cpu_threads(), len(tasks))
+    if threads <= 1:
+        return serial_map(function, tasks)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads, thread_name_prefix="macif") as pool:
+        return list(pool.map(lambda task: function(*task), tasks))
+
+
 class ProcessMap:
     """``function(*task)`` over a local pool of ``workers`` processes, results in task order.
 

@@ -41,7 +41,7 @@ from .._typing import FloatArray
 from .._validation import check_positive, check_xy, check_xyz
 from ..errors import InvalidInputError, NoTreesFoundError
 from ..io import read_bounds, read_xyz_chunk, reads_in_chunks
-from ..parallel import serial_map
+from ..parallel import serial_map, thread_map
 
 logger = logging.getLogger(__name__)
 
@@ -86,6 +86,8 @@ _MAX_CELL_INDEX = 2**31 - 1
 ReadChunk = Callable[[int], FloatArray]
 #: Chunk results merged at once: bounds the memory of a pass run as a parallel map.
 _CHUNKS_PER_MERGE = 16
+#: Points per chunk of a cloud in memory (:func:`ground_dtm`), whose chunks run on threads.
+THREAD_CHUNK_POINTS = 250_000
 #: Points of reduced chunks :class:`_LowestPerCell` keeps aside at least before merging them.
 _MIN_MERGE_POINTS = 1_000_000
 
@@ -442,9 +444,10 @@ def ground_dtm(xyz: npt.ArrayLike, **csf_options: Any) -> Dtm:
         When the cloud has no ground (for example a single stem cut above the ground).
     """
     xyz = check_xyz(xyz)
-    n_chunks = max(1, -(-len(xyz) // CHUNK_POINTS))
+    size = THREAD_CHUNK_POINTS  # the DTM does not depend on the chunks: threads share them
+    n_chunks = max(1, -(-len(xyz) // size))
     return _ground_dtm(
-        lambda k: xyz[k * CHUNK_POINTS : (k + 1) * CHUNK_POINTS], n_chunks, **csf_options
+        lambda k: xyz[k * size : (k + 1) * size], n_chunks, task_map=thread_map, **csf_options
     )
 
 

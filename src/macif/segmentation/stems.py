@@ -38,6 +38,7 @@ from .._validation import check_in_range, check_per_point, check_positive, check
 from ..errors import InvalidInputError, NoTreesFoundError
 from ..fit import fit_circle
 from ..isolation import isolate_stem
+from ..parallel import cpu_threads, thread_map
 from ..robust import MAD_NORMAL_SCALE
 
 logger = logging.getLogger(__name__)
@@ -58,6 +59,8 @@ VOXEL_RANGE_M = (0.03, 0.06)
 #: Neighbourhood of the verticality PCA: radius (m, at least, or 3 voxels) and neighbours.
 PCA_RADIUS_MIN_M = 0.1
 PCA_NEIGHBOURS = 24
+#: Points per block of the verticality's covariances (blocks run on threads; memory bound).
+VERTICALITY_BLOCK = 16_384
 #: Half height of the slab around 1.3 m whose points are circle-fitted, metres.
 SLAB_HALF_M = 0.3
 #: Largest plausible stem radius, metres; a circle fit larger than this is a shrub or a wall.
@@ -157,7 +160,7 @@ def _median_spacing(points: FloatArray) -> float:
     sample = np.unique(
         np.linspace(0, len(points) - 1, min(len(points), N_SPACING_SAMPLE)).astype(int)
     )
-    distance, _ = cKDTree(points).query(points[sample], k=2)
+    distance, _ = cKDTree(points).query(points[sample], k=2, workers=cpu_threads())
     nearest = distance[:, 1]
     positive = nearest[nearest > 0]
     return float(np.median(positive)) if len(positive) else 0.0
@@ -224,17 +227,32 @@ def _verticality(points: FloatArray, radius_m: float) -> FloatArray:
     """``1 - |n_z|`` of every point, ``n`` the smallest-variance direction of its neighbours.
 
     Neighbourhoods are the ``PCA_NEIGHBOURS`` nearest points within ``radius_m``; points with
-    fewer than 5 neighbours get 0.
+    fewer than 5 neighbours get 0. Blocks of ``VERTICALITY_BLOCK`` points run on threads.
     """
     k = min(PCA_NEIGHBOURS, len(points))
-    distance, index = cKDTree(points).query(points, k=k, distance_upper_bound=radius_m)
+    distance, index = cKDTree(points).query(
+        points, k=k, distance_upper_bound=radius_m, workers=cpu_threads()
+    )
+    blocks = [
+        (points, distance[i : i + VERTICALITY_BLOCK], index[i : i + VERTICALITY_BLOCK], i)
+        for i in range(0, len(points), VERTICALITY_BLOCK)
+    ]
+    return np.concatenate(thread_map(_block_verticality, blocks)) if blocks else np.zeros(0)
+
+
+def _block_verticality(
+    points: FloatArray, distance: FloatArray, index: np.ndarray, first: int
+) -> FloatArray:
+    """:func:`_verticality` of the points ``first, first + 1, ...`` whose neighbours' distances
+    and indices (``cKDTree.query``, ``inf`` and ``len(points)`` past the radius) are given."""
     valid = np.isfinite(distance)
     index = np.where(valid, index, 0)
     weight = valid.astype(np.float64)
     n_valid = weight.sum(axis=1)
-    neighbours = points[index] - points[:, None, :]  # local coordinates: no cancellation
+    centre = points[first : first + len(index)]
+    neighbours = points[index] - centre[:, None, :]  # local coordinates: no cancellation
     mean = np.einsum("nk,nkd->nd", weight, neighbours) / n_valid[:, None]
-    covariance = np.empty((len(points), 3, 3))
+    covariance = np.empty((len(index), 3, 3))
     for i in range(3):
         for j in range(i, 3):
             moment = (weight * neighbours[:, :, i] * neighbours[:, :, j]).sum(axis=1)
