@@ -242,3 +242,29 @@ def test_usage_errors_are_one_line_and_no_command_shows_the_help():
     assert wrong.exit_code == 2 and _lines(wrong) == ["macif: error: No such option '--no-such-option'."]
     bare = CliRunner().invoke(cli, [])
     assert bare.output.startswith("Usage: ") and "Commands:" in bare.output
+
+
+@pytest.mark.parametrize(
+    ("args", "code", "stream", "text"),
+    [
+        (["--version"], 0, "stdout", "macif, version"),
+        (["run", "--bogus"], 2, "stderr", "macif: error: No such option '--bogus'"),
+        (["stem", "/no/such/cloud.laz"], 2, "stderr", "macif: error: file not found"),
+    ],
+)
+def test_console_script_ends_with_the_commands_code_and_flushed_output(args, code, stream, text):
+    """The console script's fast exit (os._exit) keeps the exit code and every line written."""
+    import subprocess
+    import sys
+
+    import macif
+
+    src = str(Path(macif.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    script = "import sys; from macif.cli import console_main; sys.argv[0] = 'macif'; console_main()"
+    done = subprocess.run(
+        [sys.executable, "-c", script, *args], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == code
+    assert text in getattr(done, stream)
+    assert "Traceback" not in done.stderr

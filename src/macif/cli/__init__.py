@@ -6,8 +6,12 @@ Each subcommand lives in its own module of this package and is loaded only when 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import logging
+import os
 import signal
+import sys
 from typing import Any
 
 import click
@@ -72,3 +76,26 @@ def main(argv: list[str] | None = None) -> Any:
     finally:  # the command has ended, its outputs complete: a Ctrl-C during teardown changes
         # nothing, and would only print a traceback from an exit handler
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def console_main() -> None:
+    """Entry point of the ``macif`` console script: :func:`main`, then the process ends at once.
+
+    The command's outputs are complete and closed by then (written under temporary names and
+    renamed), its workers shut down; tearing the interpreter down module by module (numba,
+    scipy, matplotlib) would add 0.2-0.3 s to every run for nothing. An unexpected exception
+    still ends the normal way, with its traceback.
+    """
+    try:
+        main()
+        code: int | str | None = 0
+    except SystemExit as exc:
+        code = exc.code
+    if isinstance(code, str):  # as Python does for sys.exit("message")
+        print(code, file=sys.stderr)
+        code = 1
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # closed, or a broken pipe: nothing to do
+            stream.flush()
+    os._exit(code or 0)
