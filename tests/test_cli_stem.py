@@ -102,12 +102,19 @@ def test_failed_stem_prints_no_profile_it_cannot_know(tmp_path):
 
 
 def test_first_run_says_it_compiles_the_kernels(stem_file, monkeypatch, tmp_path):
-    # a package folder without a numba cache index: the command says it compiles, once
+    # a package folder whose kernel has no current numba cache index: the command says it
+    # compiles; once the index is there it says nothing; a newer kernel source (an upgrade
+    # over an old cache) makes it say so again
+    import os
+    import sys
+
     import macif
 
     fake = tmp_path / "macif"
     (fake / "__pycache__").mkdir(parents=True)
     (fake / "__init__.py").write_text("")
+    kernel = fake / "_demo_kernel.py"
+    kernel.write_text("from numba import njit\n\n\n@njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
     monkeypatch.setattr(macif, "__file__", str(fake / "__init__.py"))
     calls = []
     monkeypatch.setattr("macif.batch.warm_up_worker", lambda config: calls.append(config))
@@ -116,6 +123,12 @@ def test_first_run_says_it_compiles_the_kernels(stem_file, monkeypatch, tmp_path
     assert out.exit_code == 0, out.output
     assert "compiling its kernels once" in out.output and "kernels ready in" in out.output
     assert len(calls) == 1
-    (fake / "__pycache__" / "_hyper_rlts_kernel.lts_search-1.py311.nbi").write_bytes(b"")
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}"
+    index = fake / "__pycache__" / f"_demo_kernel.twice-4.{tag}.nbi"
+    index.write_bytes(b"")
     again = CliRunner().invoke(cli, ["stem", str(path)])
     assert "compiling" not in again.output and len(calls) == 1
+    stamp = index.stat().st_mtime
+    os.utime(kernel, (stamp + 10, stamp + 10))
+    upgraded = CliRunner().invoke(cli, ["stem", str(path)])
+    assert "compiling its kernels once" in upgraded.output and len(calls) == 2

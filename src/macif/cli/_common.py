@@ -58,17 +58,37 @@ def friendly_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def prepare_kernels() -> None:
-    """Compile macif's numba kernels now, with one line that says so, when this install has not
-    compiled them yet (no cache index in the package's ``__pycache__`` folders): the first run
-    after installing then says why it waits instead of sitting at 0 %. Later runs load the cache
-    and print nothing."""
-    import time
+def kernel_cache_is_current() -> bool:
+    """Whether numba's cache holds every compiled function of macif's kernel modules
+    (``_*kernel.py``), written after its source: one index file per function, named by module,
+    function, first line and Python version, in the module's ``__pycache__``. True when that
+    folder cannot be written (numba then caches elsewhere and the check cannot tell)."""
+    import ast
 
     import macif
 
-    package = Path(macif.__file__).parent
-    if any(package.glob("**/__pycache__/*kernel*.nbi")):
+    tag = f"py{sys.version_info.major}{sys.version_info.minor}"
+    for source in Path(macif.__file__).parent.glob("**/_*kernel.py"):
+        cache = source.parent / "__pycache__"
+        if not os.access(cache if cache.exists() else source.parent, os.W_OK):
+            return True
+        for node in ast.parse(source.read_text(encoding="utf-8")).body:
+            if not isinstance(node, ast.FunctionDef) or not node.decorator_list:
+                continue
+            first_line = min(d.lineno for d in node.decorator_list)
+            index = cache / f"{source.stem}.{node.name}-{first_line}.{tag}.nbi"
+            if not index.exists() or index.stat().st_mtime < source.stat().st_mtime:
+                return False
+    return True
+
+
+def prepare_kernels() -> None:
+    """Compile macif's numba kernels now, with one line that says so, when this install has no
+    current compiled copy of them: the first run after installing or upgrading then says why it
+    waits instead of sitting at 0 %. Later runs load the cache and print nothing."""
+    import time
+
+    if kernel_cache_is_current():
         return
     click.echo("macif: compiling its kernels once after installing (10-30 s) ...", err=True)
     start = time.perf_counter()
