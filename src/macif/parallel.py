@@ -42,14 +42,17 @@ def cpu_threads() -> int:
 
 def thread_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
     """``function(*task)`` for every task on :func:`cpu_threads` threads, results in task
-    order: for work that releases the GIL (numpy on large arrays, nogil kernels)."""
+    order: for work that releases the GIL (numpy on large arrays, nogil kernels). The memory
+    the threads freed is handed back to the system at the end."""
     threads = min(cpu_threads(), len(tasks))
     if threads <= 1:
         return serial_map(function, tasks)
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(threads, thread_name_prefix="macif") as pool:
-        return list(pool.map(lambda task: function(*task), tasks))
+        results = list(pool.map(lambda task: function(*task), tasks))
+    release_free_memory()  # what the threads freed stays in their malloc arenas otherwise
+    return results
 
 
 class ProcessMap:
