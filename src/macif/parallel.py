@@ -306,6 +306,7 @@ def _start_worker(
     matplotlib module by module would hold the shutdown up for most of a second.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    share_one_malloc_arena()  # before the warm-up thread
     _die_with_parent(parent_pid)
     atexit.register(os._exit, 0)
     if any(w is not None for w in warm_ups):
@@ -428,6 +429,29 @@ def peak_memory_mb(*, children: bool = False) -> float:
     who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
     rss = resource.getrusage(who).ru_maxrss
     return rss / (1024 * 1024) if sys.platform == "darwin" else rss / 1024
+
+
+#: ``mallopt`` parameter: the most malloc arenas threads may create (glibc's malloc.h).
+_M_ARENA_MAX = -8
+
+
+def share_one_malloc_arena() -> None:
+    """Have every thread of this process allocate from glibc's main arena (``M_ARENA_MAX`` = 1;
+    nothing elsewhere). Call it before starting threads.
+
+    A thread's own arena keeps what the thread freed at its top, which ``malloc_trim`` cannot
+    hand back: the 45 MiB of temporaries of a plot's ground filter on threads (:func:`thread_map`)
+    would stay resident for the rest of the run. macif's threads allocate few, large blocks, so
+    sharing the arena costs no measurable time.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).mallopt(_M_ARENA_MAX, 1)
+    except (OSError, AttributeError):  # not glibc
+        logger.debug("mallopt unavailable", exc_info=True)
 
 
 def release_free_memory() -> None:

@@ -79,13 +79,17 @@ def main(argv: list[str] | None = None) -> Any:
 
 
 def console_main() -> None:
-    """Entry point of the ``macif`` console script: :func:`main`, then the process ends at once.
+    """Entry point of the ``macif`` console script: :func:`main` in a process whose threads share
+    one malloc arena (:func:`macif.parallel.share_one_malloc_arena`), which then ends at once.
 
     The command's outputs are complete and closed by then (written under temporary names and
     renamed), its workers shut down; tearing the interpreter down module by module (numba,
     scipy, matplotlib) would add 0.2-0.3 s to every run for nothing. An unexpected exception
     still ends the normal way, with its traceback.
     """
+    from ..parallel import share_one_malloc_arena
+
+    share_one_malloc_arena()  # before any thread: see its docstring
     try:
         main()
         code: int | str | None = 0

@@ -143,6 +143,14 @@ class Dtm:
         [1.5, 1.0]
         """
         xy = check_xy(xy)
+        heights = np.empty(len(xy))
+        for start in range(0, len(xy), THREAD_CHUNK_POINTS):  # a dozen temporaries per point
+            stop = start + THREAD_CHUNK_POINTS
+            heights[start:stop] = self._bilinear(xy[start:stop])
+        return heights
+
+    def _bilinear(self, xy: FloatArray) -> FloatArray:
+        """:meth:`height_at` of checked points ``(n, 2)``, metres."""
         n_y, n_x = self.z.shape
         fx = np.clip((xy[:, 0] - self.x0_m) / self.resolution_m, 0, n_x - 1)
         fy = np.clip((xy[:, 1] - self.y0_m) / self.resolution_m, 0, n_y - 1)
