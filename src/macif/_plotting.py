@@ -17,6 +17,7 @@ _FIGURE_MODULES = (
     "matplotlib.figure",
     "matplotlib.patches",
     "matplotlib.lines",
+    "matplotlib.ticker",
     "matplotlib.backends.backend_agg",
 )
 
@@ -40,6 +41,14 @@ def legend_handle(**style: Any) -> Any:
     from matplotlib.lines import Line2D
 
     return Line2D([], [], **style)
+
+
+def nice_ticks(vmin: float, vmax: float, nbins: int) -> Any:
+    """Round tick values around ``vmin``-``vmax``, at most ``nbins`` intervals (an Axes' default
+    choice: :class:`matplotlib.ticker.MaxNLocator`); some may fall outside the range."""
+    from matplotlib.ticker import MaxNLocator
+
+    return MaxNLocator(nbins=nbins, steps=[1, 2, 2.5, 5, 10]).tick_values(vmin, vmax)
 
 
 def pyplot() -> Any:

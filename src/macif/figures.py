@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._atomic import atomic_path
-from ._plotting import circle_patch, legend_handle, new_figure
+from ._plotting import circle_patch, legend_handle, new_figure, nice_ticks
 from .cloud import PointCloud
 from .inventory import PlotArea, dbh_classes, naslund_height
 from .stem import StemResult, input_points
@@ -260,24 +260,90 @@ def plot_height_curve(trees: Table, height_curve: Mapping[str, Any], *, ax: Any 
     return ax
 
 
-def _profile_panel(ax: Any, sections: Table, height_m: float, dbh_m: float) -> None:
-    """One tree's diameters over height: initial fits grey, final ones coloured by status."""
+#: Lengths on the profile sheets, points (matplotlib's defaults): a tick mark, the gap from a
+#: tick to its label, the title's gap above a panel, an axis label's gap from the tick labels.
+_TICK_PT, _TICK_PAD_PT, _TITLE_PAD_PT, _LABEL_PAD_PT = 3.5, 3.5, 6.0, 4.0
+
+
+def _panel_data(sections: Table, height_m: float, dbh_m: float) -> dict[str, Any]:
+    """One tree's profile in centimetres and metres, and its panel's axis limits."""
     z = np.asarray(sections["z_m"], dtype=float)
     d = 100 * np.asarray(sections["diameter_m"], dtype=float)
-    d0 = 200 * np.asarray(sections["initial_radius_m"], dtype=float)
-    status = np.asarray(sections["status"]).astype(str)
-    ax.plot(d0, z, ".", ms=1.5, color="0.7")
-    ax.plot(d, z, "-", lw=0.8, color="0.3")
-    for name, colour in SECTION_STATUS_COLOURS.items():
-        m = status == name
-        if m.any():
-            ax.plot(d[m], z[m], ".", ms=3, color=colour)
-    if np.isfinite(dbh_m):
-        ax.plot([100 * dbh_m], [1.3], "D", ms=4, mfc="none", color="k")
-    top = np.nanmax(np.r_[z, height_m, 2.0])
-    big = np.nanmax(np.r_[d, 100 * dbh_m, 1.0])
-    ax.set_xlim(0, 1.3 * big)  # the final diameters, all of them; far-off initial fits cut
-    ax.set_ylim(0, 1.03 * top)
+    return {
+        "z": z,
+        "d": d,
+        "d0": 200 * np.asarray(sections["initial_radius_m"], dtype=float),
+        "status": np.asarray(sections["status"]).astype(str),
+        "dbh": np.array([100 * dbh_m]),
+        # the final diameters, all of them (far-off initial fits cut), and the whole stem
+        "x_max": 1.3 * float(np.nanmax(np.r_[d, 100 * dbh_m, 1.0])),
+        "y_max": 1.03 * float(np.nanmax(np.r_[z, height_m, 2.0])),
+    }
+
+
+def _in_box(box: tuple[float, float, float, float], panel: Mapping[str, Any], x: Any, y: Any) -> np.ndarray:
+    """Points (cm, m) of a panel as figure fractions of its ``box``; NaN outside the limits."""
+    fx, fy = np.asarray(x, dtype=float) / panel["x_max"], np.asarray(y, dtype=float) / panel["y_max"]
+    out = ~((fx >= 0) & (fx <= 1) & (fy >= 0) & (fy <= 1))
+    xy = np.column_stack([box[0] + box[2] * fx, box[1] + box[3] * fy])
+    xy[out] = np.nan
+    return xy
+
+
+def _panel_frame(ax: Any, box: tuple[float, float, float, float], panel: Mapping[str, Any],
+                 title: str, pt: tuple[float, float], ylabel: bool) -> np.ndarray:  # fmt: skip
+    """The frame, ticks, tick labels, title and axis labels of one panel of a profile sheet.
+
+    ``ax`` spans the figure in figure fractions; ``pt`` is one point (x, y) in them. Texts are
+    added to ``ax``; the frame and the tick marks are returned as a polyline (NaN rows between
+    the pieces) to draw with the other panels'.
+    """
+    left, bottom, width, height = box
+    x_ticks = nice_ticks(0.0, panel["x_max"], 3)
+    x_ticks = x_ticks[(x_ticks >= 0) & (x_ticks <= panel["x_max"])]
+    y_ticks = nice_ticks(0.0, panel["y_max"], 3)
+    y_ticks = y_ticks[(y_ticks >= 0) & (y_ticks <= panel["y_max"])]
+    xs, ys = left + width * x_ticks / panel["x_max"], bottom + height * y_ticks / panel["y_max"]
+    gap_x, gap_y = (_TICK_PT + _TICK_PAD_PT) * pt[0], (_TICK_PT + _TICK_PAD_PT) * pt[1]
+    for x, v in zip(xs, x_ticks):
+        ax.text(x, bottom - gap_y, f"{v:g}", ha="center", va="top", fontsize=6)
+    y_labels = [f"{v:g}" for v in y_ticks]
+    for y, label in zip(ys, y_labels):
+        ax.text(left - gap_x, y, label, ha="right", va="center", fontsize=6)
+    ax.text(left + width / 2, bottom + height + _TITLE_PAD_PT * pt[1], title, ha="center", va="bottom",
+            fontsize=7)  # fmt: skip
+    label_y = bottom - gap_y - (7 + _LABEL_PAD_PT) * pt[1]  # below the 6 pt tick labels
+    ax.text(left + width / 2, label_y, "diameter (cm)", ha="center", va="top", fontsize=6)
+    if ylabel:  # 6 pt digits are about 3.5 pt wide
+        label_x = left - gap_x - (3.5 * max(map(len, y_labels), default=1) + _LABEL_PAD_PT) * pt[0]
+        ax.text(label_x, bottom + height / 2, "height (m)", ha="right", va="center", rotation=90,
+                fontsize=6)  # fmt: skip
+    right, top = left + width, bottom + height
+    frame = [[left, bottom], [right, bottom], [right, top], [left, top], [left, bottom]]
+    ticks = [[(x, bottom), (x, bottom - _TICK_PT * pt[1])] for x in xs]
+    ticks += [[(left, y), (left - _TICK_PT * pt[0], y)] for y in ys]
+    return _joined([np.array(frame)] + [np.array(t) for t in ticks])
+
+
+def _joined(pieces: list[np.ndarray]) -> np.ndarray:
+    """Polylines of shape (n, 2) as one, a NaN row between them (one matplotlib line)."""
+    gap = np.full((1, 2), np.nan)
+    return np.concatenate([part for piece in pieces for part in (piece, gap)] or [gap])
+
+
+def _profile_sheet_axes(fig: Any, rows: int, cols: int) -> tuple[Any, list[tuple[float, float, float, float]]]:
+    """The sheet's one Axes, spanning the figure in figure fractions, and its panels' boxes."""
+    height_in = fig.get_figheight()
+    grid = fig.add_gridspec(rows, cols, left=0.06, right=0.99, bottom=0.3 / height_in + 0.02,
+                            top=1 - 0.45 / height_in - 0.03, wspace=0.35, hspace=0.6)  # fmt: skip
+    bottoms, tops, lefts, rights = grid.get_grid_positions(fig)
+    boxes = [(lefts[c], bottoms[r], rights[c] - lefts[c], tops[r] - bottoms[r])
+             for r in range(rows) for c in range(cols)]  # fmt: skip
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    return ax, boxes
 
 
 def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Table | None = None) -> Any:
@@ -286,7 +352,8 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     Each panel shows the whole stem, from the ground to the tree's height (``trees``'
     ``height_m``, else the highest section): initial fits grey, final diameters coloured by the
     sections' status (:data:`SECTION_STATUS_COLOURS`, in the sheet's legend), the DBH a
-    diamond at 1.3 m.
+    diamond at 1.3 m. The panels are drawn on one Axes spanning the figure, a few lines for
+    all of them (an Axes per panel, with its ticks, cost most of a sheet's drawing time).
 
     Parameters
     ----------
@@ -311,26 +378,32 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
         fig = new_figure(2.2 * cols, 2.4 * rows + 0.6)
     by_id = {int(r["tree_id"]): r for r in trees.rows()} if trees is not None and len(trees) else {}
     sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
+    ax, boxes = _profile_sheet_axes(fig, rows, cols)
+    pt = (1 / 72 / fig.get_figwidth(), 1 / 72 / fig.get_figheight())
+    lines: dict[str, list[np.ndarray]] = {"frame": [], "initial": [], "final": [], "dbh": []}
+    status = []
     for k, t in enumerate(tree_ids):
-        ax = fig.add_subplot(rows, cols, k + 1)
         row = by_id.get(int(t), {})
-        _profile_panel(ax, sections.select(sec_tree == t), _float(row.get("height_m")),
-                       _float(row.get("dbh_m")))  # fmt: skip
-        # a fixed y: placing the title automatically measures every tick label of the panel
-        ax.set_title(f"tree {int(t)}", fontsize=7, y=1.0)
-        ax.locator_params(nbins=3)  # few ticks: tick layout is most of a sheet's drawing time
-        ax.tick_params(labelsize=6)
-        if k % cols == 0:
-            ax.set_ylabel("height (m)", fontsize=6)
-        ax.set_xlabel("diameter (cm)", fontsize=6)
+        panel = _panel_data(sections.select(sec_tree == t), _float(row.get("height_m")), _float(row.get("dbh_m")))
+        lines["frame"].append(_panel_frame(ax, boxes[k], panel, f"tree {int(t)}", pt, k % cols == 0))
+        lines["initial"].append(_in_box(boxes[k], panel, panel["d0"], panel["z"]))
+        lines["final"].append(_in_box(boxes[k], panel, panel["d"], panel["z"]))
+        lines["dbh"].append(_in_box(boxes[k], panel, panel["dbh"], [1.3]))
+        status += [panel["status"], [""]]
+    joined = {key: _joined(parts).T for key, parts in lines.items()}
+    ax.plot(*joined["frame"], "-", color="k", lw=0.8)
+    ax.plot(*joined["initial"], ".", ms=1.5, color="0.7")
+    ax.plot(*joined["final"], "-", lw=0.8, color="0.3")
+    status_all = np.concatenate(status or [[""]])
+    for name, colour in SECTION_STATUS_COLOURS.items():
+        m = status_all == name
+        if m.any():
+            ax.plot(joined["final"][0][m], joined["final"][1][m], ".", ms=3, color=colour)
+    ax.plot(*joined["dbh"], "D", ms=4, mfc="none", color="k")
     handles = [legend_handle(color=c, marker=".", ls="none", ms=6, label=s) for s, c in SECTION_STATUS_COLOURS.items()]
     handles += [legend_handle(color="0.7", marker=".", ls="none", label="initial fit"),
                 legend_handle(color="k", marker="D", mfc="none", ls="none", label="DBH at 1.3 m")]  # fmt: skip
     fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=7, frameon=False)
-    # fixed margins: tight_layout measures every tick label and costs seconds on a full sheet
-    top = 1 - 0.45 / fig.get_figheight()
-    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.3 / fig.get_figheight() + 0.02, top=top - 0.03,
-                        wspace=0.35, hspace=0.6)  # fmt: skip
     return fig
 
 
