@@ -173,7 +173,7 @@ def plot_map(
             continue
         ax.add_patch(circle_patch((xi, yi), 5 * d, fill=False, lw=1.5, color=colour,
                                   ls="-" if k else "--"))  # fmt: skip
-        ax.annotate(str(int(t)), (xi, yi), ha="center", va="center", fontsize=7)
+        ax.text(xi, yi, str(int(t)), ha="center", va="center", fontsize=7)
     drawn = _draw_boundary(ax, plot, offset_m)
     ax.set_aspect("equal")
     ax.autoscale_view()
@@ -191,7 +191,8 @@ def plot_map(
         label = f"plot ({plot.area_source})" if drawn else "plot: the whole cloud"
         handles.append(legend_handle(color="k" if drawn else "none", lw=1.2, label=label))
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("Trees: circle = 10 x DBH, number = tree id", fontsize=9)
+    # a fixed y: placing a title automatically measures the tick labels (a second layout)
+    ax.set_title("Trees: circle = 10 x DBH, number = tree id", fontsize=9, y=1.0)
     return ax
 
 
@@ -217,7 +218,7 @@ def plot_dbh_histogram(classes: Table, *, ax: Any = None) -> Any:
         ax.set_xticks(np.r_[low, high[-1:]])
     ax.set_xlabel("DBH class (cm)")
     ax.set_ylabel("stems per hectare")
-    ax.set_title("DBH classes of the trees in the plot (number on a bar: trees)", fontsize=9)
+    ax.set_title("DBH classes of the trees in the plot (number on a bar: trees)", fontsize=9, y=1.0)
     ax.margins(y=0.12)
     return ax
 
@@ -255,7 +256,7 @@ def plot_height_curve(trees: Table, height_curve: Mapping[str, Any], *, ax: Any 
     ax.set_ylim(bottom=0)
     ax.set_xlabel("DBH (cm)")
     ax.set_ylabel("height (m)")
-    ax.set_title("Height over diameter", fontsize=9)
+    ax.set_title("Height over diameter", fontsize=9, y=1.0)
     ax.legend(fontsize=7, loc="lower right")
     return ax
 
@@ -291,12 +292,13 @@ def _in_box(box: tuple[float, float, float, float], panel: Mapping[str, Any], x:
 
 
 def _panel_frame(ax: Any, box: tuple[float, float, float, float], panel: Mapping[str, Any],
-                 title: str, pt: tuple[float, float], ylabel: bool) -> np.ndarray:  # fmt: skip
+                 title: str, pt: tuple[float, float], labels: tuple[bool, bool]) -> np.ndarray:  # fmt: skip
     """The frame, ticks, tick labels, title and axis labels of one panel of a profile sheet.
 
-    ``ax`` spans the figure in figure fractions; ``pt`` is one point (x, y) in them. Texts are
-    added to ``ax``; the frame and the tick marks are returned as a polyline (NaN rows between
-    the pieces) to draw with the other panels'.
+    ``ax`` spans the figure in figure fractions; ``pt`` is one point (x, y) in them; ``labels``
+    says whether the x and the y axis are labelled. Texts are added to ``ax``; the frame and
+    the tick marks are returned as a polyline (NaN rows between the pieces) to draw with the
+    other panels'.
     """
     left, bottom, width, height = box
     x_ticks = nice_ticks(0.0, panel["x_max"], 3)
@@ -312,9 +314,10 @@ def _panel_frame(ax: Any, box: tuple[float, float, float, float], panel: Mapping
         ax.text(left - gap_x, y, label, ha="right", va="center", fontsize=6)
     ax.text(left + width / 2, bottom + height + _TITLE_PAD_PT * pt[1], title, ha="center", va="bottom",
             fontsize=7)  # fmt: skip
-    label_y = bottom - gap_y - (7 + _LABEL_PAD_PT) * pt[1]  # below the 6 pt tick labels
-    ax.text(left + width / 2, label_y, "diameter (cm)", ha="center", va="top", fontsize=6)
-    if ylabel:  # 6 pt digits are about 3.5 pt wide
+    if labels[0]:  # below the 6 pt tick labels
+        label_y = bottom - gap_y - (7 + _LABEL_PAD_PT) * pt[1]
+        ax.text(left + width / 2, label_y, "diameter (cm)", ha="center", va="top", fontsize=6)
+    if labels[1]:  # 6 pt digits are about 3.5 pt wide
         label_x = left - gap_x - (3.5 * max(map(len, y_labels), default=1) + _LABEL_PAD_PT) * pt[0]
         ax.text(label_x, bottom + height / 2, "height (m)", ha="right", va="center", rotation=90,
                 fontsize=6)  # fmt: skip
@@ -385,7 +388,8 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     for k, t in enumerate(tree_ids):
         row = by_id.get(int(t), {})
         panel = _panel_data(sections.select(sec_tree == t), _float(row.get("height_m")), _float(row.get("dbh_m")))
-        lines["frame"].append(_panel_frame(ax, boxes[k], panel, f"tree {int(t)}", pt, k % cols == 0))
+        labels = (k + cols >= len(tree_ids), k % cols == 0)  # the bottom panels', the left ones'
+        lines["frame"].append(_panel_frame(ax, boxes[k], panel, f"tree {int(t)}", pt, labels))
         lines["initial"].append(_in_box(boxes[k], panel, panel["d0"], panel["z"]))
         lines["final"].append(_in_box(boxes[k], panel, panel["d"], panel["z"]))
         lines["dbh"].append(_in_box(boxes[k], panel, panel["dbh"], [1.3]))
@@ -462,13 +466,15 @@ def write_figures(
     fig.subplots_adjust(left=0.08, right=0.75, bottom=0.08, top=0.95)
     out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
     if plot is not None:
-        fig = new_figure(6.5, 3.5, layout="constrained")
+        fig = new_figure(6.5, 3.5)
+        fig.subplots_adjust(left=0.11, right=0.98, bottom=0.14, top=0.92)  # constrained: 2 draws
         classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, sections=sections,
                               height_curve=height_curve, breast_height_m=breast_height_m)  # fmt: skip
         plot_dbh_histogram(classes, ax=fig.add_subplot())
         out["fig_dbh_histogram"] = _save(fig, folder / "dbh_histogram.png")
     if height_curve is not None:
-        fig = new_figure(6.5, 4, layout="constrained")
+        fig = new_figure(6.5, 4)
+        fig.subplots_adjust(left=0.09, right=0.98, bottom=0.12, top=0.93)
         plot_height_curve(trees, height_curve, ax=fig.add_subplot())
         out["fig_height_curve"] = _save(fig, folder / "height_curve.png")
     ids = [int(t) for t in trees["tree_id"]] if len(trees) else []
