@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 
 import numpy as np
@@ -66,3 +68,56 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     atomic_write_text(target, "done")
     assert target.read_text() == "done"
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+
+
+def _csv_row_by_row(table, float_format="{:.12g}"):
+    """The CSV of Table.to_csv as it was first written, a row of plain values at a time."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(table.columns)
+    for row in table.rows():
+        writer.writerow(
+            ["" if v is None else float_format.format(v) if isinstance(v, float) else v for v in row.values()]
+        )
+    return buf.getvalue()
+
+
+_TRICKY_FLOATS = [0.0, -0.0, math.nan, math.inf, -math.inf, 1e300, -1e-300, 5e-324, 1.7976931348623157e308,
+                  0.1, 1 / 3, 123456789012.5, 1e-5, 2.5e16, -7.0, 0.30000000000000004]  # fmt: skip
+#: As many, within float16's range.
+_HALF_FLOATS = [0.0, -0.0, math.nan, math.inf, -math.inf, 65504.0, -6e-8, 0.1, 1 / 3, 1e-5, 2.5, -7.0,
+                1234.5, 0.3, 3e-3, 100.0]  # fmt: skip
+
+
+_INTEGERS = {"i": np.arange(-3, 13), "u": np.arange(16, dtype=np.uint8), "b": np.arange(16) % 3 == 0,
+             "big": np.full(16, 2**62, dtype=np.int64)}  # fmt: skip
+_OBJECTS = np.array(["ok", None, math.nan, 1.5, np.float64(-0.0), np.int32(4), True, np.float32(0.1),
+                     'q"', "a,b", math.inf, 7, "", np.bool_(False), b"raw", None], dtype=object)  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "columns",
+    [
+        {"x": _TRICKY_FLOATS},
+        {"x32": np.array(_HALF_FLOATS, dtype=np.float32), "x16": np.array(_HALF_FLOATS, dtype=np.float16)},
+        _INTEGERS,
+        {"s": np.array(["a,b", 'say "hi"', "", "line\nbreak", "cr\r", " pad ", "ünï", "x"] * 2)},
+        {"o": _OBJECTS, "x": _TRICKY_FLOATS},
+        {"only": np.array(["", "x", ""], dtype=object)},  # a lone empty field is written ""
+        {"only": [math.nan, 1.0]},
+        {"a": np.zeros(0), "s": np.array([], dtype=object)},
+        {},
+    ],
+)
+@pytest.mark.parametrize("float_format", ["{:.12g}", "{:.3f}", "{:,.1f}"])
+def test_csv_is_byte_identical_to_the_row_by_row_writing(columns, float_format):
+    table = Table(columns)
+    assert table.to_csv(float_format=float_format) == _csv_row_by_row(table, float_format)
+
+
+def test_csv_of_tricky_values_by_hand():
+    table = Table({"x": [-0.0, math.nan, math.inf, 1e300, 1 / 3], "n": [1, 2, 3, 4, 5],
+                   "s": np.array(["a,b", 'q"', "", None, math.nan], dtype=object)})  # fmt: skip
+    assert table.to_csv() == (
+        "x,n,s\n-0,1,\"a,b\"\n,2,\"q\"\"\"\n,3,\n1e+300,4,\n0.333333333333,5,\n"
+    )

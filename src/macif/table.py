@@ -30,6 +30,19 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _csv_fields(column: np.ndarray, float_format: str) -> list[Any]:
+    """A column's CSV fields, one column at a time (:meth:`Table.to_csv`)."""
+    if column.dtype.kind == "f" and column.dtype.itemsize <= 8:  # as Python floats
+        finite = np.isfinite(column)
+        fields = np.full(len(column), "", dtype=object)
+        fields[finite] = list(map(float_format.format, column[finite].tolist()))
+        return fields.tolist()
+    if column.dtype.kind in "biuU":  # Python ints, bools and strings, written as they are
+        return column.tolist()
+    values = (_plain(v) for v in column)  # objects: numpy scalars inside, None, NaN
+    return ["" if v is None else float_format.format(v) if isinstance(v, float) else v for v in values]
+
+
 class Table(Mapping[str, np.ndarray]):
     """Immutable mapping of column name to a 1-D array, all of one length.
 
@@ -135,17 +148,16 @@ class Table(Mapping[str, np.ndarray]):
         return pd.DataFrame(dict(self._columns))
 
     def to_csv(self, path: str | Path | None = None, *, float_format: str = "{:.12g}") -> str | None:
-        """Write CSV (UTF-8, one header row); with no path, return the text."""
+        """Write CSV (UTF-8, one header row); with no path, return the text.
+
+        A float is written with ``float_format``, a NaN, an infinity or a None as an empty field,
+        anything else as its ``str`` (quoted by :mod:`csv` when it has a comma, a quote or a
+        line break).
+        """
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
         writer.writerow(self.columns)
-        for row in self.rows():
-            writer.writerow(
-                [
-                    "" if v is None else float_format.format(v) if isinstance(v, float) else v
-                    for v in row.values()
-                ]
-            )
+        writer.writerows(zip(*(_csv_fields(c, float_format) for c in self._columns.values())))
         text = buf.getvalue()
         if path is None:
             return text
