@@ -10,7 +10,7 @@ rendered by Agg, without pyplot); nothing here calls ``plt.show``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +19,7 @@ import numpy.typing as npt
 
 from ._atomic import atomic_path
 from ._plotting import circle_patch, legend_handle, new_figure, nice_ticks
+from ._validation import check_choice
 from .cloud import PointCloud
 from .inventory import PlotArea, dbh_classes, naslund_height
 from .stem import StemResult, input_points
@@ -98,6 +99,8 @@ def plot_stem(
 
 #: Trees per profile sheet (a grid of small diameter-over-height panels).
 PROFILES_PER_SHEET = 30
+#: The figures of a plot run (:func:`write_figures`' ``kinds``).
+FIGURE_KINDS = ("plot_map", "dbh_histogram", "height_curve", "profiles")
 #: Resolution of the plot run's figures, dots per inch (small files, readable in a browser).
 PLOT_DPI = 90
 #: Colour of a tree on the map by ``dbh_status`` (any other status, ``failed``: red).
@@ -425,14 +428,17 @@ def _save(fig: Any, path: Path) -> Path:
 def write_figures(
     trees: Table, sections: Table, folder: str | Path, offset_m: tuple[float, float] = (0.0, 0.0),
     plot: PlotArea | None = None, height_curve: Mapping[str, Any] | None = None,
-    class_width_m: float = 0.05, breast_height_m: float = 1.3,
+    class_width_m: float = 0.05, breast_height_m: float = 1.3, *,
+    kinds: Collection[str] = FIGURE_KINDS,
 ) -> dict[str, Path]:  # fmt: skip
     """The figures of a plot run, as PNG files in ``folder`` (:data:`PLOT_DPI`).
 
     The map (``plot_map.png``), the DBH histogram of the trees in the plot
     (``dbh_histogram.png``; with a ``plot`` only), the height-diameter chart
     (``height_curve.png``; with a ``height_curve`` only) and the profile sheets
-    (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each).
+    (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each). Each kind is drawn on its
+    own, so that two calls with complementary ``kinds`` (e.g. ``("profiles",)`` and the rest)
+    can run in two processes.
 
     Parameters
     ----------
@@ -451,6 +457,9 @@ def write_figures(
     breast_height_m : float, default=1.3
         Breast height, metres: the histogram imputes the trees without a DBH as
         ``dbh_classes.csv`` (:func:`macif.inventory.stand_diameters`).
+    kinds : collection of str, default=FIGURE_KINDS
+        The figures to draw, of :data:`FIGURE_KINDS` (``"plot_map"``, ``"dbh_histogram"``,
+        ``"height_curve"``, ``"profiles"``: every sheet).
 
     Returns
     -------
@@ -458,26 +467,29 @@ def write_figures(
         ``{"fig_plot_map": ..., "fig_dbh_histogram": ..., "fig_height_curve": ...,
         "fig_profiles_1": ...}``, the figures written.
     """
+    for kind in kinds:
+        check_choice(kind, FIGURE_KINDS, "figure kind")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
-    fig = new_figure(8.5, 7)
-    plot_map(trees, ax=fig.add_subplot(), offset_m=offset_m, plot=plot)
-    fig.subplots_adjust(left=0.08, right=0.75, bottom=0.08, top=0.95)
-    out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
-    if plot is not None:
+    if "plot_map" in kinds:
+        fig = new_figure(8.5, 7)
+        plot_map(trees, ax=fig.add_subplot(), offset_m=offset_m, plot=plot)
+        fig.subplots_adjust(left=0.08, right=0.75, bottom=0.08, top=0.95)
+        out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
+    if plot is not None and "dbh_histogram" in kinds:
         fig = new_figure(6.5, 3.5)
         fig.subplots_adjust(left=0.11, right=0.98, bottom=0.14, top=0.92)  # constrained: 2 draws
         classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, sections=sections,
                               height_curve=height_curve, breast_height_m=breast_height_m)  # fmt: skip
         plot_dbh_histogram(classes, ax=fig.add_subplot())
         out["fig_dbh_histogram"] = _save(fig, folder / "dbh_histogram.png")
-    if height_curve is not None:
+    if height_curve is not None and "height_curve" in kinds:
         fig = new_figure(6.5, 4)
         fig.subplots_adjust(left=0.09, right=0.98, bottom=0.12, top=0.93)
         plot_height_curve(trees, height_curve, ax=fig.add_subplot())
         out["fig_height_curve"] = _save(fig, folder / "height_curve.png")
-    ids = [int(t) for t in trees["tree_id"]] if len(trees) else []
+    ids = [int(t) for t in trees["tree_id"]] if len(trees) and "profiles" in kinds else []
     for sheet, start in enumerate(range(0, len(ids), PROFILES_PER_SHEET), 1):
         fig = plot_profiles(sections, ids[start : start + PROFILES_PER_SHEET], trees=trees)
         out[f"fig_profiles_{sheet}"] = _save(fig, folder / f"profiles_{sheet}.png")
@@ -486,6 +498,7 @@ def write_figures(
 
 __all__ = [
     "DBH_STATUS_COLOURS",
+    "FIGURE_KINDS",
     "HEIGHT_MARKERS",
     "PANEL_HEIGHTS_M",
     "PLOT_DPI",
