@@ -479,7 +479,8 @@ def write_figures(
         out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
     if plot is not None and "dbh_histogram" in kinds:
         fig = new_figure(6.5, 3.5)
-        fig.subplots_adjust(left=0.11, right=0.98, bottom=0.14, top=0.92)  # constrained: 2 draws
+        # fixed margins: a constrained layout would draw the figure twice
+        fig.subplots_adjust(left=0.11, right=0.98, bottom=0.14, top=0.92)
         classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, sections=sections,
                               height_curve=height_curve, breast_height_m=breast_height_m)  # fmt: skip
         plot_dbh_histogram(classes, ax=fig.add_subplot())
