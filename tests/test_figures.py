@@ -69,3 +69,6 @@ def test_the_profile_sheet_draws_each_tree_in_its_panel_with_ticks_and_labels():
     assert np.isfinite(ax.lines[-1].get_xdata()).sum() == 2  # a DBH diamond per tree
     legend = [t.get_text() for t in fig.legends[0].get_texts()]
     assert legend[-2:] == ["initial fit", "DBH at 1.3 m"]
+    partial = plot_profiles(sections, [1, 2], trees=Table({"tree_id": [2.0], "dbh_m": [0.195]}))
+    diamonds = partial.axes[0].lines[-1].get_xdata()  # tree 1 not in the table: no DBH, no height
+    assert np.isnan(diamonds[0]) and np.isfinite(diamonds[2])

@@ -382,15 +382,16 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     rows = math.ceil(n / cols)
     if fig is None:
         fig = new_figure(2.2 * cols, 2.4 * rows + 0.6)
-    by_id = {int(r["tree_id"]): r for r in trees.rows()} if trees is not None and len(trees) else {}
+    height_m, dbh_m = _sheet_trees(trees, tree_ids)
     sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
+    on_sheet = np.isin(sec_tree, tree_ids)  # one pass over a large run's sections per sheet
+    sections, sec_tree = sections.select(on_sheet), sec_tree[on_sheet]
     ax, boxes = _profile_sheet_axes(fig, rows, cols)
     pt = (1 / 72 / fig.get_figwidth(), 1 / 72 / fig.get_figheight())
     lines: dict[str, list[np.ndarray]] = {"frame": [], "initial": [], "final": [], "dbh": []}
     status = []
     for k, t in enumerate(tree_ids):
-        row = by_id.get(int(t), {})
-        panel = _panel_data(sections.select(sec_tree == t), _float(row.get("height_m")), _float(row.get("dbh_m")))
+        panel = _panel_data(sections.select(sec_tree == t), height_m[k], dbh_m[k])
         labels = (k + cols >= len(tree_ids), k % cols == 0)  # the bottom panels', the left ones'
         lines["frame"].append(_panel_frame(ax, boxes[k], panel, f"tree {int(t)}", pt, labels))
         lines["initial"].append(_in_box(boxes[k], panel, panel["d0"], panel["z"]))
@@ -414,8 +415,18 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     return fig
 
 
-def _float(value: Any) -> float:
-    return math.nan if value is None else float(value)
+def _sheet_trees(trees: Table | None, tree_ids: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Height and DBH, metres, of each of ``tree_ids`` in ``trees`` (NaN where not known)."""
+    if trees is None or not len(trees):
+        return np.full(len(tree_ids), np.nan), np.full(len(tree_ids), np.nan)
+    where = {t: i for i, t in enumerate(np.asarray(trees["tree_id"]).tolist())}
+    rows = np.array([where.get(int(t), -1) for t in tree_ids], dtype=int)
+
+    def values(name: str) -> np.ndarray:
+        column = np.asarray(trees[name], dtype=float) if name in trees else np.full(len(trees), np.nan)
+        return np.where(rows >= 0, column[rows], np.nan)
+
+    return values("height_m"), values("dbh_m")
 
 
 def _save(fig: Any, path: Path) -> Path:
