@@ -238,8 +238,10 @@ def test_the_map_draws_a_polygon_plot_and_greys_the_trees_outside():
     ax = plot_map(trees, plot=plot)
     boundary = [ln for ln in ax.lines if len(ln.get_xdata()) == 5]
     assert boundary and np.allclose(boundary[0].get_xydata(), np.vstack([square, square[:1]]))
-    colours = [p.get_edgecolor()[:3] for p in ax.patches]
-    assert colours[0] != colours[1] and np.allclose(colours[1], [0.55] * 3)
+    (circles,) = ax.collections  # the trees' circles, one artist
+    colours = circles.get_edgecolor()[:, :3]
+    assert not np.allclose(colours[0], colours[1]) and np.allclose(colours[1], [0.55] * 3)
+    assert [ls[1] is None for ls in circles.get_linestyle()] == [True, False]  # outside: dashed
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
     assert "outside the plot" in labels and "plot (boundary plot.gpkg)" in labels
 

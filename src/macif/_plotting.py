@@ -16,6 +16,7 @@ from typing import Any
 _FIGURE_MODULES = (
     "matplotlib.figure",
     "matplotlib.patches",
+    "matplotlib.collections",
     "matplotlib.lines",
     "matplotlib.ticker",
     "matplotlib.backends.backend_agg",
@@ -34,6 +35,13 @@ def circle_patch(center: tuple[float, float], radius: float, **style: Any) -> An
     from matplotlib.patches import Circle
 
     return Circle(center, radius, **style)
+
+
+def patch_collection(patches: list[Any]) -> Any:
+    """``patches`` as one :class:`matplotlib.collections.PatchCollection`, each in its own style."""
+    from matplotlib.collections import PatchCollection
+
+    return PatchCollection(patches, match_original=True)
 
 
 def legend_handle(**style: Any) -> Any:

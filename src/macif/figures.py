@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._atomic import atomic_path
-from ._plotting import circle_patch, legend_handle, new_figure, nice_ticks
+from ._plotting import circle_patch, legend_handle, new_figure, nice_ticks, patch_collection
 from ._validation import check_choice
 from .cloud import PointCloud
 from .inventory import PlotArea, dbh_classes, naslund_height
@@ -166,17 +166,22 @@ def plot_map(
     dbh = np.asarray(trees["dbh_m"], dtype=float)
     status = np.asarray(trees["dbh_status"]).astype(str)
     inside = np.asarray(trees["in_plot"]).astype(bool) if "in_plot" in trees else np.ones(len(x), bool)
+    circles, crosses = [], {}
     for xi, yi, d, s, t, k in zip(x, y, dbh, status, trees["tree_id"], inside):
         if not (np.isfinite(xi) and np.isfinite(yi)):
             continue
         colour = DBH_STATUS_COLOURS.get(s, "tab:red") if k else "0.55"
         if not np.isfinite(d):  # no DBH: a cross, its id beside it
-            ax.plot([xi], [yi], "x", ms=7, mew=1.5, color=colour)
+            crosses.setdefault(colour, []).append((xi, yi))
             ax.annotate(str(int(t)), (xi, yi), xytext=(5, 5), textcoords="offset points", fontsize=7)
             continue
-        ax.add_patch(circle_patch((xi, yi), 5 * d, fill=False, lw=1.5, color=colour,
-                                  ls="-" if k else "--"))  # fmt: skip
+        circles.append(circle_patch((xi, yi), 5 * d, fill=False, lw=1.5, color=colour,
+                                    ls="-" if k else "--"))  # fmt: skip
         ax.text(xi, yi, str(int(t)), ha="center", va="center", fontsize=7)
+    if circles:  # one artist: thousands of patches, each added alone, take seconds
+        ax.add_collection(patch_collection(circles))
+    for colour, points in crosses.items():
+        ax.plot(*np.transpose(points), "x", ms=7, mew=1.5, color=colour)
     drawn = _draw_boundary(ax, plot, offset_m)
     ax.set_aspect("equal")
     ax.autoscale_view()
