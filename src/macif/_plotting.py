@@ -16,7 +16,9 @@ from typing import Any
 _FIGURE_MODULES = (
     "matplotlib.figure",
     "matplotlib.patches",
+    "matplotlib.collections",
     "matplotlib.lines",
+    "matplotlib.ticker",
     "matplotlib.backends.backend_agg",
 )
 
@@ -35,11 +37,26 @@ def circle_patch(center: tuple[float, float], radius: float, **style: Any) -> An
     return Circle(center, radius, **style)
 
 
+def patch_collection(patches: list[Any]) -> Any:
+    """``patches`` as one :class:`matplotlib.collections.PatchCollection`, each in its own style."""
+    from matplotlib.collections import PatchCollection
+
+    return PatchCollection(patches, match_original=True)
+
+
 def legend_handle(**style: Any) -> Any:
     """An empty :class:`matplotlib.lines.Line2D` of ``style`` for a legend's entry."""
     from matplotlib.lines import Line2D
 
     return Line2D([], [], **style)
+
+
+def nice_ticks(vmin: float, vmax: float, nbins: int) -> Any:
+    """Round tick values around ``vmin``-``vmax``, at most ``nbins`` intervals (an Axes' default
+    choice: :class:`matplotlib.ticker.MaxNLocator`); some may fall outside the range."""
+    from matplotlib.ticker import MaxNLocator
+
+    return MaxNLocator(nbins=nbins, steps=[1, 2, 2.5, 5, 10]).tick_values(vmin, vmax)
 
 
 def pyplot() -> Any:

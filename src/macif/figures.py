@@ -10,7 +10,7 @@ rendered by Agg, without pyplot); nothing here calls ``plt.show``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,8 @@ import numpy as np
 import numpy.typing as npt
 
 from ._atomic import atomic_path
-from ._plotting import circle_patch, legend_handle, new_figure
+from ._plotting import circle_patch, legend_handle, new_figure, nice_ticks, patch_collection
+from ._validation import check_choice
 from .cloud import PointCloud
 from .inventory import PlotArea, dbh_classes, naslund_height
 from .stem import StemResult, input_points
@@ -98,6 +99,8 @@ def plot_stem(
 
 #: Trees per profile sheet (a grid of small diameter-over-height panels).
 PROFILES_PER_SHEET = 30
+#: The figures of a plot run (:func:`write_figures`' ``kinds``).
+FIGURE_KINDS = ("plot_map", "dbh_histogram", "height_curve", "profiles")
 #: Resolution of the plot run's figures, dots per inch (small files, readable in a browser).
 PLOT_DPI = 90
 #: Colour of a tree on the map by ``dbh_status`` (any other status, ``failed``: red).
@@ -163,17 +166,22 @@ def plot_map(
     dbh = np.asarray(trees["dbh_m"], dtype=float)
     status = np.asarray(trees["dbh_status"]).astype(str)
     inside = np.asarray(trees["in_plot"]).astype(bool) if "in_plot" in trees else np.ones(len(x), bool)
+    circles, crosses = [], {}
     for xi, yi, d, s, t, k in zip(x, y, dbh, status, trees["tree_id"], inside):
         if not (np.isfinite(xi) and np.isfinite(yi)):
             continue
         colour = DBH_STATUS_COLOURS.get(s, "tab:red") if k else "0.55"
         if not np.isfinite(d):  # no DBH: a cross, its id beside it
-            ax.plot([xi], [yi], "x", ms=7, mew=1.5, color=colour)
+            crosses.setdefault(colour, []).append((xi, yi))
             ax.annotate(str(int(t)), (xi, yi), xytext=(5, 5), textcoords="offset points", fontsize=7)
             continue
-        ax.add_patch(circle_patch((xi, yi), 5 * d, fill=False, lw=1.5, color=colour,
-                                  ls="-" if k else "--"))  # fmt: skip
-        ax.annotate(str(int(t)), (xi, yi), ha="center", va="center", fontsize=7)
+        circles.append(circle_patch((xi, yi), 5 * d, fill=False, lw=1.5, color=colour,
+                                    ls="-" if k else "--"))  # fmt: skip
+        ax.text(xi, yi, str(int(t)), ha="center", va="center", fontsize=7)
+    if circles:  # one artist: thousands of patches, each added alone, take seconds
+        ax.add_collection(patch_collection(circles))
+    for colour, points in crosses.items():
+        ax.plot(*np.transpose(points), "x", ms=7, mew=1.5, color=colour)
     drawn = _draw_boundary(ax, plot, offset_m)
     ax.set_aspect("equal")
     ax.autoscale_view()
@@ -191,7 +199,8 @@ def plot_map(
         label = f"plot ({plot.area_source})" if drawn else "plot: the whole cloud"
         handles.append(legend_handle(color="k" if drawn else "none", lw=1.2, label=label))
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("Trees: circle = 10 x DBH, number = tree id", fontsize=9)
+    # a fixed y: placing a title automatically measures the tick labels (a second layout)
+    ax.set_title("Trees: circle = 10 x DBH, number = tree id", fontsize=9, y=1.0)
     return ax
 
 
@@ -217,7 +226,7 @@ def plot_dbh_histogram(classes: Table, *, ax: Any = None) -> Any:
         ax.set_xticks(np.r_[low, high[-1:]])
     ax.set_xlabel("DBH class (cm)")
     ax.set_ylabel("stems per hectare")
-    ax.set_title("DBH classes of the trees in the plot (number on a bar: trees)", fontsize=9)
+    ax.set_title("DBH classes of the trees in the plot (number on a bar: trees)", fontsize=9, y=1.0)
     ax.margins(y=0.12)
     return ax
 
@@ -255,29 +264,97 @@ def plot_height_curve(trees: Table, height_curve: Mapping[str, Any], *, ax: Any 
     ax.set_ylim(bottom=0)
     ax.set_xlabel("DBH (cm)")
     ax.set_ylabel("height (m)")
-    ax.set_title("Height over diameter", fontsize=9)
+    ax.set_title("Height over diameter", fontsize=9, y=1.0)
     ax.legend(fontsize=7, loc="lower right")
     return ax
 
 
-def _profile_panel(ax: Any, sections: Table, height_m: float, dbh_m: float) -> None:
-    """One tree's diameters over height: initial fits grey, final ones coloured by status."""
+#: Lengths on the profile sheets, points (matplotlib's defaults): a tick mark, the gap from a
+#: tick to its label, the title's gap above a panel, an axis label's gap from the tick labels.
+_TICK_PT, _TICK_PAD_PT, _TITLE_PAD_PT, _LABEL_PAD_PT = 3.5, 3.5, 6.0, 4.0
+
+
+def _panel_data(sections: Table, height_m: float, dbh_m: float) -> dict[str, Any]:
+    """One tree's profile in centimetres and metres, and its panel's axis limits."""
     z = np.asarray(sections["z_m"], dtype=float)
     d = 100 * np.asarray(sections["diameter_m"], dtype=float)
-    d0 = 200 * np.asarray(sections["initial_radius_m"], dtype=float)
-    status = np.asarray(sections["status"]).astype(str)
-    ax.plot(d0, z, ".", ms=1.5, color="0.7")
-    ax.plot(d, z, "-", lw=0.8, color="0.3")
-    for name, colour in SECTION_STATUS_COLOURS.items():
-        m = status == name
-        if m.any():
-            ax.plot(d[m], z[m], ".", ms=3, color=colour)
-    if np.isfinite(dbh_m):
-        ax.plot([100 * dbh_m], [1.3], "D", ms=4, mfc="none", color="k")
-    top = np.nanmax(np.r_[z, height_m, 2.0])
-    big = np.nanmax(np.r_[d, 100 * dbh_m, 1.0])
-    ax.set_xlim(0, 1.3 * big)  # the final diameters, all of them; far-off initial fits cut
-    ax.set_ylim(0, 1.03 * top)
+    return {
+        "z": z,
+        "d": d,
+        "d0": 200 * np.asarray(sections["initial_radius_m"], dtype=float),
+        "status": np.asarray(sections["status"]).astype(str),
+        "dbh": np.array([100 * dbh_m]),
+        # the final diameters, all of them (far-off initial fits cut), and the whole stem
+        "x_max": 1.3 * float(np.nanmax(np.r_[d, 100 * dbh_m, 1.0])),
+        "y_max": 1.03 * float(np.nanmax(np.r_[z, height_m, 2.0])),
+    }
+
+
+def _in_box(box: tuple[float, float, float, float], panel: Mapping[str, Any], x: Any, y: Any) -> np.ndarray:
+    """Points (cm, m) of a panel as figure fractions of its ``box``; NaN outside the limits."""
+    fx, fy = np.asarray(x, dtype=float) / panel["x_max"], np.asarray(y, dtype=float) / panel["y_max"]
+    out = ~((fx >= 0) & (fx <= 1) & (fy >= 0) & (fy <= 1))
+    xy = np.column_stack([box[0] + box[2] * fx, box[1] + box[3] * fy])
+    xy[out] = np.nan
+    return xy
+
+
+def _panel_frame(ax: Any, box: tuple[float, float, float, float], panel: Mapping[str, Any],
+                 title: str, pt: tuple[float, float], labels: tuple[bool, bool]) -> np.ndarray:  # fmt: skip
+    """The frame, ticks, tick labels, title and axis labels of one panel of a profile sheet.
+
+    ``ax`` spans the figure in figure fractions; ``pt`` is one point (x, y) in them; ``labels``
+    says whether the x and the y axis are labelled. Texts are added to ``ax``; the frame and
+    the tick marks are returned as a polyline (NaN rows between the pieces) to draw with the
+    other panels'.
+    """
+    left, bottom, width, height = box
+    x_ticks = nice_ticks(0.0, panel["x_max"], 3)
+    x_ticks = x_ticks[(x_ticks >= 0) & (x_ticks <= panel["x_max"])]
+    y_ticks = nice_ticks(0.0, panel["y_max"], 3)
+    y_ticks = y_ticks[(y_ticks >= 0) & (y_ticks <= panel["y_max"])]
+    xs, ys = left + width * x_ticks / panel["x_max"], bottom + height * y_ticks / panel["y_max"]
+    gap_x, gap_y = (_TICK_PT + _TICK_PAD_PT) * pt[0], (_TICK_PT + _TICK_PAD_PT) * pt[1]
+    for x, v in zip(xs, x_ticks):
+        ax.text(x, bottom - gap_y, f"{v:g}", ha="center", va="top", fontsize=6)
+    y_labels = [f"{v:g}" for v in y_ticks]
+    for y, label in zip(ys, y_labels):
+        ax.text(left - gap_x, y, label, ha="right", va="center", fontsize=6)
+    ax.text(left + width / 2, bottom + height + _TITLE_PAD_PT * pt[1], title, ha="center", va="bottom",
+            fontsize=7)  # fmt: skip
+    if labels[0]:  # below the 6 pt tick labels
+        label_y = bottom - gap_y - (7 + _LABEL_PAD_PT) * pt[1]
+        ax.text(left + width / 2, label_y, "diameter (cm)", ha="center", va="top", fontsize=6)
+    if labels[1]:  # 6 pt digits are about 3.5 pt wide
+        label_x = left - gap_x - (3.5 * max(map(len, y_labels), default=1) + _LABEL_PAD_PT) * pt[0]
+        ax.text(label_x, bottom + height / 2, "height (m)", ha="right", va="center", rotation=90,
+                fontsize=6)  # fmt: skip
+    right, top = left + width, bottom + height
+    frame = [[left, bottom], [right, bottom], [right, top], [left, top], [left, bottom]]
+    ticks = [[(x, bottom), (x, bottom - _TICK_PT * pt[1])] for x in xs]
+    ticks += [[(left, y), (left - _TICK_PT * pt[0], y)] for y in ys]
+    return _joined([np.array(frame)] + [np.array(t) for t in ticks])
+
+
+def _joined(pieces: list[np.ndarray]) -> np.ndarray:
+    """Polylines of shape (n, 2) as one, a NaN row between them (one matplotlib line)."""
+    gap = np.full((1, 2), np.nan)
+    return np.concatenate([part for piece in pieces for part in (piece, gap)] or [gap])
+
+
+def _profile_sheet_axes(fig: Any, rows: int, cols: int) -> tuple[Any, list[tuple[float, float, float, float]]]:
+    """The sheet's one Axes, spanning the figure in figure fractions, and its panels' boxes."""
+    height_in = fig.get_figheight()
+    grid = fig.add_gridspec(rows, cols, left=0.06, right=0.99, bottom=0.3 / height_in + 0.02,
+                            top=1 - 0.45 / height_in - 0.03, wspace=0.35, hspace=0.6)  # fmt: skip
+    bottoms, tops, lefts, rights = grid.get_grid_positions(fig)
+    boxes = [(lefts[c], bottoms[r], rights[c] - lefts[c], tops[r] - bottoms[r])
+             for r in range(rows) for c in range(cols)]  # fmt: skip
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_axis_off()
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    return ax, boxes
 
 
 def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Table | None = None) -> Any:
@@ -286,7 +363,8 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     Each panel shows the whole stem, from the ground to the tree's height (``trees``'
     ``height_m``, else the highest section): initial fits grey, final diameters coloured by the
     sections' status (:data:`SECTION_STATUS_COLOURS`, in the sheet's legend), the DBH a
-    diamond at 1.3 m.
+    diamond at 1.3 m. The panels are drawn on one Axes spanning the figure, a few lines for
+    all of them (an Axes per panel, with its ticks, cost most of a sheet's drawing time).
 
     Parameters
     ----------
@@ -309,33 +387,51 @@ def plot_profiles(sections: Table, tree_ids: Any, *, fig: Any = None, trees: Tab
     rows = math.ceil(n / cols)
     if fig is None:
         fig = new_figure(2.2 * cols, 2.4 * rows + 0.6)
-    by_id = {int(r["tree_id"]): r for r in trees.rows()} if trees is not None and len(trees) else {}
+    height_m, dbh_m = _sheet_trees(trees, tree_ids)
     sec_tree = np.asarray(sections["tree_id"]) if len(sections) else np.array([])
+    on_sheet = np.isin(sec_tree, tree_ids)  # one pass over a large run's sections per sheet
+    sections, sec_tree = sections.select(on_sheet), sec_tree[on_sheet]
+    ax, boxes = _profile_sheet_axes(fig, rows, cols)
+    pt = (1 / 72 / fig.get_figwidth(), 1 / 72 / fig.get_figheight())
+    lines: dict[str, list[np.ndarray]] = {"frame": [], "initial": [], "final": [], "dbh": []}
+    status = []
     for k, t in enumerate(tree_ids):
-        ax = fig.add_subplot(rows, cols, k + 1)
-        row = by_id.get(int(t), {})
-        _profile_panel(ax, sections.select(sec_tree == t), _float(row.get("height_m")),
-                       _float(row.get("dbh_m")))  # fmt: skip
-        # a fixed y: placing the title automatically measures every tick label of the panel
-        ax.set_title(f"tree {int(t)}", fontsize=7, y=1.0)
-        ax.locator_params(nbins=3)  # few ticks: tick layout is most of a sheet's drawing time
-        ax.tick_params(labelsize=6)
-        if k % cols == 0:
-            ax.set_ylabel("height (m)", fontsize=6)
-        ax.set_xlabel("diameter (cm)", fontsize=6)
+        panel = _panel_data(sections.select(sec_tree == t), height_m[k], dbh_m[k])
+        labels = (k + cols >= len(tree_ids), k % cols == 0)  # the bottom panels', the left ones'
+        lines["frame"].append(_panel_frame(ax, boxes[k], panel, f"tree {int(t)}", pt, labels))
+        lines["initial"].append(_in_box(boxes[k], panel, panel["d0"], panel["z"]))
+        lines["final"].append(_in_box(boxes[k], panel, panel["d"], panel["z"]))
+        lines["dbh"].append(_in_box(boxes[k], panel, panel["dbh"], [1.3]))
+        status += [panel["status"], [""]]
+    joined = {key: _joined(parts).T for key, parts in lines.items()}
+    ax.plot(*joined["frame"], "-", color="k", lw=0.8)
+    ax.plot(*joined["initial"], ".", ms=1.5, color="0.7")
+    ax.plot(*joined["final"], "-", lw=0.8, color="0.3")
+    status_all = np.concatenate(status or [[""]])
+    for name, colour in SECTION_STATUS_COLOURS.items():
+        m = status_all == name
+        if m.any():
+            ax.plot(joined["final"][0][m], joined["final"][1][m], ".", ms=3, color=colour)
+    ax.plot(*joined["dbh"], "D", ms=4, mfc="none", color="k")
     handles = [legend_handle(color=c, marker=".", ls="none", ms=6, label=s) for s, c in SECTION_STATUS_COLOURS.items()]
     handles += [legend_handle(color="0.7", marker=".", ls="none", label="initial fit"),
                 legend_handle(color="k", marker="D", mfc="none", ls="none", label="DBH at 1.3 m")]  # fmt: skip
     fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=7, frameon=False)
-    # fixed margins: tight_layout measures every tick label and costs seconds on a full sheet
-    top = 1 - 0.45 / fig.get_figheight()
-    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.3 / fig.get_figheight() + 0.02, top=top - 0.03,
-                        wspace=0.35, hspace=0.6)  # fmt: skip
     return fig
 
 
-def _float(value: Any) -> float:
-    return math.nan if value is None else float(value)
+def _sheet_trees(trees: Table | None, tree_ids: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Height and DBH, metres, of each of ``tree_ids`` in ``trees`` (NaN where not known)."""
+    if trees is None or not len(trees):
+        return np.full(len(tree_ids), np.nan), np.full(len(tree_ids), np.nan)
+    where = {t: i for i, t in enumerate(np.asarray(trees["tree_id"]).tolist())}
+    rows = np.array([where.get(int(t), -1) for t in tree_ids], dtype=int)
+
+    def values(name: str) -> np.ndarray:
+        column = np.asarray(trees[name], dtype=float) if name in trees else np.full(len(trees), np.nan)
+        return np.where(rows >= 0, column[rows], np.nan)
+
+    return values("height_m"), values("dbh_m")
 
 
 def _save(fig: Any, path: Path) -> Path:
@@ -348,14 +444,17 @@ def _save(fig: Any, path: Path) -> Path:
 def write_figures(
     trees: Table, sections: Table, folder: str | Path, offset_m: tuple[float, float] = (0.0, 0.0),
     plot: PlotArea | None = None, height_curve: Mapping[str, Any] | None = None,
-    class_width_m: float = 0.05, breast_height_m: float = 1.3,
+    class_width_m: float = 0.05, breast_height_m: float = 1.3, *,
+    kinds: Collection[str] = FIGURE_KINDS,
 ) -> dict[str, Path]:  # fmt: skip
     """The figures of a plot run, as PNG files in ``folder`` (:data:`PLOT_DPI`).
 
     The map (``plot_map.png``), the DBH histogram of the trees in the plot
     (``dbh_histogram.png``; with a ``plot`` only), the height-diameter chart
     (``height_curve.png``; with a ``height_curve`` only) and the profile sheets
-    (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each).
+    (``profiles_<n>.png``, :data:`PROFILES_PER_SHEET` trees each). Each kind is drawn on its
+    own, so that two calls with complementary ``kinds`` (e.g. ``("profiles",)`` and the rest)
+    can run in two processes.
 
     Parameters
     ----------
@@ -374,6 +473,9 @@ def write_figures(
     breast_height_m : float, default=1.3
         Breast height, metres: the histogram imputes the trees without a DBH as
         ``dbh_classes.csv`` (:func:`macif.inventory.stand_diameters`).
+    kinds : collection of str, default=FIGURE_KINDS
+        The figures to draw, of :data:`FIGURE_KINDS` (``"plot_map"``, ``"dbh_histogram"``,
+        ``"height_curve"``, ``"profiles"``: every sheet).
 
     Returns
     -------
@@ -381,24 +483,30 @@ def write_figures(
         ``{"fig_plot_map": ..., "fig_dbh_histogram": ..., "fig_height_curve": ...,
         "fig_profiles_1": ...}``, the figures written.
     """
+    for kind in kinds:
+        check_choice(kind, FIGURE_KINDS, "figure kind")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out: dict[str, Path] = {}
-    fig = new_figure(8.5, 7)
-    plot_map(trees, ax=fig.add_subplot(), offset_m=offset_m, plot=plot)
-    fig.subplots_adjust(left=0.08, right=0.75, bottom=0.08, top=0.95)
-    out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
-    if plot is not None:
-        fig = new_figure(6.5, 3.5, layout="constrained")
+    if "plot_map" in kinds:
+        fig = new_figure(8.5, 7)
+        plot_map(trees, ax=fig.add_subplot(), offset_m=offset_m, plot=plot)
+        fig.subplots_adjust(left=0.08, right=0.75, bottom=0.08, top=0.95)
+        out["fig_plot_map"] = _save(fig, folder / "plot_map.png")
+    if plot is not None and "dbh_histogram" in kinds:
+        fig = new_figure(6.5, 3.5)
+        # fixed margins: a constrained layout would draw the figure twice
+        fig.subplots_adjust(left=0.11, right=0.98, bottom=0.14, top=0.92)
         classes = dbh_classes(trees, plot.area_ha, class_width_m=class_width_m, sections=sections,
                               height_curve=height_curve, breast_height_m=breast_height_m)  # fmt: skip
         plot_dbh_histogram(classes, ax=fig.add_subplot())
         out["fig_dbh_histogram"] = _save(fig, folder / "dbh_histogram.png")
-    if height_curve is not None:
-        fig = new_figure(6.5, 4, layout="constrained")
+    if height_curve is not None and "height_curve" in kinds:
+        fig = new_figure(6.5, 4)
+        fig.subplots_adjust(left=0.09, right=0.98, bottom=0.12, top=0.93)
         plot_height_curve(trees, height_curve, ax=fig.add_subplot())
         out["fig_height_curve"] = _save(fig, folder / "height_curve.png")
-    ids = [int(t) for t in trees["tree_id"]] if len(trees) else []
+    ids = [int(t) for t in trees["tree_id"]] if len(trees) and "profiles" in kinds else []
     for sheet, start in enumerate(range(0, len(ids), PROFILES_PER_SHEET), 1):
         fig = plot_profiles(sections, ids[start : start + PROFILES_PER_SHEET], trees=trees)
         out[f"fig_profiles_{sheet}"] = _save(fig, folder / f"profiles_{sheet}.png")
@@ -407,6 +515,7 @@ def write_figures(
 
 __all__ = [
     "DBH_STATUS_COLOURS",
+    "FIGURE_KINDS",
     "HEIGHT_MARKERS",
     "PANEL_HEIGHTS_M",
     "PLOT_DPI",
