@@ -36,3 +36,27 @@ def vote_centres(at, normal_xy, steps_cells, nx, ny):  # pragma: no cover - comp
                 if 0 <= ix < nx and 0 <= iy < ny:
                     acc[ix * ny + iy] += 1.0
     return acc
+
+
+@njit(**JIT)
+def neighbourhood_covariances(points, neighbours):  # pragma: no cover - compiled
+    """Covariance matrices (m, 3, 3) of the points ``neighbours`` (m, k) indexes, as numpy's
+    ``einsum("nki,nkj->nij") / k - outer(mean, mean)`` computes them (sums in the neighbours'
+    order), without the (m, k, 3) gather."""
+    m, k = neighbours.shape
+    out = np.empty((m, 3, 3))
+    mean = np.empty(3)
+    for q in range(m):
+        for a in range(3):
+            s = 0.0
+            for t in range(k):
+                s += points[neighbours[q, t], a]
+            mean[a] = s / k
+        for a in range(3):
+            for b in range(3):
+                s = 0.0
+                for t in range(k):
+                    p = neighbours[q, t]
+                    s += points[p, a] * points[p, b]
+                out[q, a, b] = s / k - mean[a] * mean[b]
+    return out

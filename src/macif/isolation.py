@@ -199,13 +199,13 @@ def surface_normals(
 ) -> tuple[FloatArray, FloatArray]:
     """Unit normals (m, 3) and surface variation (m,) of the points ``query`` indexes (default:
     every point) from their ``k`` nearest neighbours among all ``points``."""
+    from ._isolation_kernel import neighbourhood_covariances
+
     k = min(k, len(points))
     at = points if query is None else points[query]
     _, idx = cKDTree(points).query(at, k=k)
-    nb = points[idx]  # (n, k, 3)
-    mean = nb.mean(axis=1)
-    cov = np.einsum("nki,nkj->nij", nb, nb) / k - mean[:, :, None] * mean[:, None, :]
-    values, vectors = np.linalg.eigh(cov)
+    idx = idx.reshape(len(at), k)  # k = 1 gives a vector
+    values, vectors = np.linalg.eigh(neighbourhood_covariances(np.ascontiguousarray(points), idx))
     variation = values[:, 0] / np.maximum(values.sum(axis=1), 1e-30)
     return vectors[:, :, 0], variation
 
