@@ -14,7 +14,7 @@ import macif
 from conftest import circle_points, shared_data
 from macif.errors import InvalidInputError
 from macif.fit import METHODS, fit_circle
-from macif.fit.hyper_rlts import fit_circle_hyper_rlts
+from macif.fit.hyper_rlts import SpawnedSeed, fit_circle_hyper_rlts
 from macif.fit.lsq import fit_circle_lsq
 from macif.fit.quality import section_quality
 from macif.fit.rht import fit_circle_rht
@@ -324,6 +324,38 @@ def test_hyper_rlts_int_seed_is_a_fresh_generator_every_call():
     fit_circle_hyper_rlts(xy[:600], rng=4)
     assert fit_circle_hyper_rlts(xy, rng=4) == first
     assert fit_circle_hyper_rlts(xy, rng=np.random.default_rng(4)) == first
+
+
+def test_spawned_seed_draws_numpy_generator_integers():
+    """The compiled PCG64 draws of a SpawnedSeed are numpy's, bit for bit: seeds of one and
+    several words, with and without a spawn key, ranges small and near 2**32 (where Lemire's
+    rejection happens), odd and even counts."""
+    from macif.fit._pcg_kernel import seeded_integers
+
+    rng = np.random.default_rng(11)
+    for trial in range(600):
+        entropy = int(rng.integers(0, 2**63)) if trial % 3 else int(rng.integers(0, 1000))
+        spawn = (int(rng.integers(0, 4)), int(rng.integers(0, 2**21))) if trial % 7 else ()
+        n = int(rng.integers(1, 5000)) if trial % 5 else int(rng.integers(2**31, 2**32))
+        size = int(rng.integers(1, 400))
+        seed = SpawnedSeed(entropy, spawn)
+        expected = seed.generator().integers(0, n, size=size)
+        np.testing.assert_array_equal(seeded_integers(seed.entropy_words(), n, size), expected)
+
+
+@pytest.mark.parametrize("n_points", [6, 300, 1500])
+def test_hyper_rlts_spawned_seed_equals_its_generator(n_points):
+    """A SpawnedSeed gives the fit of its numpy generator: the compiled first draws (300), the
+    numpy generator for the point sample (1500 > max_points) and for the draws after a
+    degenerate first batch (6 points)."""
+    rng = np.random.default_rng(n_points)
+    xy = circle_points(n_points, radius_m=0.2, sigma_m=0.002, rng=rng) if n_points > 6 else None
+    if xy is None:
+        t = np.linspace(0, 2 * np.pi, 5, endpoint=False)
+        xy = np.r_[0.2 * np.c_[np.cos(t), np.sin(t)], [[0.05, 0.02]]]
+    seed = SpawnedSeed(12345678901234, (0, 77 + 2**20))
+    fast = fit_circle_hyper_rlts(xy, max_points=1000, rng=seed)
+    assert fast == fit_circle_hyper_rlts(xy, max_points=1000, rng=seed.generator())
 
 
 def test_hyper_rlts_shortlist_falls_back_to_every_candidate():

@@ -31,7 +31,7 @@ from .cloud import PointCloud
 from .continuity import MacifParams, correct_sections
 from .errors import InvalidInputError
 from .fit import CircleFit, canonical_method, fit_circle
-from .fit.hyper_rlts import fit_circle_hyper_rlts
+from .fit.hyper_rlts import SpawnedSeed, fit_circle_hyper_rlts
 from .fit.quality import checked_section_quality, section_quality
 from .isolation import ISOLATE_CHOICES, MIN_RIM_CONTRAST, StemIsolation, isolate_stem, rim_contrast
 from .robust import robust_line
@@ -74,7 +74,7 @@ AXIS_MAX_FIT_POINTS = 2000
 AXIS_MIN_LENGTH_M = 1.5
 AXIS_MIN_TILT_DEG = 1.0
 
-# spawn-key streams of the per-section generators (see _section_rng)
+# spawn-key streams of the per-section generators (see _section_seed)
 _STREAM_INITIAL, _STREAM_MC, _STREAM_AXIS, _STREAM_ISOLATE = 0, 1, 2, 3
 _KEY_OFFSET = 1 << 20
 
@@ -140,11 +140,14 @@ def _rotation_to_z(direction: FloatArray) -> FloatArray:
     return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
+def _section_seed(entropy: int, stream: int, key: int) -> SpawnedSeed:
+    """The seed of a section's (or the axis's, the isolation's) generator in one stream."""
+    return SpawnedSeed(entropy, (stream, key + _KEY_OFFSET))
+
+
 def _section_rng(entropy: int, stream: int, key: int) -> np.random.Generator:
     # what np.random.default_rng(seed_sequence) builds, without its argument dispatch (~5 us)
-    return np.random.Generator(
-        np.random.PCG64(np.random.SeedSequence(entropy, spawn_key=(stream, key + _KEY_OFFSET)))
-    )
+    return _section_seed(entropy, stream, key).generator()
 
 
 class _LazySectionRngs(Sequence[np.random.Generator]):
@@ -202,7 +205,7 @@ def estimate_axis(
                 pts[:, :2],
                 r_max_m=1.0,
                 max_points=AXIS_MAX_FIT_POINTS,
-                rng=_section_rng(entropy, _STREAM_AXIS, i),
+                rng=_section_seed(entropy, _STREAM_AXIS, i),
             )
             if (
                 f.success
@@ -844,7 +847,8 @@ def _initial_fits(
                 CircleFit.failure(s.method, len(xy), f"fewer than {mparams.min_points} points")
             )
             continue
-        rng = _section_rng(s.seed, _STREAM_INITIAL, int(key))
+        # HyperRLTS builds the section's generator only if it needs more than its first draws
+        seed = _section_seed(s.seed, _STREAM_INITIAL, int(key))
         if s.method == "macif":
             initial.append(
                 fit_circle_hyper_rlts(
@@ -853,15 +857,15 @@ def _initial_fits(
                     h_frac=mparams.h_frac,
                     r_max_m=mparams.r_max_m,
                     max_points=mparams.max_fit_points,
-                    rng=rng,
+                    rng=seed,
                 )
             )
         elif s.method == "hyper_rlts":
             initial.append(
-                fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=rng)
+                fit_circle_hyper_rlts(xy, n_iter=mparams.n_iter, h_frac=mparams.h_frac, rng=seed)
             )
         else:
-            initial.append(fit_circle(xy, s.method, seed=rng))
+            initial.append(fit_circle(xy, s.method, seed=seed.generator()))
     return initial
 
 

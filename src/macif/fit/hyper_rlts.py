@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import dataclass
 from types import MappingProxyType, ModuleType
 from typing import Literal
 
@@ -77,7 +78,7 @@ def _draw_triples(
     n_found = 0
     n_drawn = 0
     while n_found < n_iter and n_drawn < 10 * n_iter:
-        batch = max(2 * (n_iter - n_found), 8)
+        batch = _batch_size(n_iter - n_found)
         idx = rng.integers(0, len(x), size=(batch, 3)) if first is None else first
         first = None
         good = triple_circles(x, y, idx)
@@ -88,13 +89,60 @@ def _draw_triples(
     return circles[:n_iter]
 
 
+def _batch_size(n_iter: int) -> int:
+    """Triples in the first batch of :func:`_draw_triples`."""
+    return max(2 * n_iter, 8)
+
+
 def _first_batch(n_points: int, n_iter: int, rng: np.random.Generator) -> npt.NDArray[np.int64]:
     """The first batch of random triples :func:`_draw_triples` draws (indices, shape (k, 3))."""
-    return rng.integers(0, n_points, size=(max(2 * n_iter, 8), 3))
+    return rng.integers(0, n_points, size=(_batch_size(n_iter), 3))
 
 
 #: The default number of random triples, :func:`n_iterations` ``()``.
 N_ITER = n_iterations()
+
+
+def _uint32_words(value: int) -> list[int]:
+    """``value`` (>= 0) as 32-bit words, lowest first ([0] for 0), as SeedSequence splits it."""
+    words = [value & 0xFFFFFFFF]
+    value >>= 32
+    while value:
+        words.append(value & 0xFFFFFFFF)
+        value >>= 32
+    return words
+
+
+@dataclass(frozen=True)
+class SpawnedSeed:
+    """The seed of ``Generator(PCG64(SeedSequence(entropy, spawn_key=spawn_key)))``, a
+    generator not built until needed: HyperRLTS draws its first triples from it with a compiled
+    copy of numpy's algorithms (:mod:`macif.fit._pcg_kernel`; the same integers) and builds the
+    numpy generator only when it needs more draws.
+
+    Attributes
+    ----------
+    entropy : int
+        Non-negative seed.
+    spawn_key : tuple of int
+        Non-negative words of the spawn key, each below 2**32.
+    """
+
+    entropy: int
+    spawn_key: tuple[int, ...]
+
+    def generator(self) -> np.random.Generator:
+        """The numpy generator this seed stands for."""
+        sequence = np.random.SeedSequence(self.entropy, spawn_key=self.spawn_key)
+        return np.random.Generator(np.random.PCG64(sequence))
+
+    def entropy_words(self) -> npt.NDArray[np.uint32]:
+        """SeedSequence's assembled entropy: the seed's words (zero-padded to its pool of 4
+        when there is a spawn key), then the spawn key's."""
+        words = _uint32_words(self.entropy)
+        if self.spawn_key:
+            words += [0] * (4 - len(words))
+        return np.array(words + list(self.spawn_key), dtype=np.uint32)
 
 
 def fit_circle_hyper_rlts(
@@ -109,7 +157,7 @@ def fit_circle_hyper_rlts(
     max_points: int | None = None,
     shortlist: int | None = SHORTLIST,
     rank_points: int = RANK_POINTS,
-    rng: RNGLike = None,
+    rng: RNGLike | SpawnedSeed = None,
 ) -> CircleFit:
     """HyperRLTS circle fit of planar points.
 
@@ -144,7 +192,7 @@ def fit_circle_hyper_rlts(
         on smaller sections). See docs/algorithms.md §2.3 for what it changes.
     rank_points : int, default=RANK_POINTS (256)
         Size of that subsample (every ``n / rank_points``-th point).
-    rng : {numpy.random.Generator, int, None}, default=None
+    rng : {numpy.random.Generator, int, SpawnedSeed, None}, default=None
         Random source; an int is a seed.
 
     Returns
@@ -181,7 +229,7 @@ def hyper_rlts_runs(
     max_points: int | None = None,
     shortlist: int | None = SHORTLIST,
     rank_points: int = RANK_POINTS,
-    rng: RNGLike = None,
+    rng: RNGLike | SpawnedSeed = None,
 ) -> list[CircleFit]:
     """``n_runs`` independent HyperRLTS fits of the same points, computed in one batch.
 
@@ -208,17 +256,24 @@ def hyper_rlts_runs(
     n = len(pts)
     if n < 3:
         return [CircleFit.failure(METHOD, n, f"needs at least 3 points, got {n}")] * n_runs
-    rng = _generator(rng)
+    seed = rng if isinstance(rng, SpawnedSeed) else None
+    generator = None if seed is not None else _generator(rng)
     n_iter = N_ITER if n_iter is None else int(n_iter)
     if n == 3:
         return [_three_points(pts)] * n_runs
     # the LTS search runs on at most max_points of the points; the reweighting step uses all
     keep = _ALL
     if max_points is not None and n > max_points:
-        keep = np.sort(rng.choice(n, int(max_points), replace=False))
+        generator = generator or seed.generator()  # type: ignore[union-attr]
+        keep = np.sort(generator.choice(n, int(max_points), replace=False))
     m = len(keep) or n
     need = n_iter * n_runs
-    first = _first_batch(m, need, rng)
+    if generator is None:  # the first batch of a fresh generator, drawn by the compiled copy
+        from ._pcg_kernel import seeded_integers
+
+        first = seeded_integers(seed.entropy_words(), m, 3 * _batch_size(need)).reshape(-1, 3)  # type: ignore[union-attr]
+    else:
+        first = _first_batch(m, need, generator)
     h = max(3, math.ceil(h_frac * m))
     n_keep = int(shortlist) if shortlist is not None and m > SHORTLIST_MIN_POINTS else 0
     options = (
@@ -231,9 +286,12 @@ def hyper_rlts_runs(
     if status == 1:
         check_xy(xy)  # raises its one-line message
     if status == 2:  # too few good triples in the first batch: draw on, as _draw_triples does
+        if generator is None:  # the numpy generator, past the same first batch
+            generator = seed.generator()  # type: ignore[union-attr]
+            first = _first_batch(m, need, generator)
         x_all, y_all, ox, oy, _ = kernel.centred_columns(pts, MAX_COORDINATE_M)
         x, y = (x_all[keep], y_all[keep]) if len(keep) else (x_all, y_all)
-        seeds = _draw_triples(x, y, need, rng, first)
+        seeds = _draw_triples(x, y, need, generator, first)
         if len(seeds) == 0:
             return [
                 CircleFit.failure(METHOD, n, "all random triples were collinear or repeated")
@@ -308,4 +366,4 @@ def _kernel() -> ModuleType:
     return _hyper_rlts_kernel
 
 
-__all__ = ["fit_circle_hyper_rlts", "hyper_rlts_runs", "n_iterations"]
+__all__ = ["SpawnedSeed", "fit_circle_hyper_rlts", "hyper_rlts_runs", "n_iterations"]
