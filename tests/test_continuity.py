@@ -45,6 +45,56 @@ def test_reference_window_options_pick_the_clean_part(relmse, regression):
     assert min(ref) >= 15  # mostly the clean half
 
 
+def _loop_reference_window(z, circles, eligible, params):
+    """The reference window as a plain loop over the windows (ties to the first)."""
+    w, n = params.window, len(z)
+    idx = np.flatnonzero(eligible)
+    if not len(idx):
+        return ()
+    models = []
+    for m in range(3):  # least-squares lines over the eligible sections
+        dz = z[idx] - np.mean(z[idx])
+        slope = np.dot(dz, circles[idx, m] - np.mean(circles[idx, m])) / np.dot(dz, dz)
+        models.append((np.mean(circles[idx, m]) - slope * np.mean(z[idx]), slope))
+    runs = [i for i in range(w - 1, n) if eligible[i - w + 1 : i + 1].all()]
+
+    def score(e):
+        total = 0.0
+        for m, (c0, c1) in enumerate(models):
+            y = circles[e - w + 1 : e + 1, m]
+            resid2 = (y - (c0 + c1 * z[e - w + 1 : e + 1])) ** 2
+            total += float(np.sum(resid2 / np.maximum((y - y.mean()) ** 2, params.relmse_eps_m2)))
+        return total / 3
+
+    best = None
+    for e in runs:
+        radii = circles[e - w + 1 : e + 1, 2]
+        consistent = np.max(np.abs(radii / np.median(radii) - 1)) <= params.ref_max_radius_spread
+        if consistent and (best is None or score(e) < best[0]):
+            best = (score(e), e)
+    if best is None and runs:
+        best = min((score(e), e) for e in runs)
+    if best is None:
+        return ()  # (the longest run's fallback is covered by its own test)
+    return tuple(range(best[1] - w + 1, best[1] + 1))
+
+
+def test_reference_window_equals_a_loop_over_windows():
+    """All windows are scored at once: the same choice as scoring them one by one, on stems
+    with noise, outlying radii and ineligible sections."""
+    rng = np.random.default_rng(5)
+    params = MacifParams()
+    for trial in range(300):
+        n = int(rng.integers(12, 120))
+        z = 0.3 + 0.035 * np.arange(n)
+        circles = np.c_[rng.normal(0, 0.01, (n, 2)), 0.15 + rng.exponential(0.003, n)]
+        circles[rng.random(n) < 0.1 * (trial % 2), 2] *= 1.5
+        eligible = rng.random(n) < 0.97
+        expected = _loop_reference_window(z, circles, eligible, params)
+        if expected:
+            assert reference_window(z, circles, eligible, params) == expected
+
+
 def test_repair_reference_interpolates_outliers_only():
     z, circles = _straight(10)
     bad = circles.copy()

@@ -359,34 +359,66 @@ def reference_window(
     models = None
     if params.regression == "global":
         models = np.array([_line(z_m[idx], circles[idx, m]) for m in range(3)])
-    best: tuple[float, int] | None = None
     run = np.zeros(n + 1, dtype=np.int64)  # run[i + 1] = eligible sections in a row ending at i
     for i in range(n):
         run[i + 1] = run[i] + 1 if eligible[i] else 0
-    for end in range(w - 1, n):
-        if run[end + 1] < w:
-            continue
-        sel = slice(end - w + 1, end + 1)
-        radii = circles[sel, 2]
-        if np.max(np.abs(radii / np.median(radii) - 1)) > params.ref_max_radius_spread:
-            continue
-        score = _relmse(z_m[sel], circles[sel].T, models, params)
-        if best is None or score < best[0]:
-            best = (score, end - w + 1)
-    if best is not None:
-        return tuple(range(best[1], best[1] + w))
+    ends = np.flatnonzero(run[w:] >= w) + w - 1  # windows of eligible sections, by last index
+    if len(ends):
+        scores = _window_scores(z_m, circles, ends, models, params)
+        radii = _windows(circles[:, 2], ends, w)
+        spread = np.max(np.abs(radii / np.median(radii, axis=1)[:, None] - 1), axis=1)
+        consistent = np.flatnonzero(~(spread > params.ref_max_radius_spread))
+        if len(consistent):  # the lowest score, ties to the lowest window
+            end = int(ends[consistent[_first_min(scores[consistent])]])
+            return tuple(range(end - w + 1, end + 1))
     # no full window of consistent eligible sections: the longest run of eligible sections
     end = int(np.argmax(run[1:]))
     length = int(run[end + 1])
     if length >= w:  # full windows exist but none has consistent radii: take the best score
-        scores = [
-            (_relmse(z_m[e - w + 1 : e + 1], circles[e - w + 1 : e + 1].T, models, params), e)
-            for e in range(w - 1, n)
-            if run[e + 1] >= w
-        ]
-        end = min(scores)[1]
+        end = int(ends[_first_min(scores)])
         length = w
     return tuple(range(end - length + 1, end + 1))
+
+
+def _windows(values: FloatArray, ends: np.ndarray, w: int) -> FloatArray:
+    """The ``w`` values up to each of ``ends``, one window a row (a contiguous copy)."""
+    return np.ascontiguousarray(values[ends[:, None] + np.arange(1 - w, 1)])
+
+
+def _first_min(scores: FloatArray) -> int:
+    """Index of the smallest score, the first of equal ones, as a loop keeping a new best only
+    when it is strictly smaller would find it (a NaN first score stays, later NaNs never win)."""
+    if math.isnan(scores[0]):
+        return 0
+    return int(np.argmin(np.where(np.isnan(scores), np.inf, scores)))
+
+
+def _window_scores(
+    z_m: FloatArray, circles: FloatArray, ends: np.ndarray, models: FloatArray | None,
+    params: MacifParams,
+) -> FloatArray:
+    """:func:`_relmse` of every window ending at ``ends`` (``params.window`` sections each).
+
+    With the global models the windows are scored all at once, with the arithmetic of
+    :func:`_relmse` row by row (the same values); with a line per window, one by one."""
+    w = params.window
+    if models is None:
+        return np.array([
+            _relmse(z_m[e - w + 1 : e + 1], circles[e - w + 1 : e + 1].T, None, params)
+            for e in ends
+        ])  # fmt: skip
+    z = _windows(z_m, ends, w)
+    total = np.zeros(len(ends))
+    for m in range(3):
+        y = _windows(circles[:, m], ends, w)
+        c0, c1 = models[m]
+        resid2 = (y - (c0 + c1 * z)) ** 2
+        dev2 = (y - y.mean(axis=1)[:, None]) ** 2
+        if params.relmse == "literal":
+            total += np.sum(resid2 / np.maximum(dev2, params.relmse_eps_m2), axis=1)
+        else:
+            total += np.sum(resid2, axis=1) / np.maximum(np.sum(dev2, axis=1), params.relmse_eps_m2)
+    return total / 3
 
 
 def repair_reference(

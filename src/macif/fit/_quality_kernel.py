@@ -14,6 +14,11 @@ from numba import njit
 
 from .._jit import JIT
 
+#: Relative distance to a threshold within which a point's distance is taken from ``hypot``
+#: (``sqrt(dx**2 + dy**2)`` differs from it by a few 1e-16 relative): every comparison then
+#: comes out as with ``hypot`` everywhere, as the numpy version computed it.
+_NEAR = 1e-12
+
 
 @njit(**JIT)
 def _sector(angle, n_sectors):  # pragma: no cover - compiled
@@ -35,20 +40,26 @@ def quality_values(
     ring_hit = np.zeros(n_sectors, dtype=np.bool_)
     n_band = 0
     n_inner = 0
+    ring_lo, ring_hi, inner = r - width_m, r + width_m, times_r * r
+    cci_lo, cci_hi = band_lo * r, band_hi * r
     for j in range(n):
         dx = x[j] - a
         dy = y[j] - b
-        d = math.hypot(dx, dy)
+        d = math.sqrt(dx * dx + dy * dy)  # within 4 ulp of hypot, at a fraction of its cost ...
+        near = min(abs(d - ring_lo), abs(d - ring_hi), abs(d - inner), abs(d - cci_lo),
+                   abs(d - cci_hi))
+        if near <= _NEAR * max(d, r):  # ... so only next to a threshold can they disagree
+            d = math.hypot(dx, dy)
         t = math.atan2(dx, dy)  # 3DFin's angle convention (x and y swapped)
         dist[j] = d
         angle[j] = t
-        if r - width_m < d < r + width_m:
+        if ring_lo < d < ring_hi:
             ring_hit[_sector(t, n_sectors)] = True
-        n_band += band_lo * r <= d <= band_hi * r
-        n_inner += d < times_r * r
+        n_band += cci_lo <= d <= cci_hi
+        n_inner += d < inner
     n_cci = min(max(n_band // per_sector, min_cci), max_cci)
     band_hit = np.zeros(n_cci, dtype=np.bool_)
     for j in range(n):
-        if band_lo * r <= dist[j] <= band_hi * r:
+        if cci_lo <= dist[j] <= cci_hi:
             band_hit[_sector(angle[j], n_cci)] = True
     return 100.0 * ring_hit.sum() / n_sectors, float(n_inner), band_hit.sum() / n_cci
