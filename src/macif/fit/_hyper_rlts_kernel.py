@@ -163,6 +163,11 @@ def _nonnegative_range(values):  # pragma: no cover - compiled
     return both_f[0], both_f[1]
 
 
+#: :func:`_kth_within` narrows its window until at most this many values are left in it (on
+#: the stem sections, a counting pass costs less than selecting among a dozen more values).
+_SELECT_AT = 6
+
+
 @njit(**JIT)
 def _kth(values, buf, k):  # pragma: no cover - compiled
     """The k-th smallest (0-based) of non-negative finite ``values`` (left unchanged; ``buf``:
@@ -185,7 +190,7 @@ def _kth_within(values, buf, k, lo, top):  # pragma: no cover - compiled
     n_hi = n  # values < hi
     for it in range(64):
         n_in = n_hi - n_lo
-        if n_in <= 24:
+        if n_in <= _SELECT_AT:
             break
         upper = top if hi == np.inf else hi
         frac = (k - n_lo + 0.5) / n_in if it % 2 == 0 else 0.5  # interpolate, bisect
