@@ -137,3 +137,48 @@ def test_circle_iou_of_equal_discs_is_exactly_one():
     r = 0.30208042445809236
     assert float(circle_iou(0, 0, r, 0, 0, r)) == 1.0
     assert circle_iou([0.0], [0.0], [r], [0.0], [0.0], [r])[0] == 1.0
+
+
+def test_bounded_atan2_error_and_sectors():
+    """atan2_bounded stays within ATAN2_ERROR of math.atan2 (a dense sweep of angles), and the
+    sectors the kernels take from it are those of math.atan2 (random points, points on and next
+    to the sector edges, the axes and the origin)."""
+    from numba import njit
+
+    from macif._jit import ATAN2_ERROR, atan2_bounded, near_sector_edge
+
+    @njit
+    def worst_error(y, x):
+        return max([abs(atan2_bounded(y[i], x[i]) - math.atan2(y[i], x[i])) for i in range(len(x))])
+
+    @njit
+    def sectors(y, x, n):  # the quality kernel's rule, fast and exact
+        width = 2 * math.pi / n
+        fast = np.empty(len(x), dtype=np.int64)
+        exact = np.empty(len(x), dtype=np.int64)
+        refine_differs = 0
+        for i in range(len(x)):
+            f = atan2_bounded(y[i], x[i]) / width
+            if near_sector_edge(f, 1 / width):
+                f = math.atan2(y[i], x[i]) / width
+            fast[i] = np.int64(math.floor(f)) % n
+            exact[i] = np.int64(math.floor(math.atan2(y[i], x[i]) / width)) % n
+            if n == 80:  # the refinement's rule: (angle + pi) / (2 pi) * 80
+                g = (atan2_bounded(y[i], x[i]) + math.pi) / (2 * math.pi) * n
+                if near_sector_edge(g, n / (2 * math.pi)):
+                    g = (math.atan2(y[i], x[i]) + math.pi) / (2 * math.pi) * n
+                exact_g = np.int64((math.atan2(y[i], x[i]) + math.pi) / (2 * math.pi) * n) % n
+                refine_differs += np.int64(math.floor(g)) % n != exact_g
+        return fast, exact, refine_differs
+
+    t = np.linspace(-np.pi, np.pi, 2_000_001)
+    assert worst_error(np.sin(t), np.cos(t)) < ATAN2_ERROR / 3
+    rng = np.random.default_rng(3)
+    for n in (8, 16, 80):
+        edges = np.arange(-n, n + 1) * (2 * np.pi / n) / 2
+        a = np.r_[rng.uniform(-np.pi, np.pi, 200_000), edges, np.nextafter(edges, 9), np.nextafter(edges, -9)]
+        r = rng.uniform(1e-3, 2.0, len(a))
+        y, x = np.r_[r * np.sin(a), 0.0, 0.0, -0.0, 1.0, -1.0], np.r_[r * np.cos(a), 0.0, -1.0, -1.0, 0.0, 0.0]
+        fast, exact, refine_differs = sectors(y, x, n)
+        np.testing.assert_array_equal(fast, exact)
+        assert refine_differs == 0

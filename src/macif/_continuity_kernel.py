@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._jit import JIT, disc_iou_compiled, hyper_points, shell_sort
+from ._jit import JIT, atan2_bounded, disc_iou_compiled, hyper_points, near_sector_edge, shell_sort
 
 #: Angular sectors of the balanced band (4.5 degrees each).
 BAND_SECTORS = 80
@@ -67,8 +67,10 @@ def _balanced_band(x, y, a, b, r, band_m, xs, ys):  # pragma: no cover - compile
     counts = np.zeros(BAND_SECTORS, dtype=np.int64)
     for i in range(m):
         j = inside[i]
-        angle = math.atan2(y[j] - b, x[j] - a)
-        s = np.int64((angle + math.pi) / (2 * math.pi) * BAND_SECTORS) % BAND_SECTORS
+        f = (atan2_bounded(y[j] - b, x[j] - a) + math.pi) / (2 * math.pi) * BAND_SECTORS
+        if near_sector_edge(f, BAND_SECTORS / (2 * math.pi)):  # libm's atan2 only there
+            f = (math.atan2(y[j] - b, x[j] - a) + math.pi) / (2 * math.pi) * BAND_SECTORS
+        s = np.int64(math.floor(f)) % BAND_SECTORS
         sector[i] = s
         counts[s] += 1
     occupied = counts[counts > 0]

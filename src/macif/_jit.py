@@ -106,6 +106,38 @@ def hyper_points(x, y, n):  # pragma: no cover - compiled
     return a + xm, b + ym, r
 
 
+#: Largest error of :func:`atan2_bounded`, radians (its polynomial's 1e-5, with room).
+ATAN2_ERROR = 4e-5
+
+
+@njit(**JIT)
+def atan2_bounded(y, x):  # pragma: no cover - compiled
+    """``atan2(y, x)`` within :data:`ATAN2_ERROR`: the octant's ``atan`` by the polynomial of
+    Abramowitz & Stegun 4.4.49 (error <= 1e-5 on [0, 1]), a third of libm's cost. For sector
+    indices: where a sector edge is nearer than the error, the caller asks ``math.atan2``."""
+    ax = abs(x)
+    ay = abs(y)
+    big = max(ax, ay)
+    if big == 0.0:
+        return 0.0
+    z = min(ax, ay) / big
+    z2 = z * z
+    t = z * (0.9998660 + z2 * (-0.3302995 + z2 * (0.1801410 + z2 * (-0.0851330 + z2 * 0.0208351))))
+    if ay > ax:
+        t = math.pi / 2 - t
+    if x < 0:
+        t = math.pi - t
+    return -t if y < 0 else t
+
+
+@njit(**JIT)
+def near_sector_edge(f, per_radian):  # pragma: no cover - compiled
+    """Whether ``f``, a sector position (``per_radian`` sectors a radian) computed from
+    :func:`atan2_bounded`, may fall in another sector with ``math.atan2``: within its error
+    (and 1e-9 for rounding) of an integer."""
+    return abs(f - round(f)) <= ATAN2_ERROR * per_radian + 1e-9
+
+
 #: Shell sort gaps (Ciura), largest first.
 GAPS = (701, 301, 132, 57, 23, 10, 4, 1)
 

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .._jit import JIT
+from .._jit import JIT, atan2_bounded, near_sector_edge
 
 #: Relative distance to a threshold within which a point's distance is taken from ``hypot``
 #: (``sqrt(dx**2 + dy**2)`` differs from it by a few 1e-16 relative): every comparison then
@@ -21,9 +21,15 @@ _NEAR = 1e-12
 
 
 @njit(**JIT)
-def _sector(angle, n_sectors):  # pragma: no cover - compiled
-    """Sector index of ``angle`` among ``n_sectors`` equal sectors (taken modulo the count)."""
-    return np.int64(math.floor(angle / (2 * math.pi / n_sectors))) % n_sectors
+def _sector(dx, dy, n_sectors):  # pragma: no cover - compiled
+    """Sector of the angle ``atan2(dx, dy)`` among ``n_sectors`` equal sectors (taken modulo
+    the count): ``floor(angle / (2 pi / n_sectors))``, with ``math.atan2`` only next to an edge
+    (:func:`macif._jit.atan2_bounded`)."""
+    width = 2 * math.pi / n_sectors
+    f = atan2_bounded(dx, dy) / width
+    if near_sector_edge(f, 1 / width):
+        f = math.atan2(dx, dy) / width
+    return np.int64(math.floor(f)) % n_sectors
 
 
 @njit(**JIT)
@@ -36,7 +42,6 @@ def quality_values(
     """
     n = len(x)
     dist = np.empty(n)
-    angle = np.empty(n)
     ring_hit = np.zeros(n_sectors, dtype=np.bool_)
     n_band = 0
     n_inner = 0
@@ -50,16 +55,14 @@ def quality_values(
                    abs(d - cci_hi))
         if near <= _NEAR * max(d, r):  # ... so only next to a threshold can they disagree
             d = math.hypot(dx, dy)
-        t = math.atan2(dx, dy)  # 3DFin's angle convention (x and y swapped)
         dist[j] = d
-        angle[j] = t
-        if ring_lo < d < ring_hi:
-            ring_hit[_sector(t, n_sectors)] = True
+        if ring_lo < d < ring_hi:  # 3DFin's angle convention: atan2(dx, dy), x and y swapped
+            ring_hit[_sector(dx, dy, n_sectors)] = True
         n_band += cci_lo <= d <= cci_hi
         n_inner += d < inner
     n_cci = min(max(n_band // per_sector, min_cci), max_cci)
     band_hit = np.zeros(n_cci, dtype=np.bool_)
     for j in range(n):
         if cci_lo <= dist[j] <= cci_hi:
-            band_hit[_sector(angle[j], n_cci)] = True
+            band_hit[_sector(x[j] - a, y[j] - b, n_cci)] = True
     return 100.0 * ring_hit.sum() / n_sectors, float(n_inner), band_hit.sum() / n_cci
