@@ -147,3 +147,20 @@ def test_dbh_rule_interpolates_over_a_gap():
     radii[9:12] = np.nan
     dbh = breast_height_estimate(*_profile(radii))
     assert dbh.status == "interpolated" and dbh.dbh_m == pytest.approx(0.30)
+
+
+def test_local_peaks_are_scipy_maximum_filter_peaks():
+    """The compiled 7 x 7 peaks of the Hough accumulator are the cells scipy's maximum filter
+    (zero beyond the lattice) finds: random smoothed vote lattices, thin ones, negative ones."""
+    from scipy.ndimage import maximum_filter, uniform_filter
+
+    from macif._isolation_kernel import local_peaks
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        nx, ny = rng.integers(1, 60, 2)
+        votes = rng.poisson(0.5, (nx, ny)) * (rng.random((nx, ny)) < 0.5)
+        acc = uniform_filter(votes.astype(float), size=3, mode="constant") * 9
+        acc = 1 - acc if trial % 3 == 0 else acc
+        expected = (acc == maximum_filter(acc, size=7, mode="constant")) & (acc > 0)
+        np.testing.assert_array_equal(local_peaks(acc, 3), expected)

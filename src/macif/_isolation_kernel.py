@@ -60,3 +60,28 @@ def neighbourhood_covariances(points, neighbours):  # pragma: no cover - compile
                     s += points[p, a] * points[p, b]
                 out[q, a, b] = s / k - mean[a] * mean[b]
     return out
+
+
+@njit(**JIT)
+def _box_maximum(a, half):  # pragma: no cover - compiled
+    """Maximum over each cell's ``2 half + 1`` neighbours along the first axis of ``a`` (2-D),
+    cells beyond the ends counting as 0 (row by row, so the loops vectorise)."""
+    n, m = a.shape
+    out = a.copy()
+    for d in range(1, half + 1):
+        for i in range(n):
+            for j in range(m):
+                below = a[i - d, j] if i >= d else 0.0
+                above = a[i + d, j] if i + d < n else 0.0
+                out[i, j] = max(out[i, j], max(below, above))
+    return out
+
+
+@njit(**JIT)
+def local_peaks(acc, half):  # pragma: no cover - compiled
+    """Cells of ``acc`` (2-D, no NaN) that are positive and equal to the maximum of their
+    ``(2 half + 1)**2`` box, cells outside the lattice counting as 0: the cells of
+    ``(acc == scipy.ndimage.maximum_filter(acc, 2 half + 1, mode="constant")) & (acc > 0)``
+    (a maximum is exact: the same cells)."""
+    box = _box_maximum(_box_maximum(acc, half).T.copy(), half).T
+    return (acc == box) & (acc > 0)

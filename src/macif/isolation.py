@@ -238,9 +238,9 @@ def _slab_peaks(
     is the median distance of the points whose normal passes within two cells of it.
     """
     # scipy.ndimage takes a quarter of a second to import: only the processes that isolate pay it
-    from scipy.ndimage import maximum_filter, uniform_filter
+    from scipy.ndimage import uniform_filter
 
-    from ._isolation_kernel import vote_centres
+    from ._isolation_kernel import local_peaks, vote_centres
 
     nx, ny = grid.shape
     # positions in cell units and float32 (a vote only needs its cell)
@@ -248,7 +248,7 @@ def _slab_peaks(
     normals = np.ascontiguousarray(normal_xy, dtype=np.float64)
     acc = vote_centres(at, normals, grid.steps_m / grid.cell_m, nx, ny)
     acc2 = uniform_filter(acc.reshape(nx, ny), size=3, mode="constant") * 9
-    peaks = (acc2 == maximum_filter(acc2, size=7, mode="constant")) & (acc2 > 0)
+    peaks = local_peaks(acc2, 3)  # the 7 x 7 maxima
     where = np.flatnonzero(peaks.ravel())
     best = where[np.argsort(acc2.ravel()[where])[::-1][:PEAKS_PER_SLAB]]
     out = []
