@@ -85,3 +85,15 @@ def local_peaks(acc, half):  # pragma: no cover - compiled
     (a maximum is exact: the same cells)."""
     box = _box_maximum(_box_maximum(acc, half).T.copy(), half).T
     return (acc == box) & (acc > 0)
+
+
+@njit(**JIT)
+def rim_counts(x, y, a, b, r, t):  # pragma: no cover - compiled
+    """Points within ``t`` of the circle ``(a, b, r)`` and points ``t`` to ``3 t`` from it."""
+    inside = 0
+    beside = 0
+    for j in range(len(x)):
+        d = abs(math.hypot(x[j] - a, y[j] - b) - r)
+        inside += d <= t
+        beside += (d > t) & (d <= 3 * t)
+    return inside, beside

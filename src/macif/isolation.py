@@ -296,10 +296,11 @@ def _best_chain(peaks: list[list[tuple[float, float, float, float]]]) -> list[tu
 def rim_contrast(xy: FloatArray, x_m: float, y_m: float, radius_m: float) -> float:
     """Density of points in the thin band around a circle over the density beside it (see
     :data:`MIN_RIM_CONTRAST`)."""
+    from ._isolation_kernel import rim_counts
+
     t = max(RIM_BAND_RADII * radius_m, RIM_BAND_MIN_M)
-    d = np.abs(np.hypot(xy[:, 0] - x_m, xy[:, 1] - y_m) - radius_m)
-    inside = int(np.count_nonzero(d <= t))
-    beside = int(np.count_nonzero((d > t) & (d <= 3 * t)))
+    inside, beside = rim_counts(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                                float(x_m), float(y_m), float(radius_m), float(t))  # fmt: skip
     return inside / (2 * t) / max(beside / (4 * t), 1 / (4 * t))
 
 
