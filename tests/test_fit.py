@@ -600,20 +600,3 @@ def test_section_quality_equals_a_numpy_reference():
         }
         assert section_quality(xy, a, b, r) == pytest.approx(expected, abs=1e-12)
 
-
-def test_compiled_sums_and_best_points_rmse_are_numpy_bits():
-    """numpy's pairwise summation order, compiled: the same bits as ``np.add.reduce`` at every
-    size around its block edges; the best points' RMSE as the numpy formula."""
-    from macif._jit import pairwise_sum
-    from macif.fit.quality import best_points_rmse
-
-    rng = np.random.default_rng(4)
-    for n in [*range(0, 300), 1000, 1023, 1024, 1025, 4099, 20000]:
-        a = rng.exponential(1e-4, max(n, 1)) ** 2
-        assert pairwise_sum(a, n) == np.add.reduce(a[:n])
-    for n in (1, 2, 15, 300, 2500):
-        xy = circle_points(n, radius_m=0.2, sigma_m=0.003, rng=rng)
-        resid2 = np.sort((np.hypot(xy[:, 0] - 0.001, xy[:, 1]) - 0.2) ** 2)
-        n_best = max(1, math.ceil(0.5 * n))
-        expected = math.sqrt(np.add.reduce(resid2[:n_best]) / n_best)
-        assert best_points_rmse(xy, 0.001, 0.0, 0.2, 0.5) == expected

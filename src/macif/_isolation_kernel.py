@@ -87,13 +87,25 @@ def local_peaks(acc, half):  # pragma: no cover - compiled
     return (acc == box) & (acc > 0)
 
 
+#: Relative distance to a band's edge within which a point's distance is taken from ``hypot``:
+#: ``sqrt(dx**2 + dy**2)`` is within a few 1e-16 of it, so every count comes out as with hypot.
+_NEAR_EDGE = 1e-12
+
+
 @njit(**JIT)
 def rim_counts(x, y, a, b, r, t):  # pragma: no cover - compiled
-    """Points within ``t`` of the circle ``(a, b, r)`` and points ``t`` to ``3 t`` from it."""
+    """Points within ``t`` of the circle ``(a, b, r)`` and points ``t`` to ``3 t`` from it
+    (distances as ``hypot`` gives them)."""
     inside = 0
     beside = 0
     for j in range(len(x)):
-        d = abs(math.hypot(x[j] - a, y[j] - b) - r)
-        inside += d <= t
-        beside += (d > t) & (d <= 3 * t)
+        dx = x[j] - a
+        dy = y[j] - b
+        d = math.sqrt(dx * dx + dy * dy)
+        edge = min(abs(d - (r - t)), abs(d - (r + t)), abs(d - (r - 3 * t)), abs(d - (r + 3 * t)))
+        if edge <= _NEAR_EDGE * max(d, r):
+            d = math.hypot(dx, dy)
+        e = abs(d - r)
+        inside += e <= t
+        beside += (e > t) & (e <= 3 * t)
     return inside, beside

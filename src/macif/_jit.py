@@ -106,68 +106,6 @@ def hyper_points(x, y, n):  # pragma: no cover - compiled
     return a + xm, b + ym, r
 
 
-@njit(**JIT)
-def _block_sum(a, lo, n):  # pragma: no cover - compiled
-    """numpy's sum of one block of at most 128 values: in order below 8, else eight
-    accumulators (index mod 8) added pairwise, then the remainder in order."""
-    if n < 8:
-        res = 0.0
-        for i in range(lo, lo + n):
-            res += a[i]
-        return res
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = lo + 8
-    while i < lo + n - n % 8:
-        r0 += a[i]
-        r1 += a[i + 1]
-        r2 += a[i + 2]
-        r3 += a[i + 3]
-        r4 += a[i + 4]
-        r5 += a[i + 5]
-        r6 += a[i + 6]
-        r7 += a[i + 7]
-        i += 8
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    for j in range(i, lo + n):
-        res += a[j]
-    return res
-
-
-@njit(**JIT)
-def pairwise_sum(a, n):  # pragma: no cover - compiled
-    """Sum of ``a[:n]`` in numpy's order (``np.add.reduce`` of a contiguous float64 array:
-    blocks of at most 128 values, halved at multiples of 8, their sums added pairwise), so the
-    bits are numpy's. A loop over an explicit stack: numba's cache does not keep recursion."""
-    if n <= 128:
-        return _block_sum(a, 0, n)
-    los = np.empty(64, dtype=np.int64)
-    sizes = np.empty(64, dtype=np.int64)
-    stage = np.zeros(64, dtype=np.int64)  # 0: left half next, 1: right half next, 2: add them
-    sums = np.empty(64)
-    top, n_sums = 0, 0
-    los[0], sizes[0] = 0, n
-    while top >= 0:
-        lo, size = los[top], sizes[top]
-        if size <= 128:
-            sums[n_sums] = _block_sum(a, lo, size)
-            n_sums += 1
-            top -= 1
-            continue
-        half = size // 2 - (size // 2) % 8
-        if stage[top] == 2:
-            n_sums -= 1
-            sums[n_sums - 1] = sums[n_sums - 1] + sums[n_sums]
-            top -= 1
-            continue
-        stage[top] += 1
-        los[top + 1] = lo if stage[top] == 1 else lo + half
-        sizes[top + 1] = half if stage[top] == 1 else size - half
-        stage[top + 1] = 0
-        top += 1
-    return sums[0]
-
-
 #: Largest error of :func:`atan2_bounded`, radians (its polynomial's 1e-5, with room).
 ATAN2_ERROR = 4e-5
 

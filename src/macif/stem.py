@@ -32,7 +32,7 @@ from .continuity import MacifParams, correct_sections
 from .errors import InvalidInputError
 from .fit import CircleFit, canonical_method, fit_circle
 from .fit.hyper_rlts import SpawnedSeed, fit_circle_hyper_rlts
-from .fit.quality import best_points_rmse, checked_section_quality, section_quality
+from .fit.quality import checked_section_quality, section_quality
 from .isolation import ISOLATE_CHOICES, MIN_RIM_CONTRAST, StemIsolation, isolate_stem, rim_contrast
 from .robust import robust_line
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M, SECTION_THICKNESS_M, section_grid
@@ -921,7 +921,9 @@ def _section_quality(
             for k, v in values.items():
                 quality[k][i] = v
             quality["rim_contrast"][i] = rim_contrast(xy, x, y, r)
-            rmse[i] = best_points_rmse(xy, x, y, r, h_frac)
+            resid2 = np.sort((np.hypot(xy[:, 0] - x, xy[:, 1] - y) - r) ** 2)
+            n_best = max(1, math.ceil(h_frac * len(xy)))
+            rmse[i] = math.sqrt(np.add.reduce(resid2[:n_best]) / n_best)  # the mean, less overhead
     return quality, rmse
 
 

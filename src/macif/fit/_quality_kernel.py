@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .._jit import JIT, atan2_bounded, near_sector_edge, pairwise_sum, shell_sort
+from .._jit import JIT, atan2_bounded, near_sector_edge
 
 #: Relative distance to a threshold within which a point's distance is taken from ``hypot``
 #: (``sqrt(dx**2 + dy**2)`` differs from it by a few 1e-16 relative): every comparison then
@@ -66,16 +66,3 @@ def quality_values(
         if cci_lo <= dist[j] <= cci_hi:
             band_hit[_sector(x[j] - a, y[j] - b, n_cci)] = True
     return 100.0 * ring_hit.sum() / n_sectors, float(n_inner), band_hit.sum() / n_cci
-
-
-@njit(**JIT)
-def best_points_rmse(x, y, a, b, r, n_best):  # pragma: no cover - compiled
-    """RMSE of the ``n_best`` smallest squared residuals ``(hypot(p - c) - r)**2``, as numpy's
-    ``sqrt(add.reduce(sort(resid2)[:n_best]) / n_best)`` computes it."""
-    n = len(x)
-    resid2 = np.empty(n)
-    for j in range(n):
-        e = math.hypot(x[j] - a, y[j] - b) - r
-        resid2[j] = e * e
-    shell_sort(resid2)
-    return math.sqrt(pairwise_sum(resid2, n_best) / n_best)

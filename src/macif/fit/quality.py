@@ -124,16 +124,4 @@ def checked_section_quality(
     return {"sector_occupancy_pct": occupancy, "inner_points": inner, "arc_coverage": coverage}
 
 
-def best_points_rmse(pts: FloatArray, x_m: float, y_m: float, radius_m: float, h_frac: float) -> float:
-    """RMSE (metres) of the circle over the ``ceil(h_frac * n)`` points (at least one) that fit
-    it best, ``pts`` as :func:`checked_section_quality` takes them (at least one point)."""
-    from ._quality_kernel import best_points_rmse as compiled
-
-    n_best = max(1, math.ceil(h_frac * len(pts)))
-    return float(compiled(np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
-                          float(x_m), float(y_m), float(radius_m), n_best))  # fmt: skip
-
-
-__all__ = [
-    "CCI_BAND", "CCI_SECTORS", "best_points_rmse", "checked_section_quality", "section_quality",
-]  # fmt: skip
+__all__ = ["CCI_BAND", "CCI_SECTORS", "checked_section_quality", "section_quality"]
