@@ -199,13 +199,13 @@ def surface_normals(
 ) -> tuple[FloatArray, FloatArray]:
     """Unit normals (m, 3) and surface variation (m,) of the points ``query`` indexes (default:
     every point) from their ``k`` nearest neighbours among all ``points``."""
+    from ._isolation_kernel import neighbourhood_covariances
+
     k = min(k, len(points))
     at = points if query is None else points[query]
     _, idx = cKDTree(points).query(at, k=k)
-    nb = points[idx]  # (n, k, 3)
-    mean = nb.mean(axis=1)
-    cov = np.einsum("nki,nkj->nij", nb, nb) / k - mean[:, :, None] * mean[:, None, :]
-    values, vectors = np.linalg.eigh(cov)
+    idx = idx.reshape(len(at), k)  # k = 1 gives a vector
+    values, vectors = np.linalg.eigh(neighbourhood_covariances(np.ascontiguousarray(points), idx))
     variation = values[:, 0] / np.maximum(values.sum(axis=1), 1e-30)
     return vectors[:, :, 0], variation
 
@@ -238,9 +238,9 @@ def _slab_peaks(
     is the median distance of the points whose normal passes within two cells of it.
     """
     # scipy.ndimage takes a quarter of a second to import: only the processes that isolate pay it
-    from scipy.ndimage import maximum_filter, uniform_filter
+    from scipy.ndimage import uniform_filter
 
-    from ._isolation_kernel import vote_centres
+    from ._isolation_kernel import local_peaks, vote_centres
 
     nx, ny = grid.shape
     # positions in cell units and float32 (a vote only needs its cell)
@@ -248,7 +248,7 @@ def _slab_peaks(
     normals = np.ascontiguousarray(normal_xy, dtype=np.float64)
     acc = vote_centres(at, normals, grid.steps_m / grid.cell_m, nx, ny)
     acc2 = uniform_filter(acc.reshape(nx, ny), size=3, mode="constant") * 9
-    peaks = (acc2 == maximum_filter(acc2, size=7, mode="constant")) & (acc2 > 0)
+    peaks = local_peaks(acc2, 3)  # the 7 x 7 maxima
     where = np.flatnonzero(peaks.ravel())
     best = where[np.argsort(acc2.ravel()[where])[::-1][:PEAKS_PER_SLAB]]
     out = []
@@ -296,10 +296,11 @@ def _best_chain(peaks: list[list[tuple[float, float, float, float]]]) -> list[tu
 def rim_contrast(xy: FloatArray, x_m: float, y_m: float, radius_m: float) -> float:
     """Density of points in the thin band around a circle over the density beside it (see
     :data:`MIN_RIM_CONTRAST`)."""
+    from ._isolation_kernel import rim_counts
+
     t = max(RIM_BAND_RADII * radius_m, RIM_BAND_MIN_M)
-    d = np.abs(np.hypot(xy[:, 0] - x_m, xy[:, 1] - y_m) - radius_m)
-    inside = int(np.count_nonzero(d <= t))
-    beside = int(np.count_nonzero((d > t) & (d <= 3 * t)))
+    inside, beside = rim_counts(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                                float(x_m), float(y_m), float(radius_m), float(t))  # fmt: skip
     return inside / (2 * t) / max(beside / (4 * t), 1 / (4 * t))
 
 
