@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,8 +104,8 @@ def test_failed_stem_prints_no_profile_it_cannot_know(tmp_path):
 
 
 def test_first_run_says_it_compiles_the_kernels(stem_file, monkeypatch, tmp_path):
-    # a package folder whose kernel has no current numba cache index: the command says it
-    # compiles; once the index is there it says nothing; a newer kernel source (an upgrade
+    # a package folder whose kernel module has no current numba cache index: the command says
+    # it compiles; once an index is there it says nothing; a newer kernel source (an upgrade
     # over an old cache) makes it say so again
     import os
     import sys
@@ -117,7 +119,7 @@ def test_first_run_says_it_compiles_the_kernels(stem_file, monkeypatch, tmp_path
     kernel.write_text("from numba import njit\n\n\n@njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
     monkeypatch.setattr(macif, "__file__", str(fake / "__init__.py"))
     calls = []
-    monkeypatch.setattr("macif.batch.warm_up_worker", lambda config: calls.append(config))
+    monkeypatch.setattr("macif.batch.warm_up_plot", lambda config: calls.append(config))
     path, _ = stem_file
     out = CliRunner().invoke(cli, ["stem", str(path)])
     assert out.exit_code == 0, out.output
@@ -132,3 +134,28 @@ def test_first_run_says_it_compiles_the_kernels(stem_file, monkeypatch, tmp_path
     os.utime(kernel, (stamp + 10, stamp + 10))
     upgraded = CliRunner().invoke(cli, ["stem", str(path)])
     assert "compiling its kernels once" in upgraded.output and len(calls) == 2
+
+
+def test_the_warm_up_compiles_a_kernel_of_every_kernel_module(tmp_path):
+    # from an empty cache (a copy of the package), the warm-up prepare_kernels runs must
+    # leave the cache the check calls current, or every run would say it compiles
+    import shutil
+    import subprocess
+    import sys
+
+    import macif
+
+    package = Path(macif.__file__).resolve().parent
+    shutil.copytree(package, tmp_path / "macif", ignore=shutil.ignore_patterns("__pycache__"))
+    script = (
+        "from macif.batch import warm_up_plot; from macif.pipeline import PlotConfig; "
+        "from macif.cli._common import kernel_cache_is_current as current; "
+        "before = current(); warm_up_plot(PlotConfig()); print(before, current())"
+    )
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    env.pop("NUMBA_CACHE_DIR", None)
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["False", "True"]

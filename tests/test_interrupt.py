@@ -37,8 +37,8 @@ def busy(path, *, tree_map, **kwargs):
     started.write_text(json.dumps([p.pid for p in tree_map._pool._processes.values()]))
     [f.result() for f in futures]
 macif.pipeline.process_plot = busy
-from macif.batch import warm_up_worker  # after the patch: batch takes process_plot at import
-warm_up_worker(macif.pipeline.PlotConfig())  # every kernel compiled and cached before the run
+from macif.batch import warm_up_plot  # after the patch: batch takes process_plot at import
+warm_up_plot(macif.pipeline.PlotConfig())  # every kernel compiled and cached before the run
 from macif.cli import main
 main(sys.argv[2:])
 """

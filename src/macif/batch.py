@@ -25,6 +25,7 @@ from .errors import MacifError
 from .outputs import TreeCloudWriter, write_outputs
 from .parallel import ProcessMap, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
+from .segmentation.trees import load_kernel as load_tree_kernel
 from .tiles import DEFAULT_BUFFER_M, process_tiled, write_tiled_outputs
 
 logger = logging.getLogger(__name__)
@@ -262,6 +263,7 @@ def _run_one(
             warm_up=partial(warm_up_worker, config),
             warm_up_once=import_matplotlib if figures else None,  # one worker draws the figures
             caller_works=True,  # this process fits trees too, instead of waiting for a worker
+            caller_warm_up=partial(warm_up_plot, config),
         )
         if workers > 1 and scheduler is None
         else None
@@ -293,6 +295,14 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
     measure_tree(xy, rng.uniform(0.0, 2.0, 200), 0, config)
     if figures:
         import_matplotlib()
+
+
+def warm_up_plot(config: PlotConfig) -> None:
+    """:func:`warm_up_worker`, and the compiled kernels of the plot's own stages (the trees'
+    nearest axis): what the process that runs a plot loads, in a thread while it reads the
+    cloud, and what the first run after installing compiles up front."""
+    warm_up_worker(config)
+    load_tree_kernel()
 
 
 def merge_tables(

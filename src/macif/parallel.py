@@ -63,9 +63,9 @@ class ProcessMap:
     ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). With
     ``caller_works``, the calling process is one of the ``workers``: the pool has one process
     fewer, and during a map the caller takes back the smallest tasks no worker has started and
-    runs them itself (it would only wait otherwise); it then also runs ``warm_up``, in a thread
-    started by :meth:`start`, so its own first task does not pay for the imports and kernels
-    either (the thread mostly waits on the disk and in compiled code, beside the caller's work
+    runs them itself (it would only wait otherwise); it then also runs ``caller_warm_up``
+    (default ``warm_up``), in a thread started by :meth:`start`, so its own first task does not
+    pay for the imports and kernels either (the thread mostly waits on the disk and in compiled code, beside the caller's work
     before the map, e.g. reading the cloud and filtering the ground). Starts nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
@@ -85,6 +85,7 @@ class ProcessMap:
         warm_up: Callable[[], None] | None = None,
         warm_up_once: Callable[[], None] | None = None,
         caller_works: bool = False,
+        caller_warm_up: Callable[[], None] | None = None,
     ) -> None:
         if workers < 1:
             raise InvalidInputError(f"workers must be at least 1, got {workers}")
@@ -93,6 +94,7 @@ class ProcessMap:
         self.progress = progress
         self.warm_up = warm_up
         self.warm_up_once = warm_up_once
+        self.caller_warm_up = caller_warm_up or warm_up
         self.worker_peak_memory_mb: float | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._starts = 0
@@ -103,9 +105,12 @@ class ProcessMap:
         self._starts += 1
         if self._pool is None and self.workers > 1:
             self._pool = self._new_pool()
-            if self.caller_works and self.warm_up is not None:
+            if self.caller_works and self.caller_warm_up is not None:
                 self._caller_warm_up = threading.Thread(
-                    target=_warm_up_quietly, args=(self.warm_up,), name="macif-warm-up", daemon=True
+                    target=_warm_up_quietly,
+                    args=(self.caller_warm_up,),
+                    name="macif-warm-up",
+                    daemon=True,
                 )
                 self._caller_warm_up.start()
 

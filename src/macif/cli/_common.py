@@ -59,12 +59,12 @@ def friendly_errors(func: F) -> F:
 
 
 def kernel_cache_is_current() -> bool:
-    """Whether numba's cache holds every compiled function of macif's kernel modules
-    (``_*kernel.py``), written after its source: one index file per function, named by module,
-    function, first line and Python version, in the module's ``__pycache__``. True when that
-    folder cannot be written (numba then caches elsewhere and the check cannot tell)."""
-    import ast
-
+    """Whether numba's cache holds macif's compiled kernels, written after their source: for every
+    kernel module (``_*kernel.py``) a cache index (``<module>.<function>-<line>.pyXY.nbi``) in
+    its ``__pycache__`` newer than the module. A module edited or upgraded since, or never
+    compiled, fails the check. True when that folder cannot be written (numba then caches
+    elsewhere and the check cannot tell). Per module, not per function: a function the run's
+    warm-up does not use (e.g. a baseline method's) must not make every run say it compiles."""
     import macif
 
     tag = f"py{sys.version_info.major}{sys.version_info.minor}"
@@ -72,13 +72,9 @@ def kernel_cache_is_current() -> bool:
         cache = source.parent / "__pycache__"
         if not os.access(cache if cache.exists() else source.parent, os.W_OK):
             return True
-        for node in ast.parse(source.read_text(encoding="utf-8")).body:
-            if not isinstance(node, ast.FunctionDef) or not node.decorator_list:
-                continue
-            first_line = min(d.lineno for d in node.decorator_list)
-            index = cache / f"{source.stem}.{node.name}-{first_line}.{tag}.nbi"
-            if not index.exists() or index.stat().st_mtime < source.stat().st_mtime:
-                return False
+        written = source.stat().st_mtime
+        if not any(i.stat().st_mtime >= written for i in cache.glob(f"{source.stem}.*.{tag}.nbi")):
+            return False
     return True
 
 
@@ -92,10 +88,10 @@ def prepare_kernels() -> None:
         return
     click.echo("macif: compiling its kernels once after installing (10-30 s) ...", err=True)
     start = time.perf_counter()
-    from ..batch import warm_up_worker
+    from ..batch import warm_up_plot
     from ..pipeline import PlotConfig
 
-    warm_up_worker(PlotConfig())
+    warm_up_plot(PlotConfig())
     click.echo(f"macif: kernels ready in {time.perf_counter() - start:.0f} s", err=True)
 
 

@@ -27,7 +27,7 @@ from .stems import GROUND_BAND_M, StemAxis
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["TreeSegmentation", "individualize_trees"]
+__all__ = ["TreeSegmentation", "individualize_trees", "load_kernel"]
 
 #: Points within this horizontal distance of the axis give the tree height, metres (3DFin).
 HEIGHT_RADIUS_M = 1.5
@@ -69,6 +69,15 @@ class TreeSegmentation:
     def stem_points(self, stem_id: int) -> np.ndarray:
         """Indices of the stem points (``stem_mask``) of the tree ``stem_id``."""
         return np.flatnonzero(self.stem_mask & (self.tree_id == stem_id))
+
+
+def load_kernel() -> None:
+    """Load the compiled nearest-axis kernel (compile it, the first time on a machine) with a
+    call on one point: what a process does ahead of its first plot, e.g. while it reads it."""
+    from ._trees_kernel import nearest_axis
+
+    one = np.zeros(1)
+    nearest_axis(one, one, one, one, one, one, one, one)
 
 
 def _nearest_axis(xyz: FloatArray, stems: list[StemAxis]) -> tuple[np.ndarray, FloatArray]:
