@@ -65,8 +65,9 @@ class ProcessMap:
     fewer, and during a map the caller takes back the smallest tasks no worker has started and
     runs them itself (it would only wait otherwise); it then also runs ``caller_warm_up``
     (default ``warm_up``), in a thread started by :meth:`start`, so its own first task does not
-    pay for the imports and kernels either (the thread mostly waits on the disk and in compiled code, beside the caller's work
-    before the map, e.g. reading the cloud and filtering the ground). Starts nest: the last matching
+    pay for the imports and kernels either (the thread shares the cores with the caller's work
+    before the map, e.g. reading the cloud; on a 30 m TLS plot the plot's total was 0.2-0.4 s
+    shorter with it, in alternating runs). Starts nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
     its own.
@@ -446,8 +447,9 @@ def share_one_malloc_arena() -> None:
 
     A thread's own arena keeps what the thread freed at its top, which ``malloc_trim`` cannot
     hand back: the 45 MiB of temporaries of a plot's ground filter on threads (:func:`thread_map`)
-    would stay resident for the rest of the run. macif's threads allocate few, large blocks, so
-    sharing the arena costs no measurable time.
+    would stay resident for the rest of the run. macif's threads allocate few, large blocks:
+    on a 30 m TLS plot, four alternating ``macif run`` with and without it gave median walls of
+    5.5 and 5.4 s, a difference within the runs' spread (5.0-5.7 s).
     """
     if not sys.platform.startswith("linux"):
         return
