@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 
@@ -71,6 +73,18 @@ def test_workers_give_the_same_outputs_and_record_their_memory(two_plots, tmp_pa
 @pytest.mark.parametrize(("method", "figures"), [("macif", False), ("lsq", True)])
 def test_the_worker_warm_up_runs(method, figures):
     warm_up_worker(PlotConfig(method=method), figures)  # a failure would be silent in a worker
+
+
+def test_a_worker_that_fits_stems_loads_no_scipy_module_it_does_not_use():
+    """A pool worker's warm-up (the stem fit and the figures) leaves out scipy's spatial,
+    sparse and ndimage packages, a third of a second of CPU at each worker's start."""
+    code = (
+        "import sys; from macif.batch import warm_up_worker; from macif.pipeline import PlotConfig;"
+        "warm_up_worker(PlotConfig(), figures=True);"
+        "print(sorted(m for m in ('scipy.spatial', 'scipy.sparse', 'scipy.ndimage') if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split("\n")[-2] == "[]"
 
 
 def test_changed_settings_redo_the_input(two_plots, tmp_path):

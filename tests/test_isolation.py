@@ -164,3 +164,66 @@ def test_local_peaks_are_scipy_maximum_filter_peaks():
         acc = 1 - acc if trial % 3 == 0 else acc
         expected = (acc == maximum_filter(acc, size=7, mode="constant")) & (acc > 0)
         np.testing.assert_array_equal(local_peaks(acc, 3), expected)
+
+
+def test_box_sums_are_scipy_uniform_filter_sums():
+    """The compiled 3 x 3 vote sums are ``uniform_filter(..., 3, mode="constant") * 9`` without
+    its rounding: the same counts, exactly, on random lattices down to one cell."""
+    from scipy.ndimage import uniform_filter
+
+    from macif._isolation_kernel import box_sums
+
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        nx, ny = rng.integers(1, 50, 2)
+        votes = rng.poisson(2.0, (nx, ny)).astype(float)
+        expected = np.round(uniform_filter(votes, size=3, mode="constant") * 9)
+        np.testing.assert_array_equal(box_sums(votes), expected)
+
+
+@pytest.mark.parametrize("cloud", ["stem", "gaussian", "quantised", "tiny", "line"])
+def test_nearest_neighbours_are_a_kd_tree_query(cloud):
+    """The lattice search finds the k nearest points a KD-tree finds, nearest first, whatever
+    its cell side: a stem's voxel centroids, a blob at another scale, points on a 1 cm grid
+    (many equal distances), fewer points than k, a line."""
+    from scipy.spatial import cKDTree
+
+    from macif._isolation_kernel import nearest_neighbours
+
+    rng = np.random.default_rng(2)
+    points = {
+        "stem": voxel_centroids(simulate_stem(rng=rng).xyz[:, :3], 0.02),
+        "gaussian": rng.normal(0.0, 5.0, (2000, 3)),
+        "quantised": np.round(rng.uniform(0.0, 0.3, (1500, 3)), 2),
+        "tiny": rng.normal(0.0, 1.0, (7, 3)),
+        "line": np.c_[np.linspace(0, 1, 300), np.zeros(300), np.zeros(300)],
+    }[cloud]
+    k = min(16, len(points))
+    query = np.arange(0, len(points), 3)
+    expected, _ = cKDTree(points).query(points[query], k=k)
+    for cell_m in (0.01, 0.06, 1.0):
+        found = nearest_neighbours(points, query, k, cell_m)
+        distance = np.linalg.norm(points[found] - points[query][:, None, :], axis=2)
+        np.testing.assert_allclose(distance, expected.reshape(len(query), k), rtol=0, atol=1e-12)
+        assert all(len(set(row)) == k for row in found)  # k distinct points
+
+
+def test_surface_normals_are_numpy_eigh_normals():
+    """The compiled normals and surface variations are those of numpy's ``eigh`` on the same
+    neighbourhood covariances (normals up to sign), on a noisy cylinder and a noisy plane."""
+    from scipy.spatial import cKDTree
+
+    from macif.isolation import surface_normals
+
+    rng = np.random.default_rng(3)
+    angle = rng.uniform(0, 2 * np.pi, 3000)
+    cylinder = np.c_[0.2 * np.cos(angle), 0.2 * np.sin(angle), rng.uniform(0, 1, 3000)]
+    plane = np.c_[rng.uniform(0, 1, (3000, 2)), rng.normal(0, 0.001, 3000)]
+    for points in (cylinder + rng.normal(0, 0.002, cylinder.shape), plane):
+        normals, variation = surface_normals(points, 16)
+        _, idx = cKDTree(points).query(points, k=16)
+        near = points[idx]
+        centred = near - near.mean(axis=1, keepdims=True)
+        values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / 16)
+        np.testing.assert_allclose(np.abs(np.sum(normals * vectors[:, :, 0], axis=1)), 1, atol=1e-9)
+        np.testing.assert_allclose(variation, values[:, 0] / values.sum(axis=1), atol=1e-12)

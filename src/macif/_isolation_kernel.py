@@ -1,10 +1,15 @@
-"""Compiled (numba) vote of the stem isolation's circle Hough transform
-(:func:`macif.isolation._slab_peaks`).
+"""Compiled (numba) parts of the stem isolation (:mod:`macif.isolation`): the surface normals
+of the voxel centroids (exact k-nearest neighbours on a lattice, covariances, a 3 x 3 Jacobi
+eigen-solve), and the vote of the circle Hough transform with its 3 x 3 sums and 7 x 7 peaks.
 
 Every voting point of a slab votes for the accumulator cells along its horizontal normal at
 every radius, on both sides; in numpy that built three temporary arrays of points x radii x 2
 per side, which took most of the isolation's time. Here one loop adds the votes, with the same
-float32 arithmetic, so the accumulator is the same, vote for vote.
+float32 arithmetic, so the accumulator is the same, vote for vote. The neighbour search and the
+sums replace scipy's KD-tree and ``uniform_filter`` (the same neighbours and counts): a pool
+worker that fits stems then never imports scipy's spatial and ndimage packages (a third of a
+second of CPU at each worker's start), and the search is 1.5x faster than the KD-tree on the
+centroids.
 
 Imported on first use, so ``import macif`` does not load numba; ``cache=True`` keeps the machine
 code between runs.
@@ -39,27 +44,195 @@ def vote_centres(at, normal_xy, steps_cells, nx, ny):  # pragma: no cover - comp
 
 
 @njit(**JIT)
-def neighbourhood_covariances(points, neighbours):  # pragma: no cover - compiled
-    """Covariance matrices (m, 3, 3) of the points ``neighbours`` (m, k) indexes, as numpy's
-    ``einsum("nki,nkj->nij") / k - outer(mean, mean)`` computes them (sums in the neighbours'
-    order), without the (m, k, 3) gather."""
-    m, k = neighbours.shape
-    out = np.empty((m, 3, 3))
-    mean = np.empty(3)
-    for q in range(m):
-        for a in range(3):
+def _covariance(points, neighbours, q, cov, mean):  # pragma: no cover - compiled
+    """Covariance (3, 3) of the points ``neighbours[q]`` indexes into ``cov``, as numpy's
+    ``einsum("ki,kj->ij") / k - outer(mean, mean)`` computes it (sums in the neighbours' order)."""
+    k = neighbours.shape[1]
+    for a in range(3):
+        s = 0.0
+        for t in range(k):
+            s += points[neighbours[q, t], a]
+        mean[a] = s / k
+    for a in range(3):
+        for b in range(a, 3):
             s = 0.0
             for t in range(k):
-                s += points[neighbours[q, t], a]
-            mean[a] = s / k
+                p = neighbours[q, t]
+                s += points[p, a] * points[p, b]
+            cov[a, b] = s / k - mean[a] * mean[b]
+            cov[b, a] = cov[a, b]
+
+
+#: Jacobi sweeps :func:`_smallest_eigenpair` allows (a symmetric 3 x 3 needs 4-6 to converge to
+#: rounding; the cap only bounds a pathological input).
+_MAX_SWEEPS = 32
+
+
+@njit(**JIT)
+def _smallest_eigenpair(a, v):  # pragma: no cover - compiled
+    """The smallest eigenvalue of the symmetric 3 x 3 ``a`` (overwritten: diagonalised) and its
+    unit eigenvector in ``v[:, 0]`` after the swap (``v``: 3 x 3 scratch, the eigenvectors in its
+    columns), by cyclic Jacobi rotations (Golub & Van Loan, Matrix Computations, 4th ed., 8.5).
+    Returns the eigenvalue and the trace."""
+    trace = a[0, 0] + a[1, 1] + a[2, 2]
+    for i in range(3):
+        for j in range(3):
+            v[i, j] = 1.0 if i == j else 0.0
+    for _ in range(_MAX_SWEEPS):
+        off = abs(a[0, 1]) + abs(a[0, 2]) + abs(a[1, 2])
+        scale = abs(a[0, 0]) + abs(a[1, 1]) + abs(a[2, 2])
+        if off <= 1e-17 * scale or off == 0.0:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                if abs(theta) > 1e150:
+                    t = 0.5 / theta
+                else:
+                    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                    t = t if theta >= 0 else -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                a[p, p] -= t * apq
+                a[q, q] += t * apq
+                a[p, q] = 0.0
+                a[q, p] = 0.0
+                r = 3 - p - q  # the third index
+                arp = a[r, p]
+                arq = a[r, q]
+                a[r, p] = a[p, r] = c * arp - s * arq
+                a[r, q] = a[q, r] = s * arp + c * arq
+                for i in range(3):
+                    vip = v[i, p]
+                    viq = v[i, q]
+                    v[i, p] = c * vip - s * viq
+                    v[i, q] = s * vip + c * viq
+    low = 0
+    for i in range(1, 3):
+        if a[i, i] < a[low, low]:
+            low = i
+    if low != 0:
+        for i in range(3):
+            v[i, 0], v[i, low] = v[i, low], v[i, 0]
+    return a[low, low], trace
+
+
+#: Most cells of :func:`nearest_neighbours`' lattice (its cells grow beyond this): 16 MiB of offsets.
+_MAX_LATTICE_CELLS = 2**21
+
+
+@njit(**JIT)
+def nearest_neighbours(points, query, k, cell):  # pragma: no cover - compiled
+    """Indices (m, k) of the ``k`` nearest of ``points`` (n, 3, finite; ``k <= n``) to each
+    point ``query`` (m,) indexes, nearest first, ties to the lower index: exact, as a KD-tree
+    query gives them.
+
+    The points are binned in a lattice of cubic cells of side ``cell`` (larger when the lattice
+    would exceed :data:`_MAX_LATTICE_CELLS`); each query scans the cells around its own in
+    cubes of growing half-width R cells until its k-th distance is at most ``R * cell``: no
+    point outside the cube is nearer. Any ``cell`` gives the same neighbours; about the k-th
+    neighbour distance is fastest.
+    """
+    n = points.shape[0]
+    lo = np.empty(3)
+    span = np.empty(3)
+    for a in range(3):
+        lo[a] = points[:, a].min()
+        span[a] = points[:, a].max() - lo[a]
+    while (span[0] / cell + 1) * (span[1] / cell + 1) * (span[2] / cell + 1) > _MAX_LATTICE_CELLS:
+        cell *= 2.0
+    nx = int(span[0] / cell) + 1
+    ny = int(span[1] / cell) + 1
+    nz = int(span[2] / cell) + 1
+    cell_of = np.empty(n, dtype=np.int64)
+    for j in range(n):
+        ix = int((points[j, 0] - lo[0]) / cell)
+        iy = int((points[j, 1] - lo[1]) / cell)
+        iz = int((points[j, 2] - lo[2]) / cell)
+        cell_of[j] = (ix * ny + iy) * nz + iz
+    order = np.argsort(cell_of, kind="mergesort")  # stable: a cell's points by index
+    start = np.zeros(nx * ny * nz + 1, dtype=np.int64)
+    for j in range(n):
+        start[cell_of[j] + 1] += 1
+    for c in range(nx * ny * nz):
+        start[c + 1] += start[c]
+    xyz = np.empty((n, 3))  # the points in cell order, for contiguous scans
+    for t in range(n):
         for a in range(3):
-            for b in range(3):
-                s = 0.0
-                for t in range(k):
-                    p = neighbours[q, t]
-                    s += points[p, a] * points[p, b]
-                out[q, a, b] = s / k - mean[a] * mean[b]
+            xyz[t, a] = points[order[t], a]
+    m = len(query)
+    out = np.empty((m, k), dtype=np.int64)
+    best_d = np.empty(k)
+    best_i = np.empty(k, dtype=np.int64)
+    widest = max(nx, max(ny, nz))
+    for q in range(m):
+        qx = points[query[q], 0]
+        qy = points[query[q], 1]
+        qz = points[query[q], 2]
+        cx = int((qx - lo[0]) / cell)
+        cy = int((qy - lo[1]) / cell)
+        cz = int((qz - lo[2]) / cell)
+        found = 0
+        radius = 0
+        while True:
+            for ix in range(max(cx - radius, 0), min(cx + radius, nx - 1) + 1):
+                for iy in range(max(cy - radius, 0), min(cy + radius, ny - 1) + 1):
+                    on_shell = abs(ix - cx) == radius or abs(iy - cy) == radius
+                    for iz in range(max(cz - radius, 0), min(cz + radius, nz - 1) + 1):
+                        if not on_shell and abs(iz - cz) != radius:
+                            continue  # inside the cube scanned before
+                        c = (ix * ny + iy) * nz + iz
+                        for t in range(start[c], start[c + 1]):
+                            ex = xyz[t, 0] - qx
+                            ey = xyz[t, 1] - qy
+                            ez = xyz[t, 2] - qz
+                            d = ex * ex + ey * ey + ez * ez
+                            j = order[t]
+                            if found == k and not (
+                                d < best_d[k - 1] or (d == best_d[k - 1] and j < best_i[k - 1])
+                            ):
+                                continue
+                            u = found if found < k else k - 1  # insertion, nearest first
+                            while u > 0 and (
+                                best_d[u - 1] > d or (best_d[u - 1] == d and best_i[u - 1] > j)
+                            ):
+                                best_d[u] = best_d[u - 1]
+                                best_i[u] = best_i[u - 1]
+                                u -= 1
+                            best_d[u] = d
+                            best_i[u] = j
+                            found = min(found + 1, k)
+            reach = radius * cell * (1.0 - 1e-9)  # margin for the rounding of the cell indices
+            if (found == k and best_d[k - 1] <= reach * reach) or radius >= widest:
+                break
+            radius += 1
+        for u in range(k):
+            out[q, u] = best_i[u]
     return out
+
+
+@njit(**JIT)
+def neighbourhood_normals(points, neighbours):  # pragma: no cover - compiled
+    """Unit normals (m, 3) and surface variations (m,) of the neighbourhoods ``neighbours``
+    (m, k) indexes into ``points``: each covariance's eigenvector of the smallest eigenvalue,
+    and that eigenvalue over the sum of the three (Pauly et al. 2002), without numpy's
+    (m, 3, 3) arrays and batched ``eigh``."""
+    m = neighbours.shape[0]
+    normals = np.empty((m, 3))
+    variation = np.empty(m)
+    cov = np.empty((3, 3))
+    vec = np.empty((3, 3))
+    mean = np.empty(3)
+    for q in range(m):
+        _covariance(points, neighbours, q, cov, mean)
+        low, trace = _smallest_eigenpair(cov, vec)
+        variation[q] = low / max(trace, 1e-30)
+        for i in range(3):
+            normals[q, i] = vec[i, 0]
+    return normals, variation
 
 
 @njit(**JIT)
@@ -74,6 +247,28 @@ def _box_maximum(a, half):  # pragma: no cover - compiled
                 below = a[i - d, j] if i >= d else 0.0
                 above = a[i + d, j] if i + d < n else 0.0
                 out[i, j] = max(out[i, j], max(below, above))
+    return out
+
+
+@njit(**JIT)
+def box_sums(acc):  # pragma: no cover - compiled
+    """Sum over each cell's 3 x 3 box of ``acc`` (2-D vote counts), cells outside the lattice
+    counting as 0: exact for counts (integers below 2**53), one pass per axis."""
+    n, m = acc.shape
+    rows = acc.copy()
+    for i in range(n):
+        if i > 0:
+            for j in range(m):
+                rows[i, j] += acc[i - 1, j]
+        if i + 1 < n:
+            for j in range(m):
+                rows[i, j] += acc[i + 1, j]
+    out = rows.copy()
+    for i in range(n):
+        for j in range(1, m):
+            out[i, j] += rows[i, j - 1]
+        for j in range(m - 1):
+            out[i, j] += rows[i, j + 1]
     return out
 
 

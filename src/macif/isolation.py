@@ -43,7 +43,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._typing import FloatArray
 from .fit.algebraic import fit_circle_algebraic
@@ -65,6 +64,9 @@ SLAB_M = 0.4
 VOXEL_M = 0.02
 #: Neighbours (voxel centroids) of the normal estimation.
 NORMAL_NEIGHBOURS = 16
+#: Cell side of the neighbour search's lattice, metres: about the 16th neighbour's distance on
+#: a stem's voxel centroids, where the search is fastest (any side gives the same neighbours).
+NEIGHBOUR_CELL_M = 3 * VOXEL_M
 #: A point votes only when ``|n_z|`` is below this (the bark of a stem leaning < 15 degrees).
 MAX_NORMAL_Z = 0.3
 #: ... and its neighbourhood's surface variation is below this (0 for a plane, 1/3 for a cloud).
@@ -195,19 +197,29 @@ def voxel_centroids(points: FloatArray, voxel_m: float) -> FloatArray:
 
 
 def surface_normals(
-    points: FloatArray, k: int = NORMAL_NEIGHBOURS, *, query: np.ndarray | None = None
+    points: FloatArray,
+    k: int = NORMAL_NEIGHBOURS,
+    *,
+    query: np.ndarray | None = None,
+    cell_m: float = NEIGHBOUR_CELL_M,
 ) -> tuple[FloatArray, FloatArray]:
     """Unit normals (m, 3) and surface variation (m,) of the points ``query`` indexes (default:
-    every point) from their ``k`` nearest neighbours among all ``points``."""
-    from ._isolation_kernel import neighbourhood_covariances
+    every point) from their ``k`` nearest neighbours among all ``points`` (finite): the
+    eigenvector of the neighbourhood covariance's smallest eigenvalue (sign arbitrary), and
+    that eigenvalue over the three's sum (Pauly et al. 2002).
 
-    k = min(k, len(points))
-    at = points if query is None else points[query]
-    _, idx = cKDTree(points).query(at, k=k)
-    idx = idx.reshape(len(at), k)  # k = 1 gives a vector
-    values, vectors = np.linalg.eigh(neighbourhood_covariances(np.ascontiguousarray(points), idx))
-    variation = values[:, 0] / np.maximum(values.sum(axis=1), 1e-30)
-    return vectors[:, :, 0], variation
+    ``cell_m`` is the cell side of the exact neighbour search's lattice (metres): any value
+    gives the same neighbours; about the k-th neighbour's distance is fastest (the default
+    suits the isolation's voxel centroids)."""
+    from ._isolation_kernel import nearest_neighbours, neighbourhood_normals
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    at = np.arange(len(pts)) if query is None else np.asarray(query, dtype=np.int64)
+    k = min(k, len(pts))
+    if k == 0 or not len(at):
+        return np.empty((len(at), 3)), np.empty(len(at))
+    idx = nearest_neighbours(pts, at, k, float(cell_m))
+    return neighbourhood_normals(pts, idx)  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
@@ -237,17 +249,14 @@ def _slab_peaks(
     both sides (gradient circle Hough: the centre is where the normals meet); the radius of a peak
     is the median distance of the points whose normal passes within two cells of it.
     """
-    # scipy.ndimage takes a quarter of a second to import: only the processes that isolate pay it
-    from scipy.ndimage import uniform_filter
-
-    from ._isolation_kernel import local_peaks, vote_centres
+    from ._isolation_kernel import box_sums, local_peaks, vote_centres
 
     nx, ny = grid.shape
     # positions in cell units and float32 (a vote only needs its cell)
     at = ((xy - grid.origin) / grid.cell_m).astype(np.float32)
     normals = np.ascontiguousarray(normal_xy, dtype=np.float64)
     acc = vote_centres(at, normals, grid.steps_m / grid.cell_m, nx, ny)
-    acc2 = uniform_filter(acc.reshape(nx, ny), size=3, mode="constant") * 9
+    acc2 = box_sums(acc.reshape(nx, ny))  # votes within one cell of each cell
     peaks = local_peaks(acc2, 3)  # the 7 x 7 maxima
     where = np.flatnonzero(peaks.ravel())
     best = where[np.argsort(acc2.ravel()[where])[::-1][:PEAKS_PER_SLAB]]

@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.spatial import cKDTree
 
 from .._atomic import atomic_path
 from .._typing import FloatArray
@@ -634,6 +633,9 @@ def _local_planes(known: FloatArray, values: FloatArray, holes: FloatArray) -> F
     Inverse-squared-distance weighted least squares; where the neighbours are collinear, their
     weighted mean.
     """
+    # imported here: a pool worker that only fits stems does without scipy.spatial
+    from scipy.spatial import cKDTree
+
     k = min(FILL_NEIGHBOURS, len(known))
     distance, index = cKDTree(known).query(holes, k=k)
     distance, index = distance.reshape(len(holes), k), index.reshape(len(holes), k)

@@ -28,9 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from .._seeds import POSITION_CELL_M, position_cell
 from .._typing import FloatArray, RNGLike
@@ -160,6 +157,9 @@ def _median_spacing(points: FloatArray) -> float:
     sample = np.unique(
         np.linspace(0, len(points) - 1, min(len(points), N_SPACING_SAMPLE)).astype(int)
     )
+    # imported here: a pool worker that only fits stems does without scipy.spatial
+    from scipy.spatial import cKDTree
+
     distance, _ = cKDTree(points).query(points[sample], k=2, workers=cpu_threads())
     nearest = distance[:, 1]
     positive = nearest[nearest > 0]
@@ -229,6 +229,8 @@ def _verticality(points: FloatArray, radius_m: float) -> FloatArray:
     Neighbourhoods are the ``PCA_NEIGHBOURS`` nearest points within ``radius_m``; points with
     fewer than 5 neighbours get 0. Blocks of ``VERTICALITY_BLOCK`` points run on threads.
     """
+    from scipy.spatial import cKDTree
+
     k = min(PCA_NEIGHBOURS, len(points))
     distance, index = cKDTree(points).query(
         points, k=k, distance_upper_bound=radius_m, workers=cpu_threads()
@@ -607,6 +609,10 @@ def _merged_candidates(
 
 def _pieces(points: FloatArray, link_m: float, min_size: int) -> list[np.ndarray]:
     """Connected components (at least ``min_size`` points) of the ``link_m`` radius graph."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
     if len(points) == 0:
         return []
     pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
