@@ -281,15 +281,15 @@ def _reference_section(seed):
 @pytest.mark.parametrize("shortlist", [None, 1, 3])
 def test_hyper_rlts_matches_a_plain_reference(seed, options, shortlist):
     """The compiled search equals the plain computation to rounding (1e-9 m): exhaustive
-    (``shortlist=None``, and any section of at most 512 points) or refitting only the
-    best-ranked candidates."""
-    from macif.fit.hyper_rlts import SHORTLIST_MIN_POINTS, hyper_rlts_runs
+    (``shortlist=None``) or refitting only the best-ranked candidates (``shortlist`` of them
+    above 512 points, 16 on the 400 points of ``max_points=400``)."""
+    from macif.fit.hyper_rlts import hyper_rlts_runs, refitted_candidates
 
     xy = _reference_section(seed)
     n_runs = options.pop("n_runs", 1)
     fits = hyper_rlts_runs(xy, n_runs, rng=seed, shortlist=shortlist, **options)
     m = min(len(xy), options.get("max_points") or len(xy))
-    ref_shortlist = shortlist if m > SHORTLIST_MIN_POINTS else None
+    ref_shortlist = refitted_candidates(m, shortlist) or None
     for f, ref in zip(fits, _hyper_rlts_reference(xy, seed, n_runs=n_runs,
                                                   shortlist=ref_shortlist, **options),
                       strict=True):

@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._jit import JIT
+from ._jit import JIT, insert_ranked
 
 
 @njit(**JIT)
@@ -195,16 +195,7 @@ def nearest_neighbours(points, query, k, cell):  # pragma: no cover - compiled
                                 d < best_d[k - 1] or (d == best_d[k - 1] and j < best_i[k - 1])
                             ):
                                 continue
-                            u = found if found < k else k - 1  # insertion, nearest first
-                            while u > 0 and (
-                                best_d[u - 1] > d or (best_d[u - 1] == d and best_i[u - 1] > j)
-                            ):
-                                best_d[u] = best_d[u - 1]
-                                best_i[u] = best_i[u - 1]
-                                u -= 1
-                            best_d[u] = d
-                            best_i[u] = j
-                            found = min(found + 1, k)
+                            found = insert_ranked(best_d, best_i, found, d, j)
             reach = radius * cell * (1.0 - 1e-9)  # margin for the rounding of the cell indices
             if (found == k and best_d[k - 1] <= reach * reach) or radius >= widest:
                 break

@@ -143,6 +143,22 @@ GAPS = (701, 301, 132, 57, 23, 10, 4, 1)
 
 
 @njit(**JIT)
+def insert_ranked(values, labels, n_in, value, label):  # pragma: no cover - compiled
+    """Insert ``(value, label)`` into the first ``n_in`` entries of ``values, labels`` (kept in
+    ascending ``(value, label)`` order, ``len(values)`` at most: a full list drops its last).
+    The caller checks first that a full list's last entry is worse. Returns the new length."""
+    k = len(values)
+    u = n_in if n_in < k else k - 1
+    while u > 0 and (values[u - 1] > value or (values[u - 1] == value and labels[u - 1] > label)):
+        values[u] = values[u - 1]
+        labels[u] = labels[u - 1]
+        u -= 1
+    values[u] = value
+    labels[u] = label
+    return min(n_in + 1, k)
+
+
+@njit(**JIT)
 def shell_sort(a):  # pragma: no cover - compiled
     """Sort ``a`` in place (Shell sort: a few lines, where ``np.sort`` takes seconds to
     compile)."""

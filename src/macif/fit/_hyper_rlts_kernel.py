@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from .._geometry_kernel import triple_circles
-from .._jit import JIT, hyper_points, shell_sort, sum4
+from .._jit import JIT, hyper_points, insert_ranked, shell_sort, sum4
 from ..robust import MAD_NORMAL_SCALE
 
 
@@ -293,14 +293,7 @@ def _shortlist(xr, yr, seeds, start, stop, hs, n_keep, buf, work):  # pragma: no
         score = _rank_score(xr, yr, ca, cb, cr, hs, bound, buf, work)
         if n_in == n_keep and not score < bound:
             continue
-        j = min(n_in, n_keep - 1)  # insertion into the sorted list, after equal scores
-        while j > 0 and best[j - 1] > score:
-            best[j] = best[j - 1]
-            index[j] = index[j - 1]
-            j -= 1
-        best[j] = score
-        index[j] = i
-        n_in = min(n_in + 1, n_keep)
+        n_in = insert_ranked(best, index, n_in, score, i)  # after equal scores (lower i)
     return np.sort(index[:n_in])
 
 

@@ -4,7 +4,8 @@ For ``n_iter`` random triples of points: the exact circle through the triple, th
 (50 %) closest to its perimeter, a Hyper refit of those; the refit with the lowest mean squared
 residual wins. MACiF fits every section with it first (paper section 3.4). On sections of more
 than :data:`SHORTLIST_MIN_POINTS` points only the :data:`SHORTLIST` candidates that fit a
-:data:`RANK_POINTS`-point subsample best are refitted (docs/algorithms.md §2.3). The triples are
+:data:`RANK_POINTS`-point subsample best are refitted, on sections of more than
+:data:`EXHAUSTIVE_MAX_POINTS` the :data:`SMALL_SHORTLIST` best (docs/algorithms.md §2.3). The triples are
 drawn here with the numpy Generator; everything after the draws (the input check, centring,
 the triples' circles, ranking, refits and the reweighting step) is one call of the compiled
 kernel :mod:`macif.fit._hyper_rlts_kernel`.
@@ -37,12 +38,29 @@ METHOD = "hyper_rlts"
 _OBJECTIVES = ("hsubset", "trimmed")
 _ALL = np.empty(0, dtype=np.int64)  # "every point" for the kernel's ``keep``
 _SEEDED = threading.local()  # per thread: int seed -> (generator, its seeded state)
-#: Candidates refitted on all points after the ranking (:func:`hyper_rlts_runs`).
+#: Candidates refitted on all points after the ranking, on sections of more than
+#: :data:`SHORTLIST_MIN_POINTS` points (:func:`hyper_rlts_runs`).
 SHORTLIST = 1
 #: Points the candidates are ranked on (every ``n / RANK_POINTS``-th).
 RANK_POINTS = 256
-#: Sections of at most this many points get the exhaustive search (every candidate refitted).
+#: Sections of more than this many points refit ``shortlist`` candidates; smaller ones
+#: :data:`SMALL_SHORTLIST`.
 SHORTLIST_MIN_POINTS = 512
+#: Candidates refitted on sections of :data:`EXHAUSTIVE_MAX_POINTS` to
+#: :data:`SHORTLIST_MIN_POINTS` points (at least ``shortlist``), ranked on up to 256 of their
+#: points. 8 lost the top three sections of the TreeLS pine's profile (12 and 16 gave the
+#: exhaustive search's profile); 16 leaves a margin (docs/algorithms.md §2.3).
+SMALL_SHORTLIST = 16
+#: Sections of at most this many points get the exhaustive search (every candidate refitted).
+EXHAUSTIVE_MAX_POINTS = 32
+
+
+def refitted_candidates(n_points: int, shortlist: int | None) -> int:
+    """How many best-ranked candidates a search over ``n_points`` points refits on all of them
+    (0: every candidate, the exhaustive search)."""
+    if shortlist is None or n_points <= EXHAUSTIVE_MAX_POINTS:
+        return 0
+    return shortlist if n_points > SHORTLIST_MIN_POINTS else max(shortlist, SMALL_SHORTLIST)
 
 
 def n_iterations(
@@ -188,8 +206,9 @@ def fit_circle_hyper_rlts(
     shortlist : int or None, default=SHORTLIST (1)
         On more than :data:`SHORTLIST_MIN_POINTS` (512) points, refit only this many candidates:
         those whose circle fits best a subsample of ``rank_points`` points (the h-th smallest
-        residual there). None: refit every candidate (the paper's exhaustive search, also used
-        on smaller sections). See docs/algorithms.md §2.3 for what it changes.
+        residual there); on 33-512 points, the :data:`SMALL_SHORTLIST` (16) best (at least
+        ``shortlist``). None: refit every candidate (the paper's exhaustive search, also used
+        on sections of at most 32 points). See docs/algorithms.md §2.3 for what it changes.
     rank_points : int, default=RANK_POINTS (256)
         Size of that subsample (every ``n / rank_points``-th point).
     rng : {numpy.random.Generator, int, SpawnedSeed, None}, default=None
@@ -275,7 +294,7 @@ def hyper_rlts_runs(
     else:
         first = _first_batch(m, need, generator)
     h = max(3, math.ceil(h_frac * m))
-    n_keep = int(shortlist) if shortlist is not None and m > SHORTLIST_MIN_POINTS else 0
+    n_keep = refitted_candidates(m, shortlist)
     options = (
         n_runs, h, mse_on == "trimmed", math.inf if r_max_m is None else float(r_max_m),
         n_keep, int(rank_points),
