@@ -227,3 +227,21 @@ def test_surface_normals_are_numpy_eigh_normals():
         values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred) / 16)
         np.testing.assert_allclose(np.abs(np.sum(normals * vectors[:, :, 0], axis=1)), 1, atol=1e-9)
         np.testing.assert_allclose(variation, values[:, 0] / values.sum(axis=1), atol=1e-12)
+
+
+def test_surface_normals_refuse_what_the_search_cannot_take():
+    """Non-finite points, query indices outside the points and a cell side that is not a
+    positive number get a one-line error, not a search that never ends or reads past the
+    array."""
+    from macif.errors import InvalidInputError
+    from macif.isolation import surface_normals
+
+    points = np.random.default_rng(4).normal(size=(50, 3))
+    with pytest.raises(InvalidInputError, match="finite"):
+        surface_normals(np.r_[points, [[np.inf, 0.0, 0.0]]])
+    with pytest.raises(InvalidInputError, match="query indexes points 0-49"):
+        surface_normals(points, query=np.array([0, 50]))
+    with pytest.raises(InvalidInputError, match="cell_m"):
+        surface_normals(points, cell_m=0.0)
+    normals, variation = surface_normals(points, query=np.array([], dtype=int))
+    assert normals.shape == (0, 3) and variation.shape == (0,)

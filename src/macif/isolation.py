@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._typing import FloatArray
+from ._validation import check_positive, check_xyz
+from .errors import InvalidInputError
 from .fit.algebraic import fit_circle_algebraic
 from .fit.quality import section_quality
 from .geometry import circle_iou
@@ -213,12 +215,14 @@ def surface_normals(
     suits the isolation's voxel centroids)."""
     from ._isolation_kernel import nearest_neighbours, neighbourhood_normals
 
-    pts = np.ascontiguousarray(points, dtype=np.float64)
-    at = np.arange(len(pts)) if query is None else np.asarray(query, dtype=np.int64)
+    pts = check_xyz(points, name="points")
+    at = np.arange(len(pts)) if query is None else np.asarray(query, dtype=np.int64).reshape(-1)
+    if len(at) and not (at.min() >= 0 and at.max() < len(pts)):
+        raise InvalidInputError(f"query indexes points 0-{len(pts) - 1}; got {at.min()}-{at.max()}")
     k = min(k, len(pts))
     if k == 0 or not len(at):
         return np.empty((len(at), 3)), np.empty(len(at))
-    idx = nearest_neighbours(pts, at, k, float(cell_m))
+    idx = nearest_neighbours(pts, at, k, check_positive(cell_m, "cell_m"))
     return neighbourhood_normals(pts, idx)  # type: ignore[no-any-return]
 
 
