@@ -45,8 +45,8 @@ def vote_centres(at, normal_xy, steps_cells, nx, ny):  # pragma: no cover - comp
 
 @njit(**JIT)
 def _covariance(points, neighbours, q, cov, mean):  # pragma: no cover - compiled
-    """Covariance (3, 3) of the points ``neighbours[q]`` indexes into ``cov``, as numpy's
-    ``einsum("ki,kj->ij") / k - outer(mean, mean)`` computes it (sums in the neighbours' order)."""
+    """Covariance (3, 3, divided by k) of the points ``neighbours[q]`` indexes, into ``cov``:
+    the mean of the products less the product of the means (sums in the neighbours' order)."""
     k = neighbours.shape[1]
     for a in range(3):
         s = 0.0
