@@ -4,11 +4,11 @@ For ``n_iter`` random triples of points: the exact circle through the triple, th
 (50 %) closest to its perimeter, a Hyper refit of those; the refit with the lowest mean squared
 residual wins. MACiF fits every section with it first (paper section 3.4). On sections of more
 than :data:`SHORTLIST_MIN_POINTS` points only the :data:`SHORTLIST` candidates that fit a
-:data:`RANK_POINTS`-point subsample best are refitted, on sections of more than
-:data:`EXHAUSTIVE_MAX_POINTS` the :data:`SMALL_SHORTLIST` best (docs/algorithms.md §2.3). The triples are
-drawn here with the numpy Generator; everything after the draws (the input check, centring,
-the triples' circles, ranking, refits and the reweighting step) is one call of the compiled
-kernel :mod:`macif.fit._hyper_rlts_kernel`.
+:data:`RANK_POINTS`-point subsample best are refitted, on smaller sections of more than
+:data:`EXHAUSTIVE_MAX_POINTS` the :data:`SMALL_SHORTLIST` best (docs/algorithms.md §2.3). The
+triples are drawn here with the numpy Generator; everything after the draws (the input check,
+centring, the triples' circles, ranking, refits and the reweighting step) is one call of the
+compiled kernel :mod:`macif.fit._hyper_rlts_kernel`.
 
 References
 ----------
