@@ -263,7 +263,9 @@ def _slab_peaks(
     acc2 = box_sums(acc.reshape(nx, ny))  # votes within one cell of each cell
     peaks = local_peaks(acc2, 3)  # the 7 x 7 maxima
     where = np.flatnonzero(peaks.ravel())
-    best = where[np.argsort(acc2.ravel()[where])[::-1][:PEAKS_PER_SLAB]]
+    # the strongest first, equal votes (common: they are counts) to the lower cell, on every
+    # machine (numpy's default sort may order ties differently from one CPU to another)
+    best = where[np.argsort(-acc2.ravel()[where], kind="stable")[:PEAKS_PER_SLAB]]
     out = []
     for k in best:
         ix, iy = divmod(int(k), ny)
