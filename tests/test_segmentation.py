@@ -203,3 +203,31 @@ def test_real_pine_plot_gives_plausible_stems():
         assert s.tilt_deg <= 25.0
     seg = individualize_trees(cloud.xyz, hag, stems)
     assert np.all((seg.height_m > 5) & (seg.height_m < 25))
+
+
+def test_verticality_is_numpy_eigh_verticality():
+    """The compiled verticality equals ``1 - |n_z|`` of numpy's ``eigh`` on the same
+    neighbourhood covariances (to 1e-12), 0 where fewer than 5 neighbours are within the radius:
+    a vertical cylinder (about 1), a horizontal plane (about 0) and sparse points."""
+    from scipy.spatial import cKDTree
+
+    from macif.segmentation.stems import PCA_NEIGHBOURS, _verticality
+
+    rng = np.random.default_rng(5)
+    angle = rng.uniform(0, 2 * np.pi, 2000)
+    cylinder = np.c_[0.15 * np.cos(angle), 0.15 * np.sin(angle), rng.uniform(0, 1, 2000)]
+    plane = np.c_[rng.uniform(2, 3, (2000, 2)), rng.normal(0, 0.002, 2000)]
+    sparse = rng.uniform(5, 15, (50, 3))
+    points = np.r_[cylinder, plane, sparse] + rng.normal(0, 0.001, (4050, 3))
+    radius = 0.1
+    got = _verticality(points, radius)
+    distance, index = cKDTree(points).query(points, k=PCA_NEIGHBOURS, distance_upper_bound=radius)
+    expected = np.zeros(len(points))
+    for q in range(len(points)):
+        near = points[index[q][np.isfinite(distance[q])]] - points[q]
+        if len(near) >= 5:
+            centred = near - near.mean(axis=0)
+            _, vectors = np.linalg.eigh(centred.T @ centred / len(near))
+            expected[q] = 1 - abs(vectors[2, 0])
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    assert got[:2000].mean() > 0.9 and got[2000:4000].mean() < 0.1 and not got[4000:].any()

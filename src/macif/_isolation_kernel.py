@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._jit import JIT, insert_ranked
+from ._jit import JIT, insert_ranked, smallest_eigenpair
 
 
 @njit(**JIT)
@@ -61,63 +61,6 @@ def _covariance(points, neighbours, q, cov, mean):  # pragma: no cover - compile
                 s += points[p, a] * points[p, b]
             cov[a, b] = s / k - mean[a] * mean[b]
             cov[b, a] = cov[a, b]
-
-
-#: Jacobi sweeps :func:`_smallest_eigenpair` allows (a symmetric 3 x 3 needs 4-6 to converge to
-#: rounding; the cap only bounds a pathological input).
-_MAX_SWEEPS = 32
-
-
-@njit(**JIT)
-def _smallest_eigenpair(a, v):  # pragma: no cover - compiled
-    """The smallest eigenvalue of the symmetric 3 x 3 ``a`` (overwritten: diagonalised) and its
-    unit eigenvector in ``v[:, 0]`` after the swap (``v``: 3 x 3 scratch, the eigenvectors in its
-    columns), by cyclic Jacobi rotations (Golub & Van Loan, Matrix Computations, 4th ed., 8.5).
-    Returns the eigenvalue and the trace."""
-    trace = a[0, 0] + a[1, 1] + a[2, 2]
-    for i in range(3):
-        for j in range(3):
-            v[i, j] = 1.0 if i == j else 0.0
-    for _ in range(_MAX_SWEEPS):
-        off = abs(a[0, 1]) + abs(a[0, 2]) + abs(a[1, 2])
-        scale = abs(a[0, 0]) + abs(a[1, 1]) + abs(a[2, 2])
-        if off <= 1e-17 * scale or off == 0.0:
-            break
-        for p in range(2):
-            for q in range(p + 1, 3):
-                apq = a[p, q]
-                if apq == 0.0:
-                    continue
-                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
-                if abs(theta) > 1e150:
-                    t = 0.5 / theta
-                else:
-                    t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                    t = t if theta >= 0 else -t
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                a[p, p] -= t * apq
-                a[q, q] += t * apq
-                a[p, q] = 0.0
-                a[q, p] = 0.0
-                r = 3 - p - q  # the third index
-                arp = a[r, p]
-                arq = a[r, q]
-                a[r, p] = a[p, r] = c * arp - s * arq
-                a[r, q] = a[q, r] = s * arp + c * arq
-                for i in range(3):
-                    vip = v[i, p]
-                    viq = v[i, q]
-                    v[i, p] = c * vip - s * viq
-                    v[i, q] = s * vip + c * viq
-    low = 0
-    for i in range(1, 3):
-        if a[i, i] < a[low, low]:
-            low = i
-    if low != 0:
-        for i in range(3):
-            v[i, 0], v[i, low] = v[i, low], v[i, 0]
-    return a[low, low], trace
 
 
 #: Most cells of :func:`nearest_neighbours`' lattice (its cells grow beyond this): 16 MiB of offsets.
@@ -219,7 +162,7 @@ def neighbourhood_normals(points, neighbours):  # pragma: no cover - compiled
     mean = np.empty(3)
     for q in range(m):
         _covariance(points, neighbours, q, cov, mean)
-        low, trace = _smallest_eigenpair(cov, vec)
+        low, trace = smallest_eigenpair(cov, vec)
         variation[q] = low / max(trace, 1e-30)
         for i in range(3):
             normals[q, i] = vec[i, 0]

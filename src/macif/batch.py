@@ -25,6 +25,7 @@ from .errors import MacifError
 from .outputs import TreeCloudWriter, write_outputs
 from .parallel import ProcessMap, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
+from .segmentation.stems import load_kernel as load_detection_kernel
 from .segmentation.trees import load_kernel as load_tree_kernel
 from .tiles import DEFAULT_BUFFER_M, process_tiled, write_tiled_outputs
 
@@ -298,10 +299,12 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
 
 
 def warm_up_plot(config: PlotConfig) -> None:
-    """:func:`warm_up_worker`, and the compiled kernels of the plot's own stages (the trees'
-    nearest axis): what the process that runs a plot loads, in a thread while it reads the
-    cloud, and what the first run after installing compiles up front."""
+    """:func:`warm_up_worker`, and the compiled kernels of the plot's own stages (the stem
+    detection's verticality, the trees' nearest axis): what the process that runs a plot
+    loads, in a thread while it reads the cloud, and what the first run after installing
+    compiles up front."""
     warm_up_worker(config)
+    load_detection_kernel()
     load_tree_kernel()
 
 

@@ -40,7 +40,7 @@ from ..robust import MAD_NORMAL_SCALE
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["StemAxis", "detect_stems", "estimate_density"]
+__all__ = ["StemAxis", "detect_stems", "estimate_density", "load_kernel"]
 
 #: Height above ground of the axis position reported for each stem, metres (breast height).
 AXIS_HEIGHT_M = 1.3
@@ -227,14 +227,17 @@ def _verticality(points: FloatArray, radius_m: float) -> FloatArray:
     """``1 - |n_z|`` of every point, ``n`` the smallest-variance direction of its neighbours.
 
     Neighbourhoods are the ``PCA_NEIGHBOURS`` nearest points within ``radius_m``; points with
-    fewer than 5 neighbours get 0. Blocks of ``VERTICALITY_BLOCK`` points run on threads.
+    fewer than 5 neighbours get 0. Blocks of ``VERTICALITY_BLOCK`` points run on threads (the
+    compiled kernel releases the GIL).
     """
     from scipy.spatial import cKDTree
 
+    points = np.ascontiguousarray(points, dtype=np.float64)
     k = min(PCA_NEIGHBOURS, len(points))
     distance, index = cKDTree(points).query(
         points, k=k, distance_upper_bound=radius_m, workers=cpu_threads()
     )
+    distance, index = distance.reshape(len(points), k), index.reshape(len(points), k)
     blocks = [
         (points, distance[i : i + VERTICALITY_BLOCK], index[i : i + VERTICALITY_BLOCK], i)
         for i in range(0, len(points), VERTICALITY_BLOCK)
@@ -246,23 +249,18 @@ def _block_verticality(
     points: FloatArray, distance: FloatArray, index: np.ndarray, first: int
 ) -> FloatArray:
     """:func:`_verticality` of the points ``first, first + 1, ...`` whose neighbours' distances
-    and indices (``cKDTree.query``, ``inf`` and ``len(points)`` past the radius) are given."""
-    valid = np.isfinite(distance)
-    index = np.where(valid, index, 0)
-    weight = valid.astype(np.float64)
-    n_valid = weight.sum(axis=1)
-    centre = points[first : first + len(index)]
-    neighbours = points[index] - centre[:, None, :]  # local coordinates: no cancellation
-    mean = np.einsum("nk,nkd->nd", weight, neighbours) / n_valid[:, None]
-    covariance = np.empty((len(index), 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            moment = (weight * neighbours[:, :, i] * neighbours[:, :, j]).sum(axis=1)
-            covariance[:, i, j] = covariance[:, j, i] = moment / n_valid - mean[:, i] * mean[:, j]
-    _, vectors = np.linalg.eigh(covariance)
-    verticality = 1.0 - np.abs(vectors[:, 2, 0])
-    verticality[n_valid < 5] = 0.0
-    return verticality  # type: ignore[no-any-return]
+    and indices (``cKDTree.query``, ``inf`` and ``len(points)`` past the radius) are given
+    (compiled: :func:`macif.segmentation._stems_kernel.block_verticality`)."""
+    from ._stems_kernel import block_verticality
+
+    return block_verticality(points, distance, index, first)  # type: ignore[no-any-return]
+
+
+def load_kernel() -> None:
+    """Load the compiled verticality kernel (compile it, the first time on a machine) with a
+    call on one point: what a process does ahead of its first plot."""
+    one = np.zeros((1, 3))
+    _block_verticality(one, np.zeros((1, 1)), np.zeros((1, 1), dtype=np.intp), 0)
 
 
 class _UnionFind:
