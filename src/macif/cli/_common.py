@@ -86,7 +86,7 @@ def prepare_kernels() -> None:
 
     if kernel_cache_is_current():
         return
-    click.echo("macif: compiling its kernels once after installing (10-30 s) ...", err=True)
+    click.echo("macif: compiling its kernels once after installing (about 20-40 s) ...", err=True)
     start = time.perf_counter()
     from ..batch import warm_up_plot
     from ..pipeline import PlotConfig
