@@ -194,6 +194,18 @@ def test_round_trip_every_writer(tmp_path, suffix):
     assert_allclose(back.attributes["Z0"], attrs["Z0"], rtol=1e-7)
 
 
+
+def test_laz_compressed_on_one_thread_is_the_same_file(tmp_path):
+    """``parallel=False`` (lazrs's single-threaded compressor) writes the points the parallel
+    compressor writes: the two files read back identically."""
+    xyz = utm_points()
+    cloud = PointCloud.from_xyz(xyz, attributes={"treeID": (np.arange(50) // 10).astype(np.int32)})
+    write_cloud(cloud, tmp_path / "parallel.laz")
+    write_cloud(cloud, tmp_path / "one.laz", parallel=False)
+    a, b = laspy.read(tmp_path / "parallel.laz"), laspy.read(tmp_path / "one.laz")
+    assert b.header.are_points_compressed
+    assert_array_equal(a.points.array, b.points.array)
+
 # --- PLY, PCD, text, NPY ---------------------------------------------------------------------
 
 PLY_POINTS = np.array([[1.5, 2.5, 0.5], [-1.0, 3.25, 1.0], [0.0, 0.0, 2.0]])

@@ -206,7 +206,7 @@ def _write_tree_cloud(cloud: PointCloud, tree_id: Any, hag: Any, path: str | Pat
         "treeID": np.asarray(tree_id, dtype=np.int32),
         "HeightAboveGround": np.asarray(hag, dtype=np.float32),
     }
-    write_cloud(cloud, path, attributes=extra)
+    write_cloud(cloud, path, attributes=extra, parallel=False)  # written beside the fits
 
 
 class TreeCloudWriter:
@@ -372,7 +372,7 @@ def write_outputs(
     circles = circle_cloud(result)
     if circles is not None:
         written["circles_laz"] = out / f"{name}_circles.laz"
-        write_cloud(circles, written["circles_laz"])
+        write_cloud(circles, written["circles_laz"], parallel=False)  # beside the figures
     if layer.result() if layer is not None else write_geopackage(
         result.trees, out / "trees.gpkg", crs_wkt=result.cloud.crs_wkt
     ):

@@ -191,6 +191,7 @@ def write_cloud(
     path: str | os.PathLike[str],
     *,
     attributes: Mapping[str, Any] | None = None,
+    parallel: bool = True,
 ) -> None:
     """Write ``cloud`` (file frame: ``xyz + offset``) atomically; the format follows the suffix.
 
@@ -207,8 +208,15 @@ def write_cloud(
     attributes : mapping of str to array of shape (n_points,), optional
         Written with ``cloud.attributes`` (and winning over them): LAS standard fields by name
         (case-insensitive), extra dimensions otherwise, with their dtypes (bool as uint8).
+    parallel : bool, default=True
+        .laz only: compress on every core (lazrs's parallel compressor). False compresses on
+        this thread alone: less CPU in all, the better choice when other work keeps the cores
+        busy (``macif run`` writes its clouds while stems are fitted and figures drawn).
     """
     path = Path(path)
     kind = _format_of(path, None, supported=_WRITABLE)
-    _WRITERS[kind](cloud, path, attributes)
+    if kind == "las":
+        _las.write_las(cloud, path, attributes, parallel=parallel)
+    else:
+        _WRITERS[kind](cloud, path, attributes)
     logger.debug("%s: wrote %d points", path, len(cloud))

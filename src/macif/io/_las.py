@@ -192,8 +192,11 @@ def _join(parts: list[np.ndarray]) -> np.ndarray:
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
-def write_las(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | None) -> None:
-    """Write LAS 1.4 (LAZ when ``path`` ends in .laz); see :func:`macif.io.write_cloud`."""
+def write_las(
+    cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | None, *, parallel: bool = True
+) -> None:
+    """Write LAS 1.4 (LAZ when ``path`` ends in .laz, compressed on every core if ``parallel``);
+    see :func:`macif.io.write_cloud`."""
     xyz_file, columns = output_columns(cloud, attributes, path)
     source = cloud.las_header
     point_format = source.point_format.id if source is not None else DEFAULT_POINT_FORMAT
@@ -233,7 +236,11 @@ def write_las(cloud: PointCloud, path: Path, attributes: Mapping[str, Any] | Non
         if dim is not None:
             _check_fits(header.point_format.dimension_by_name(dim), name, values, path)
     compress = path.suffix.lower() == ".laz"
-    with atomic_path(path) as tmp, laspy.open(tmp, mode="w", header=header, do_compress=compress) as out:
+    one_thread = compress and not parallel and laspy.LazBackend.Lazrs.is_available()
+    backend = laspy.LazBackend.Lazrs if one_thread else None  # None: laspy's default, parallel
+    with atomic_path(path) as tmp, laspy.open(
+        tmp, mode="w", header=header, do_compress=compress, laz_backend=backend
+    ) as out:
         # packed a chunk at a time: the records and integers of the whole cloud are never held
         for start in range(0, len(xyz_file), WRITE_CHUNK_POINTS):
             part = slice(start, start + WRITE_CHUNK_POINTS)
