@@ -20,7 +20,8 @@ MAX_COORDINATE_M = 1e12
 
 
 def check_points(points: Any, *, n_columns: int, name: str = "points") -> FloatArray:
-    """Return ``points`` as a new C-contiguous float64 array of shape ``(n, n_columns)``.
+    """Return ``points`` as a new C-contiguous float64 array of shape ``(n, n_columns)``, or
+    as is when it is :func:`immutable` already (a :class:`~macif.PointCloud`'s coordinates).
 
     Raises :class:`~macif.errors.InvalidInputError` on a wrong shape or non-finite values.
     """
@@ -30,11 +31,27 @@ def check_points(points: Any, *, n_columns: int, name: str = "points") -> FloatA
     return array
 
 
+def immutable(array: Any, dtype: Any = np.float64) -> bool:
+    """Whether ``array`` is a read-only, C-contiguous ``dtype`` ndarray that owns its data: no
+    other array can write to it, so it is used as is where a copy would otherwise be taken
+    (copying a plot's coordinates costs tenths of a second). Only its owner could make it
+    writable again, which is the caller's own doing."""
+    return (
+        isinstance(array, np.ndarray)
+        and array.dtype == dtype
+        and array.flags.c_contiguous
+        and array.flags.owndata
+        and not array.flags.writeable
+    )
+
+
 def _converted(points: Any, n_columns: int, name: str) -> FloatArray:
-    """``points`` as a new C-contiguous float64 array of shape ``(n, n_columns)`` (not yet
-    checked for finiteness)."""
+    """``points`` as a new C-contiguous float64 array of shape ``(n, n_columns)``, or itself
+    when :func:`immutable` (not yet checked for finiteness)."""
     try:
-        array = np.array(points, dtype=np.float64, copy=True, order="C")
+        array = (
+            points if immutable(points) else np.array(points, dtype=np.float64, copy=True, order="C")
+        )
     except (TypeError, ValueError) as exc:
         raise InvalidInputError(
             f"{name} must be a numeric array of shape (n_points, {n_columns}); "
@@ -99,7 +116,7 @@ the fits handle without overflow; subtract a local origin (e.g. the minimum) fir
 
 def check_xy(xy: Any, *, name: str = "xy") -> FloatArray:
     """Planar points, shape ``(n, 2)``, metres, finite and within :data:`MAX_COORDINATE_M`: a
-    float64 copy.
+    float64 copy (``xy`` itself when :func:`immutable`).
 
     One pass over the points when they are fine: their largest magnitude is NaN or infinite
     exactly when some coordinate is, and the finiteness check (and its message) comes first.
@@ -113,7 +130,8 @@ def check_xy(xy: Any, *, name: str = "xy") -> FloatArray:
 
 
 def check_xyz(xyz: Any, *, name: str = "xyz") -> FloatArray:
-    """3-D points, shape ``(n, 3)``, metres: a float64 copy."""
+    """3-D points, shape ``(n, 3)``, metres: a float64 copy (``xyz`` itself when
+    :func:`immutable`)."""
     return check_points(xyz, n_columns=3, name=name)
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._typing import FloatArray
-from ._validation import check_xyz
+from ._validation import check_xyz, immutable
 from .errors import InvalidInputError
 
 #: Field names recognised as a tree identifier (3DFin, FSCT, lidR/spanner/FF3D/SAT, TreeLS).
@@ -82,8 +82,9 @@ class PointCloud:
                 raise InvalidInputError(
                     f"attribute {name!r} has {arr.shape[:1]} values for {len(xyz)} points"
                 )
-            arr = arr.copy()
-            arr.setflags(write=False)
+            if not immutable(arr, arr.dtype):
+                arr = arr.copy()
+                arr.setflags(write=False)
             attrs[name] = arr
         object.__setattr__(self, "attributes", MappingProxyType(attrs))
 

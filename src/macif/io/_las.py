@@ -173,6 +173,7 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
         if not xyz_parts:  # a window off the file: an empty cloud with the file's fields
             take(laspy.ScaleAwarePointRecord.zeros(0, header=header))
     xyz = _join(xyz_parts)
+    xyz.setflags(write=False)  # a new array: PointCloud keeps it without copying it
     attributes = {name: _join(parts) for name, parts in attr_parts.items()}
     if win is not None:
         log_window(path, len(xyz), header.point_count)
@@ -188,7 +189,8 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
 
 
 def _join(parts: list[np.ndarray]) -> np.ndarray:
-    """Concatenate chunks without copying a single one (PointCloud copies it anyway)."""
+    """Concatenate chunks without copying a single one (a single chunk's attributes are views
+    of its records, which PointCloud copies; its coordinates are a new array)."""
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
