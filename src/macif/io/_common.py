@@ -80,13 +80,13 @@ def check_finite(xyz: np.ndarray, path: Path) -> None:
     """Refuse NaN or infinite coordinates, saying how many points and what to do, and
     coordinates beyond :data:`~macif._validation.MAX_COORDINATE_M` (where shifting them to the
     local origin, or a fit, overflows)."""
-    bad = ~np.isfinite(xyz).all(axis=1)
-    if bad.any():
+    if not np.isfinite(xyz).all():
+        bad = ~np.isfinite(xyz).all(axis=1)
         raise InvalidInputError(
             f"{path}: {int(bad.sum())} of {len(xyz)} points have NaN or infinite coordinates; "
             "drop them (e.g. pcl::removeNaNFromPointCloud, or filter the rows) and re-export"
         )
-    peak = float(np.abs(xyz).max()) if xyz.size else 0.0
+    peak = max(float(xyz.max()), -float(xyz.min())) if xyz.size else 0.0  # no |xyz| copy
     if peak > MAX_COORDINATE_M:
         raise InvalidInputError(
             f"{path}: coordinates up to {peak:.3g} m, beyond the {MAX_COORDINATE_M:.3g} m macif "

@@ -101,9 +101,12 @@ def _local_xyz(chunk: laspy.ScaleAwarePointRecord, header: laspy.LasHeader) -> n
     local offset), metres."""
     shift = np.asarray(header.offsets, dtype=np.float64) - _header_offset(header)
     scales = np.asarray(header.scales, dtype=np.float64)
+    xyz = np.empty((len(chunk), 3))
     with np.errstate(over="ignore", invalid="ignore"):  # extreme scales: check_finite refuses
-        return np.column_stack([np.asarray(chunk[d], dtype=np.float64) * scales[i] + shift[i]
-                                for i, d in enumerate("XYZ")])
+        for i, d in enumerate("XYZ"):
+            np.multiply(chunk[d], scales[i], out=xyz[:, i])
+    xyz += shift
+    return xyz
 
 
 def _chunks(
