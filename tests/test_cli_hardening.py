@@ -252,8 +252,12 @@ def test_usage_errors_are_one_line_and_no_command_shows_the_help():
         (["stem", "/no/such/cloud.laz"], 2, "stderr", "macif: error: file not found"),
     ],
 )
-def test_console_script_ends_with_the_commands_code_and_flushed_output(args, code, stream, text):
-    """The console script's fast exit (os._exit) keeps the exit code and every line written."""
+@pytest.mark.parametrize("launch", ["console_script", "python -m macif"])
+def test_console_script_ends_with_the_commands_code_and_flushed_output(
+    args, code, stream, text, launch
+):
+    """The console script's fast exit (os._exit) keeps the exit code and every line written,
+    also when started as ``python -m macif``."""
     import subprocess
     import sys
 
@@ -262,8 +266,9 @@ def test_console_script_ends_with_the_commands_code_and_flushed_output(args, cod
     src = str(Path(macif.__file__).resolve().parents[1])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
     script = "import sys; from macif.cli import console_main; sys.argv[0] = 'macif'; console_main()"
+    command = ["-c", script] if launch == "console_script" else ["-m", "macif"]
     done = subprocess.run(
-        [sys.executable, "-c", script, *args], env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, *command, *args], env=env, capture_output=True, text=True, timeout=120
     )
     assert done.returncode == code
     assert text in getattr(done, stream)
