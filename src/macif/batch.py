@@ -20,9 +20,8 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_text
-from ._plotting import import_matplotlib
 from .errors import MacifError
-from .outputs import TreeCloudWriter, write_outputs
+from .outputs import TreeCloudWriter, import_output_libraries, write_outputs
 from .parallel import ProcessMap, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
 from .segmentation.stems import load_kernel as load_detection_kernel
@@ -262,7 +261,8 @@ def _run_one(
             workers,
             progress=progress,
             warm_up=partial(warm_up_worker, config),
-            warm_up_once=import_matplotlib if figures else None,  # one worker draws the figures
+            # one worker draws the figures and writes trees.gpkg
+            warm_up_once=partial(import_output_libraries, figures),
             caller_works=True,  # this process fits trees too, instead of waiting for a worker
             caller_warm_up=partial(warm_up_plot, config),
         )
@@ -286,7 +286,8 @@ def _run_one(
 
 def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
     """Load the stem fit's modules and compiled kernels in a new worker (by fitting a tiny
-    synthetic stem), and matplotlib when it will draw ``figures``.
+    synthetic stem), and the output libraries when it will draw ``figures``
+    (:func:`macif.outputs.import_output_libraries`).
 
     Run as the workers start, while the main process reads the cloud and finds the trees.
     """
@@ -295,7 +296,7 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
     xy = 0.15 * np.c_[np.cos(angle), np.sin(angle)] + rng.normal(0.0, 0.003, (200, 2))
     measure_tree(xy, rng.uniform(0.0, 2.0, 200), 0, config)
     if figures:
-        import_matplotlib()
+        import_output_libraries()
 
 
 def warm_up_plot(config: PlotConfig) -> None:

@@ -30,6 +30,7 @@ Files in ``OUTDIR`` (``<name>`` is the input's file stem):
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -45,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_path, atomic_write_text
+from ._plotting import import_matplotlib
 from .cloud import PointCloud
 from .figures import write_figures
 from .inventory import PlotArea, dbh_classes, stand_table
@@ -155,6 +157,16 @@ def _crs_epsg(crs_wkt: str | None) -> int | None:
         return code
     ids = re.findall(r'(?:AUTHORITY|ID)\["EPSG",\s*"?(\d+)"?\]', crs_wkt)
     return int(ids[-1]) if ids else None
+
+
+def import_output_libraries(figures: bool = True) -> None:
+    """Import what a worker's share of :func:`write_outputs` needs, ahead of it: pyogrio for
+    ``trees.gpkg`` (when installed) and, with ``figures``, matplotlib. A pool worker does it
+    while it waits for its first task, off the run's last stage (pyogrio: 0.03-0.04 s)."""
+    with contextlib.suppress(ImportError):  # write_geopackage says so
+        import pyogrio.raw  # noqa: F401
+    if figures:
+        import_matplotlib()
 
 
 def write_geopackage(trees: Table, path: str | Path, *, crs_wkt: str | None) -> bool:
