@@ -262,8 +262,11 @@ def _fits_int32(ints: np.ndarray) -> bool:
 
 
 def _check_fits(info: Any, name: str, values: np.ndarray, path: Path) -> None:
-    """Refuse values a standard integer field would wrap or truncate (laspy casts silently)."""
+    """Refuse values a standard integer field would wrap or truncate (laspy casts silently).
+    Values whose dtype casts safely into the field's (e.g. the source's own fields) fit."""
     if info.kind == laspy.DimensionKind.FloatingPoint or not len(values):
+        return
+    if info.kind != laspy.DimensionKind.BitField and np.can_cast(values.dtype, info.dtype, "safe"):
         return
     if values.min() < info.min or values.max() > info.max or (
         values.dtype.kind == "f" and not np.array_equal(values, np.round(values))
