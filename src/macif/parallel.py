@@ -304,8 +304,8 @@ def _start_worker(
 ) -> None:
     """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
     run the pool's ``warm_up`` (and ``warm_up_once`` unless ``once_done`` says another worker
-    did) in a daemon thread, one worker at a time (holding the lock ``turn``) to leave a core to
-    the caller, so that a pool shut down early does not wait for it; and let the worker skip the
+    did) in a daemon thread, niced by :data:`WARM_UP_NICENESS`, one worker at a time (holding
+    the lock ``turn``) to leave a core to the caller, so that a pool shut down early does not wait for it; and let the worker skip the
     interpreter's teardown when it exits.
 
     A worker exits when the pool shuts down, its results sent; tearing down numba and
@@ -319,12 +319,30 @@ def _start_worker(
         threading.Thread(target=_warm_up, args=(warm_ups, turn, once_done), daemon=True).start()
 
 
+#: Niceness added to a worker's warm-up thread (Linux): the warm-up then leaves the cores to the
+#: caller's own work before the first map (reading the cloud, the ground filter), which is on the
+#: run's critical path while the warm-up is not. On the 30 m TLS plot, in alternating runs of
+#: ``macif run --workers 2``: medians 4.84 / 4.67 s against 5.16 / 4.85 s without it.
+WARM_UP_NICENESS = 10
+
+
+def _nice_this_thread(increment: int) -> None:
+    """Lower the calling thread's scheduling priority by ``increment`` (Linux, where a thread has
+    a niceness of its own; elsewhere nothing, as ``setpriority`` would renice a process)."""
+    if not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    with contextlib.suppress(OSError):  # e.g. a sandbox refusing setpriority
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+
+
 def _warm_up(
     warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
     turn: Any,
     once_done: Any,
 ) -> None:
     warm_up, once = warm_ups
+    _nice_this_thread(WARM_UP_NICENESS)
     with turn:
         if once is not None and not once_done.value:
             once_done.value = 1
