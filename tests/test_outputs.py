@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import sys
+import threading
 
 import laspy
 import numpy as np
@@ -89,6 +92,24 @@ def test_the_tree_cloud_written_during_the_fits_is_the_same_file(small_plot, res
     assert (tmp_path / "early" / name).read_bytes() == (tmp_path / "after" / name).read_bytes()
     assert _files(tmp_path / "early") == _files(tmp_path / "after")  # nothing staged is left
 
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="threads have a niceness on Linux")
+def test_the_tree_cloud_is_written_on_a_niced_thread(result, tmp_path, monkeypatch):
+    """The early tree cloud yields the cores to the stem fits (BACKGROUND_NICENESS)."""
+    from macif.parallel import BACKGROUND_NICENESS
+
+    seen = []
+
+    def write(cloud, tree_id, hag, path):
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        macif.outputs.write_cloud(cloud, path)
+
+    monkeypatch.setattr(macif.outputs, "_write_tree_cloud", write)
+    with TreeCloudWriter(tmp_path) as early:
+        early(result.cloud, result.tree_id, result.height_above_ground_m)
+        assert early.finish(tmp_path / "trees.laz")
+    assert seen == [min(os.getpriority(os.PRIO_PROCESS, 0) + BACKGROUND_NICENESS, 19)]
+    assert os.getpriority(os.PRIO_PROCESS, 0) < seen[0]  # the calling thread is not niced
 
 def test_a_run_that_fails_after_the_trees_are_found_leaves_no_staged_cloud(small_plot, tmp_path):
     with pytest.raises(RuntimeError, match="stopped"), TreeCloudWriter(tmp_path) as early:

@@ -87,15 +87,15 @@ def _record_niceness(folder: str) -> None:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="threads have a niceness on Linux")
 def test_the_worker_warm_up_yields_the_cores_but_the_tasks_do_not(tmp_path):
-    """The warm-up thread runs niced by WARM_UP_NICENESS (the caller's work before the first map
-    is what the run waits for); the worker's tasks run at the worker's own priority."""
-    from macif.parallel import WARM_UP_NICENESS
+    """The warm-up thread runs niced by BACKGROUND_NICENESS (the caller's work before the first
+    map is what the run waits for); the worker's tasks run at the worker's own priority."""
+    from macif.parallel import BACKGROUND_NICENESS
 
     with ProcessMap(2, warm_up=partial(_record_niceness, str(tmp_path))) as mapper:
         assert _wait_for(lambda: (tmp_path / "warm_up").exists())
         task = mapper.submit(_thread_niceness).result()
     assert task == os.getpriority(os.PRIO_PROCESS, 0)  # as this process
-    assert int((tmp_path / "warm_up").read_text()) == min(task + WARM_UP_NICENESS, 19)
+    assert int((tmp_path / "warm_up").read_text()) == min(task + BACKGROUND_NICENESS, 19)
 
 def test_warm_up_once_runs_in_one_worker_only(tmp_path):
     (tmp_path / "all").mkdir()

@@ -51,7 +51,7 @@ from .cloud import PointCloud
 from .figures import write_figures
 from .inventory import PlotArea, dbh_classes, stand_table
 from .io import epsg_code, write_cloud
-from .parallel import release_free_memory
+from .parallel import nice_this_thread, release_free_memory
 from .report import write_run_report
 from .table import Table
 
@@ -241,6 +241,7 @@ class TreeCloudWriter:
         self._staged = self.outdir / f".{cloud.name}_trees.staged.laz"
 
         def write() -> None:
+            nice_this_thread()  # the fits are what the run waits for
             try:
                 _write_tree_cloud(cloud, tree_id, hag, self._staged)  # type: ignore[arg-type]
             except BaseException as exc:  # re-raised by finish

@@ -304,7 +304,7 @@ def _start_worker(
 ) -> None:
     """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
     run the pool's ``warm_up`` (and ``warm_up_once`` unless ``once_done`` says another worker
-    did) in a daemon thread, niced by :data:`WARM_UP_NICENESS`, one worker at a time (holding
+    did) in a daemon thread, niced by :data:`BACKGROUND_NICENESS`, one worker at a time (holding
     the lock ``turn``) to leave a core to the caller, so that a pool shut down early does not wait for it; and let the worker skip the
     interpreter's teardown when it exits.
 
@@ -319,14 +319,16 @@ def _start_worker(
         threading.Thread(target=_warm_up, args=(warm_ups, turn, once_done), daemon=True).start()
 
 
-#: Niceness added to a worker's warm-up thread (Linux): the warm-up then leaves the cores to the
-#: caller's own work before the first map (reading the cloud, the ground filter), which is on the
-#: run's critical path while the warm-up is not. On the 30 m TLS plot, in alternating runs of
-#: ``macif run --workers 2``: medians 4.84 / 4.67 s against 5.16 / 4.85 s without it.
-WARM_UP_NICENESS = 10
+#: Niceness added to threads whose work is off a run's critical path (Linux): a pool worker's
+#: warm-up, which then leaves the cores to the caller's read and ground filter, and the tree
+#: cloud written beside the stem fits (:class:`macif.outputs.TreeCloudWriter`), which then
+#: leaves them to the fits and finishes while the figures are drawn. On the 30 m TLS plot, in
+#: alternating runs of ``macif run --workers 2``: the warm-up's, medians 4.84 / 4.67 s against
+#: 5.16 / 4.85 s without it; then the writer's, stem fitting 1.54-1.66 s against 1.72-2.21 s.
+BACKGROUND_NICENESS = 10
 
 
-def _nice_this_thread(increment: int) -> None:
+def nice_this_thread(increment: int = BACKGROUND_NICENESS) -> None:
     """Lower the calling thread's scheduling priority by ``increment`` (Linux, where a thread has
     a niceness of its own; elsewhere nothing, as ``setpriority`` would renice a process)."""
     if not sys.platform.startswith("linux"):
@@ -342,7 +344,7 @@ def _warm_up(
     once_done: Any,
 ) -> None:
     warm_up, once = warm_ups
-    _nice_this_thread(WARM_UP_NICENESS)
+    nice_this_thread()
     with turn:
         if once is not None and not once_done.value:
             once_done.value = 1
