@@ -304,9 +304,9 @@ def _start_worker(
 ) -> None:
     """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
     run the pool's ``warm_up`` (and ``warm_up_once`` unless ``once_done`` says another worker
-    did) in a daemon thread, niced by :data:`BACKGROUND_NICENESS`, one worker at a time (holding
-    the lock ``turn``) to leave a core to the caller, so that a pool shut down early does not wait for it; and let the worker skip the
-    interpreter's teardown when it exits.
+    did) in a daemon thread, so that a pool shut down early does not wait for it, niced by
+    :data:`BACKGROUND_NICENESS` and one worker at a time (holding the lock ``turn``) to leave the
+    cores to the caller; and let the worker skip the interpreter's teardown when it exits.
 
     A worker exits when the pool shuts down, its results sent; tearing down numba and
     matplotlib module by module would hold the shutdown up for most of a second.
