@@ -36,13 +36,10 @@ def immutable(array: Any, dtype: Any = np.float64) -> bool:
     other array can write to it, so it is used as is where a copy would otherwise be taken
     (copying a plot's coordinates costs tenths of a second). Only its owner could make it
     writable again, which is the caller's own doing."""
-    return (
-        isinstance(array, np.ndarray)
-        and array.dtype == dtype
-        and array.flags.c_contiguous
-        and array.flags.owndata
-        and not array.flags.writeable
-    )
+    if not isinstance(array, np.ndarray):
+        return False
+    flags = array.flags  # a new object at each access
+    return not flags.writeable and flags.owndata and flags.c_contiguous and array.dtype == dtype
 
 
 def _converted(points: Any, n_columns: int, name: str) -> FloatArray:
