@@ -33,8 +33,8 @@ EXTERNAL_DOCS = re.compile(
 #: The layers of docs/architecture.md: a module imports only its own layer or lower ones.
 LAYERS: dict[str, int] = {
     **dict.fromkeys(
-        ["errors", "_typing", "_version", "_atomic", "_validation", "_scalar", "_jit", "_seeds",
-         "_plotting", "robust", "table", "cloud", "sections", "parallel"],
+        ["errors", "_typing", "_version", "_atomic", "_validation", "_arrays", "_scalar", "_jit",
+         "_seeds", "_plotting", "robust", "table", "cloud", "sections", "parallel"],
         0,
     ),
     **dict.fromkeys(["geometry", "_geometry_kernel", "fit", "io"], 1),
@@ -44,7 +44,7 @@ LAYERS: dict[str, int] = {
         ["inventory", "pipeline", "outputs", "report", "figures", "evaluate", "comparison"], 4
     ),
     **dict.fromkeys(["tiles", "batch"], 5),
-    **dict.fromkeys(["", "cli"], 6),
+    **dict.fromkeys(["", "cli", "__main__"], 6),
 }
 CITED_DOC = re.compile(r"docs/[\w./-]+\.md")
 

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ._arrays import column_min
 from ._typing import FloatArray
 from ._validation import check_xyz, immutable
 from .errors import InvalidInputError
@@ -94,7 +95,7 @@ class PointCloud:
         pts = check_xyz(xyz, name="point coordinates")
         offset = np.zeros(3)
         if len(pts):
-            offset[:2] = np.floor(pts[:, :2].min(axis=0))
+            offset[:2] = np.floor(column_min(pts[:, :2]))
         return cls(pts - offset, offset=offset, **kwargs)
 
     def __len__(self) -> int:

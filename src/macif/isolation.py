@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._arrays import column_max, column_min
 from ._typing import FloatArray
 from ._validation import check_positive, check_xyz
 from .errors import InvalidInputError
@@ -188,8 +189,8 @@ def _not_found(z_range: tuple[float, float], message: str) -> StemIsolation:
 
 def voxel_centroids(points: FloatArray, voxel_m: float) -> FloatArray:
     """Centroids of the points of every occupied cubic voxel of side ``voxel_m`` (metres)."""
-    cell = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)
-    dims = cell.max(axis=0) + 1
+    cell = np.floor((points - column_min(points)) / voxel_m).astype(np.int64)
+    dims = column_max(cell) + 1
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     sums = np.zeros((len(counts), 3))
@@ -237,8 +238,8 @@ class _Grid:
 
 
 def _grid(xy: FloatArray, r_max_m: float) -> _Grid:
-    lo = xy.min(axis=0) - r_max_m
-    extent = xy.max(axis=0) + r_max_m - lo
+    lo = column_min(xy) - r_max_m
+    extent = column_max(xy) + r_max_m - lo
     cell = max(CELL_M, math.sqrt(float(extent[0] * extent[1]) / MAX_CELLS))
     shape = (int(extent[0] // cell) + 1, int(extent[1] // cell) + 1)
     return _Grid(lo, cell, shape, np.arange(MIN_RADIUS_M, r_max_m + cell / 2, cell))

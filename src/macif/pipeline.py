@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import column_max, column_min
 from ._seeds import POSITION_CELL_M as POSITION_CELL_M  # the grid of position_key
 from ._seeds import position_cell
 from ._typing import FloatArray
@@ -382,12 +383,13 @@ def _check_projected(cloud: PointCloud) -> None:
             "reproject the cloud to a projected metric CRS (e.g. UTM) first"
         )
     if cloud.crs_wkt is None and len(cloud):
-        xy = cloud.xyz[:, :2] + cloud.offset[:2]
-        xy_extent = float(np.ptp(xy, axis=0).max())
-        z_extent = float(np.ptp(cloud.xyz[:, 2]))
+        # |x| is largest at an end of x's range: the bounds tell whether all are within 180
+        lo, hi = column_min(cloud.xyz) + cloud.offset, column_max(cloud.xyz) + cloud.offset
+        xy_extent = float((hi - lo)[:2].max())
+        z_extent = float(hi[2] - lo[2])
         looks_like_degrees = (
-            np.all(np.abs(xy[:, 0]) <= 180)
-            and np.all(np.abs(xy[:, 1]) <= 90)
+            max(abs(lo[0]), abs(hi[0])) <= 180
+            and max(abs(lo[1]), abs(hi[1])) <= 90
             and xy_extent < 0.05
             and z_extent > 10 * xy_extent
         )
@@ -680,7 +682,7 @@ def _process(
     failures: list[TreeFailure] = []
     ground_at = dtm.height_at if dtm is not None else None
     xy_all = cloud.xyz[:, :2] + cloud.offset[:2]
-    extent = (*xy_all.min(axis=0), *xy_all.max(axis=0))
+    extent = (*column_min(xy_all), *column_max(xy_all))
     tops = _tree_tops(cloud, hag, np.asarray(ids), heights)
     top_status = dict(zip(tops, height_status([n for n, _ in tops.values()],
                                               [xy for _, xy in tops.values()], extent)))  # fmt: skip

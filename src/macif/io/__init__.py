@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import column_max, column_min
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
 from . import _las, _pcd, _ply, _text
@@ -181,8 +182,8 @@ def read_bounds(
     if _format_of(path, format, supported=tuple(_FORMATS)) == "las":
         return _las.read_las_bounds(path)
     cloud = read_cloud(path, format=format)
-    lo = cloud.xyz.min(axis=0) + cloud.offset
-    hi = cloud.xyz.max(axis=0) + cloud.offset
+    lo = column_min(cloud.xyz) + cloud.offset
+    hi = column_max(cloud.xyz) + cloud.offset
     return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), len(cloud))
 
 

@@ -11,6 +11,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from .._arrays import column_max, column_min
 from .._typing import FloatArray
 from .._validation import MAX_COORDINATE_M
 from ..cloud import PointCloud
@@ -216,7 +217,7 @@ def cloud_from_file_xyz(
     check_not_empty(len(xyz_file), path)
     check_finite(xyz_file, path)
     xyz_file = np.asarray(xyz_file, dtype=np.float64)
-    mins, maxs = xyz_file[:, :2].min(axis=0), xyz_file[:, :2].max(axis=0)
+    mins, maxs = column_min(xyz_file[:, :2]), column_max(xyz_file[:, :2])
     offset = local_offset(mins[0], mins[1], maxs[0], maxs[1])
     xyz = xyz_file - offset
     attrs = dict(attributes)

@@ -17,6 +17,7 @@ from laspy.vlrs.known import (
     WktCoordinateSystemVlr,
 )
 
+from .._arrays import column_max, column_min
 from .._atomic import atomic_path
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, MacifError
@@ -219,7 +220,7 @@ def write_las(
         dtype = np.float32 if values.dtype == np.float16 else values.dtype
         header.add_extra_dim(laspy.ExtraBytesParams(name=name, type=np.dtype(dtype)))
 
-    bounds = np.array([xyz_file.min(axis=0), xyz_file.max(axis=0)]) if len(xyz_file) else np.zeros((2, 3))
+    bounds = np.array([column_min(xyz_file), column_max(xyz_file)]) if len(xyz_file) else np.zeros((2, 3))
     mins = bounds[0]
     header.scales = np.array(source.scales) if source is not None else np.full(3, DEFAULT_SCALE_M)
     header.offsets = np.array(source.offsets) if source is not None else np.floor(mins)

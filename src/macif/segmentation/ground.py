@@ -35,6 +35,7 @@ import numpy as np
 import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 
+from .._arrays import column_min
 from .._atomic import atomic_path
 from .._typing import FloatArray
 from .._validation import check_positive, check_xy, check_xyz
@@ -307,7 +308,7 @@ def _islands(xy: FloatArray, cell_m: float) -> list[np.ndarray]:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    ij = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
+    ij = np.floor((xy - column_min(xy)) / cell_m).astype(np.int64)
     keys, point_cell = np.unique((ij[:, 0] << 32) | ij[:, 1], return_inverse=True)
     cells = np.c_[keys >> 32, keys & 0xFFFFFFFF]
     rows, cols = [], []

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from .._arrays import column_max, column_min
 from .._seeds import POSITION_CELL_M, position_cell
 from .._typing import FloatArray, RNGLike
 from .._validation import check_in_range, check_per_point, check_positive, check_xyz
@@ -145,7 +146,7 @@ def _footprint_m2(xy: FloatArray) -> float:
     """Area of the ``FOOTPRINT_CELL_M`` cells holding at least one point, m²."""
     if len(xy) == 0:
         return 0.0
-    ij = np.floor((xy - xy.min(axis=0)) / FOOTPRINT_CELL_M).astype(np.int64)
+    ij = np.floor((xy - column_min(xy)) / FOOTPRINT_CELL_M).astype(np.int64)
     key = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
     return len(np.unique(key)) * FOOTPRINT_CELL_M**2
 
@@ -212,8 +213,8 @@ def _voxelise(points: FloatArray, voxel_m: float) -> tuple[FloatArray, np.ndarra
     # a lattice anchored at the frame's origin, not at the data's minimum, so a tile (window)
     # of a cloud voxelises its points exactly as the whole cloud does
     ijk = np.floor(points[:, :3] / voxel_m).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    size = ijk.max(axis=0) + 1
+    ijk -= column_min(ijk)
+    size = column_max(ijk) + 1
     key = (ijk[:, 0] * size[1] + ijk[:, 1]) * size[2] + ijk[:, 2]
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
