@@ -222,7 +222,8 @@ def _write_tree_cloud(cloud: PointCloud, tree_id: Any, hag: Any, path: str | Pat
 
 
 class TreeCloudWriter:
-    """``<name>_trees.laz`` written in a thread while the stems are fitted.
+    """``<name>_trees.laz`` written in a thread while the stems are fitted (a niced one:
+    :func:`macif.parallel.nice_this_thread`, the fits come first).
 
     Give it as ``segmented`` to :func:`macif.process_plot`: it then writes the tree cloud under a
     hidden temporary name in ``outdir`` as soon as the trees are found, and

@@ -211,8 +211,9 @@ def write_cloud(
         (case-insensitive), extra dimensions otherwise, with their dtypes (bool as uint8).
     parallel : bool, default=True
         .laz only: compress on every core (lazrs's parallel compressor). False compresses on
-        this thread alone: less CPU in all, the better choice when other work keeps the cores
-        busy (``macif run`` writes its clouds while stems are fitted and figures drawn).
+        this thread alone (about the same CPU, no extra threads): the better choice when other
+        work keeps the cores busy (``macif run`` writes its clouds while stems are fitted and
+        figures drawn).
     """
     path = Path(path)
     kind = _format_of(path, None, supported=_WRITABLE)
