@@ -145,6 +145,9 @@ def test_polygon_area_contains_and_ground_footprint():
     xy = np.array([[0.5, 0.5], [0.7, 0.2], [1.5, 0.5], [3.5, 3.5], [2.5, 2.5]])
     cells = ground_cells(xy, [0.0, 0.1, -0.2, 0.0, 5.0])  # the last point is no ground
     assert cells.tolist() == [[0, 0], [1, 0], [3, 3]]
+    # local coordinates and their offset give the file frame's cells
+    shifted = ground_cells(xy - [500000.0, 40.0], [0.0, 0.1, -0.2, 0.0, 5.0], offset_m=[500000.0, 40.0])
+    assert shifted.tolist() == cells.tolist()
     foot = plot_area(extent_m=EXTENT, cells=cells)
     assert foot.area_ha == pytest.approx(3e-4) and foot.area_source == "ground footprint"
     assert foot.contains([100.0], [100.0]).all()

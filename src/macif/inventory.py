@@ -182,14 +182,16 @@ def ground_cells(
     xy_m: npt.ArrayLike,
     height_above_ground_m: npt.ArrayLike,
     *,
+    offset_m: npt.ArrayLike = (0.0, 0.0),
     cell_m: float = FOOTPRINT_CELL_M,
     band_m: float = GROUND_BAND_M,
 ) -> np.ndarray:
     """The cells of side ``cell_m`` holding a ground point (within ``band_m`` of the ground).
 
-    Cells are indexed ``floor(x / cell_m), floor(y / cell_m)`` in the file frame, so the cells
-    of the parts of a cloud (tiles) are those of the whole: their union
-    (:func:`merge_cells`) is the whole cloud's.
+    Cells are indexed ``floor(x / cell_m), floor(y / cell_m)`` in the file frame
+    (``xy_m + offset_m``: a cloud's local coordinates and its offset, so that only the ground
+    points are shifted), so the cells of the parts of a cloud (tiles) are those of the whole:
+    their union (:func:`merge_cells`) is the whole cloud's.
 
     Returns
     -------
@@ -199,7 +201,8 @@ def ground_cells(
     xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
     hag = np.asarray(height_above_ground_m, dtype=np.float64).reshape(-1)
     ground = np.abs(hag) <= band_m
-    return _unique_cells(np.floor(xy[ground] / cell_m).astype(np.int64))
+    offset = np.asarray(offset_m, dtype=np.float64).reshape(2)
+    return _unique_cells(np.floor((xy[ground] + offset) / cell_m).astype(np.int64))
 
 
 def _unique_cells(cells: np.ndarray) -> np.ndarray:

@@ -681,8 +681,8 @@ def _process(
     section_tables: list[Table] = []
     failures: list[TreeFailure] = []
     ground_at = dtm.height_at if dtm is not None else None
-    xy_all = cloud.xyz[:, :2] + cloud.offset[:2]
-    extent = (*column_min(xy_all), *column_max(xy_all))
+    xy_local, offset_xy = cloud.xyz[:, :2], cloud.offset[:2]  # no shifted copy of the cloud
+    extent = (*(column_min(xy_local) + offset_xy), *(column_max(xy_local) + offset_xy))
     tops = _tree_tops(cloud, hag, np.asarray(ids), heights)
     top_status = dict(zip(tops, height_status([n for n, _ in tops.values()],
                                               [xy for _, xy in tops.values()], extent)))  # fmt: skip
@@ -713,7 +713,7 @@ def _process(
                     initial_y_m=np.asarray(sec["initial_y_m"]) + cloud.offset[1],
                 )
             )
-    plot = plot_area_of(cfg, extent, ground_cells(xy_all, hag))
+    plot = plot_area_of(cfg, extent, ground_cells(xy_local, hag, offset_m=offset_xy))
     timings["total"] = time.perf_counter() - t_start
     # in_plot, a placeholder of from_rows, is set from the trees' positions
     trees, curve = model_heights(mark_in_plot(Table.from_rows(rows, columns=TREE_COLUMNS), plot))
