@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
 
-from macif._arrays import column_max, column_min
+from macif._arrays import column_max, column_min, stable_order
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32, np.int64])
@@ -23,3 +23,13 @@ def test_column_bounds_keep_nan_and_refuse_empty():
     assert_array_equal(column_min(a), a.min(axis=0))  # NaN propagates, as in numpy
     with pytest.raises(ValueError):
         column_min(np.empty((0, 3)))
+
+
+@pytest.mark.parametrize("dtype", [np.int64, np.int32, np.uint8])
+@pytest.mark.parametrize("high", [30, 2**15 + 5])
+def test_stable_order_is_numpys_stable_argsort(dtype, high):
+    if np.iinfo(dtype).max < high:
+        pytest.skip("keys beyond the dtype")
+    keys = np.random.default_rng(1).integers(0 if dtype == np.uint8 else -1, high, 5000).astype(dtype)
+    assert_array_equal(stable_order(keys), np.argsort(keys, kind="stable"))
+    assert stable_order(keys[:0]).size == 0

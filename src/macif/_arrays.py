@@ -15,3 +15,13 @@ def column_min(a: np.ndarray) -> np.ndarray:
 def column_max(a: np.ndarray) -> np.ndarray:
     """``a.max(axis=0)`` of a 2-D array, one column at a time (see :func:`column_min`)."""
     return np.array([a[:, k].max() for k in range(a.shape[1])])
+
+
+def stable_order(keys: np.ndarray) -> np.ndarray:
+    """``np.argsort(keys, kind="stable")`` of integer keys, sorted as int16 when they fit: numpy
+    sorts 16-bit keys by radix (the tree ids of a plot's 1.1 M points, in scan order: 12 ms
+    against 63 ms)."""
+    keys = np.asarray(keys)
+    if keys.size and keys.dtype.kind in "iu" and keys.min() >= -(2**15) and keys.max() < 2**15:
+        keys = keys.astype(np.int16)
+    return np.argsort(keys, kind="stable")

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import column_max, column_min
+from ._arrays import column_max, column_min, stable_order
 from ._seeds import POSITION_CELL_M as POSITION_CELL_M  # the grid of position_key
 from ._seeds import position_cell
 from ._typing import FloatArray
@@ -518,7 +518,7 @@ def _tree_tops(
 ) -> dict[int, tuple[int, FloatArray]]:
     """Per tree: its points at most ``TOP_BAND_M`` below its height, and their median position
     (file frame), for :func:`macif.inventory.height_status`."""
-    order = np.argsort(ids, kind="stable")
+    order = stable_order(ids)
     found, start = np.unique(ids[order], return_index=True)
     tops: dict[int, tuple[int, FloatArray]] = {}
     for t, a, b in zip(found.tolist(), start, [*start[1:], len(order)]):

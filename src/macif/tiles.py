@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import stable_order
 from ._atomic import atomic_path, atomic_write_text
 from ._typing import FloatArray
 from ._validation import check_nonnegative, check_positive
@@ -226,7 +227,7 @@ def _base_xy(result: PlotResult) -> dict[int, tuple[float, float]]:
     }
     ids = np.asarray(result.tree_id)
     rows = np.flatnonzero(np.isin(ids, sorted(missing - set(base))))
-    rows = rows[np.argsort(ids[rows], kind="stable")]  # the points of each tree together
+    rows = rows[stable_order(ids[rows])]  # the points of each tree together
     found, starts = np.unique(ids[rows], return_index=True)
     for t, sel in zip(found.tolist(), np.split(rows, starts[1:])):
         hag = result.height_above_ground_m[sel]

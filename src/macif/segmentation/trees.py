@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from .._arrays import stable_order
 from .._typing import FloatArray
 from .._validation import check_per_point, check_positive, check_xyz
 from ..errors import InvalidInputError
@@ -167,7 +168,7 @@ def individualize_trees(
     stem_mask = np.zeros(len(xyz), dtype=bool)
     height = np.full(len(stems), np.nan)
     stem_top = np.full(len(stems), np.nan)
-    order = np.argsort(np.where(assigned, nearest, -1), kind="stable")
+    order = stable_order(np.where(assigned, nearest, -1))
     bounds = np.searchsorted(np.where(assigned, nearest, -1)[order], np.arange(len(stems) + 1))
     for k, stem in enumerate(stems):
         members = order[bounds[k] : bounds[k + 1]]
