@@ -88,6 +88,10 @@ def test_a_failed_dbh_is_imputed_from_the_profile_then_the_height_curve():
     tall = trees.with_columns(height_m=[10.0, 20.0, 30.0, 30.0])
     d, source = stand_diameters(tall, height_curve=curve)
     assert source[2] == "plot qmd" and d[2] == pytest.approx(math.sqrt((0.04 + 0.16 + 0.09) / 3))
+    # below the asymptote but beyond the measured DBHs (0.2-0.4 m): no extrapolation either
+    beyond = trees.with_columns(height_m=[10.0, 20.0, 25.0, 30.0])
+    assert float(stand_diameters(beyond, height_curve=curve)[0][2]) == pytest.approx(d[2])
+    assert stand_diameters(beyond, height_curve=curve)[1][2] == "plot qmd"
     row = stand_table(trees, 0.01, area_source="circle", sections=sections).rows()[0]
     assert row["basal_area_method"] == "measured DBH of 2 trees; imputed for 1: stem profile 1"
     assert row["basal_area_m2_per_ha"] == pytest.approx(math.pi * (0.04 + 0.16 + 0.09) / 4 * 100)

@@ -556,7 +556,9 @@ def stand_diameters(
       it has at least :data:`PROFILE_MIN_SECTIONS` of them;
     * ``"height curve"``: the Näslund curve inverted at its height,
       ``d = a s / (1 - b s)``, ``s = sqrt(h - 1.3)``, when the height is above 1.3 m and
-      below the curve's asymptote;
+      below the curve's asymptote, and the diameter within the measured DBHs of ``trees`` (the
+      curve is known only there: on the TreeLS pine plot a tree 0.5 m taller than the tallest
+      measured one inverted to 99 cm among DBHs of 12-29 cm);
     * ``"plot qmd"``: the quadratic mean diameter of the trees with a DBH in ``trees``.
 
     Parameters
@@ -591,6 +593,8 @@ def stand_diameters(
             s = np.sqrt(np.asarray(trees["height_m"], dtype=np.float64)[missing] - 1.3)
             inverted = curve["a"] * s / (1 - curve["b"] * s)
         use = np.isnan(filled) & (inverted > 0) & np.isfinite(inverted)
+        if has.any():  # no extrapolation: near the asymptote a metre of height is decimetres of d
+            use &= (inverted >= d[has].min()) & (inverted <= d[has].max())
         filled[use] = inverted[use]
         source[missing[use]] = "height curve"
     if has.any():
