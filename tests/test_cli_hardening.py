@@ -192,6 +192,30 @@ def test_a_failed_input_is_reported_once(tmp_path):
     assert sum(str(bad) in line for line in res.output.splitlines()) == 1, res.output
 
 
+def test_an_unreadable_input_with_workers_ends_with_its_error_alone(tmp_path, small_plot):
+    """A truncated LAZ with local workers: the one-line error, then nothing (the workers are
+    stopped and their semaphores released before the console script's fast exit; multiprocessing
+    used to warn of "leaked semaphore objects" in 2 runs of 3)."""
+    import subprocess
+    import sys
+
+    import macif
+
+    cut = tmp_path / "cut.laz"
+    cut.write_bytes(Path(small_plot).read_bytes()[:200_000])
+    src = str(Path(macif.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    for _ in range(3):
+        done = subprocess.run(
+            [sys.executable, "-m", "macif", "run", str(cut), "-o", str(tmp_path / "o"),
+             "--workers", "2"],
+            env=env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 2
+        assert done.stderr == "", done.stderr
+        assert "corrupt or truncated" in done.stdout
+
+
 def _commands():
     for name in cli.list_commands(None):
         command = cli.get_command(None, name)

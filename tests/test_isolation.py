@@ -130,6 +130,8 @@ def test_dbh_rule_rejects_a_circle_its_neighbours_do_not_support():
     assert dbh.status == "failed" and math.isnan(dbh.dbh_m)
     assert dbh.unchecked_dbh_m == pytest.approx(1.2)  # kept for comparisons of every prediction
     assert "agree" in dbh.message
+    # the reason says what a DBH would have needed, both conditions in words
+    assert dbh.message.endswith("(a DBH needs at least 2 of them, and at least 50%)")
 
 
 def test_dbh_rule_rejects_disagreement_with_the_isolated_stem(clean):

@@ -240,13 +240,23 @@ def _warm_up_quietly(warm_up: Callable[[], None]) -> None:
 
 
 def _terminate(pool: ProcessPoolExecutor) -> None:
-    """Shut ``pool`` down without waiting for its work: pending tasks cancelled, workers ended."""
+    """Shut ``pool`` down without waiting for its work: pending tasks cancelled, workers ended.
+
+    The pool's manager thread is then waited for: once it sees the workers gone it closes the
+    pool's queues, which releases their semaphores. A process that ends at once after this (the
+    CLI's ``os._exit``, e.g. after an unreadable input) would otherwise leave them to
+    multiprocessing's resource tracker, which printed a warning of "5 leaked semaphore
+    objects" under the run's one-line error (2 runs in 3 with a truncated LAZ).
+    """
     processes = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         process.terminate()
     for process in processes:
         process.join(5)
+    if manager is not None:
+        manager.join(5)  # it closes the queues once it sees the workers gone
 
 
 @contextlib.contextmanager

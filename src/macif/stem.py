@@ -498,8 +498,8 @@ def breast_height_estimate(
     if consistent < max(DBH_MIN_NEIGHBOURS, DBH_MIN_AGREEING_SHARE * int(span.sum())):
         why = (
             f"only {consistent} of {int(span.sum())} good sections within {DBH_NEIGHBOUR_SPAN_M:g} m "
-            f"of breast height agree with its {200 * r:.1f} cm circle (need {DBH_MIN_NEIGHBOURS} "
-            f"and {DBH_MIN_AGREEING_SHARE:.0%})"
+            f"of breast height agree with its {200 * r:.1f} cm circle (a DBH needs at least "
+            f"{DBH_MIN_NEIGHBOURS} of them, and at least {DBH_MIN_AGREEING_SHARE:.0%})"
         )
     elif not coverage >= DBH_MIN_COVERAGE:
         why = f"the {200 * r:.1f} cm breast-height circle has almost no points on its rim (arc coverage {coverage:.2f})"
