@@ -33,7 +33,7 @@ EXTERNAL_DOCS = re.compile(
 #: The layers of docs/architecture.md: a module imports only its own layer or lower ones.
 LAYERS: dict[str, int] = {
     **dict.fromkeys(
-        ["errors", "_typing", "_version", "_atomic", "_validation", "_arrays", "_scalar", "_jit",
+        ["errors", "_typing", "_version", "_atomic", "_validation", "_arrays", "_interrupts", "_scalar", "_jit",
          "_seeds", "_plotting", "robust", "table", "cloud", "sections", "parallel"],
         0,
     ),

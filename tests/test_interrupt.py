@@ -155,3 +155,70 @@ def test_an_input_stopped_while_written_is_marked_and_redone(small_plot, tmp_pat
     for name in ("a", "b"):
         assert (out / name / "run.json").exists() and not (out / name / INCOMPLETE_MARKER).exists()
     assert [i.status for i in run_batch(inputs, out, config=config).inputs] == ["skipped"] * 2
+
+
+def _ctrl_c_turned_into(error: type[Exception], message: str):
+    """A stand-in for compiled code that gets a Ctrl-C in a Python callback and reports it as an
+    error of its own (lazrs: ``LazrsError('Failed to call write')``; numba: ``SystemError``)."""
+
+    def call(*args, **kwargs):
+        try:
+            signal.raise_signal(signal.SIGINT)  # the handler runs here, as in the callback
+        except KeyboardInterrupt:
+            raise error(message) from None  # what the library does: the interrupt is gone
+
+    return call
+
+
+def test_a_ctrl_c_that_the_laz_writer_turns_into_its_error_stops_the_batch(
+    small_plot, tmp_path, monkeypatch
+):
+    inputs = [tmp_path / "a.laz", tmp_path / "b.laz"]
+    for path in inputs:
+        shutil.copy(small_plot, path)
+    import threading
+
+    real, lost = macif.outputs.write_cloud, _ctrl_c_turned_into(RuntimeError, "Failed to call write")
+
+    def writer(*args, **kwargs):  # the circles, in the main thread (the tree cloud has its own)
+        main = threading.current_thread() is threading.main_thread()
+        return (lost if main else real)(*args, **kwargs)
+
+    monkeypatch.setattr(macif.outputs, "write_cloud", writer)
+    with pytest.raises(BatchInterrupted) as stopped:
+        run_batch(inputs, tmp_path / "out", config=PlotConfig(method="lsq"), figures=False)
+    assert str(stopped.value) == "interrupted; 0 of 2 inputs done"  # not "a failed", then b
+    assert not (tmp_path / "out" / "b").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+
+
+def test_a_ctrl_c_that_numba_turns_into_an_error_is_not_a_failed_tree(monkeypatch):
+    import macif.pipeline
+    from macif._interrupts import interrupted, noticing_interrupts
+
+    monkeypatch.setattr(
+        macif.pipeline, "measure_tree", _ctrl_c_turned_into(SystemError, "returned a result with an exception set")
+    )
+    with pytest.raises(KeyboardInterrupt), noticing_interrupts():
+        macif.pipeline.safe_measure_tree(None, None, 7)
+    assert interrupted()
+
+    def bad_tree(*args):
+        raise SystemError("a real failure")
+
+    monkeypatch.setattr(macif.pipeline, "measure_tree", bad_tree)
+    with noticing_interrupts():  # a new block starts with a clear record
+        failed = macif.pipeline.safe_measure_tree(None, None, 7)
+    assert isinstance(failed, SystemError) and not interrupted()  # still a failed tree
+
+
+def test_an_ignored_ctrl_c_stays_ignored():
+    from macif._interrupts import noticing_interrupts
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # a script's background job
+    try:
+        with noticing_interrupts():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)  # nothing happens
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ._atomic import atomic_write_text
+from ._interrupts import interrupted, noticing_interrupts
 from .errors import MacifError
 from .outputs import TreeCloudWriter, import_output_libraries, write_outputs
 from .parallel import ProcessMap, make_map, peak_memory_mb
@@ -140,8 +141,9 @@ def run_batch(
     out = Path(outdir)
     outcome = BatchOutcome()
     try:
-        _run_all(paths, out, outcome, config, tiling, workers, scheduler, figures, force, echo,
-                 progress_factory)  # fmt: skip
+        with noticing_interrupts():
+            _run_all(paths, out, outcome, config, tiling, workers, scheduler, figures, force,
+                     echo, progress_factory)  # fmt: skip
     except KeyboardInterrupt:
         raise BatchInterrupted(outcome, len(paths)) from None
     return outcome
@@ -180,7 +182,9 @@ def _run_all(
         progress = progress_factory(path.name, 0) if progress_factory else None
         try:
             result = _run_one(path, target, config, tiling, workers, scheduler, figures, progress)
-        except Exception as exc:  # one bad input never stops a batch
+        except Exception as exc:  # one bad input never stops a batch; a Ctrl-C does
+            if interrupted():  # one that compiled code turned into its own error
+                raise KeyboardInterrupt from exc
             message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             if not isinstance(exc, MacifError | OSError | ValueError):
                 message = f"{type(exc).__name__}: {message}"

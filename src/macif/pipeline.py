@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ._arrays import column_max, column_min, stable_order
+from ._interrupts import interrupted
 from ._seeds import POSITION_CELL_M as POSITION_CELL_M  # the grid of position_key
 from ._seeds import position_cell
 from ._typing import FloatArray
@@ -750,9 +751,12 @@ def _run_trees(
 
 
 def safe_measure_tree(*args: Any) -> Any:
-    """:func:`measure_tree` that returns the exception of a failing tree instead of raising."""
+    """:func:`measure_tree` that returns the exception of a failing tree instead of raising
+    (a Ctrl-C raises: numba reports one during a kernel as a ``SystemError``, a tree failed)."""
     try:
         return measure_tree(*args)
-    except Exception as exc:  # one bad tree never stops a plot
+    except Exception as exc:  # one bad tree never stops a plot; a Ctrl-C does
+        if interrupted():
+            raise KeyboardInterrupt from exc
         logger.warning("tree %s failed: %s", args[2], exc)
         return exc

@@ -47,6 +47,7 @@ import numpy as np
 
 from ._arrays import stable_order
 from ._atomic import atomic_path, atomic_write_text
+from ._interrupts import interrupted
 from ._typing import FloatArray
 from ._validation import check_nonnegative, check_positive
 from ._version import __version__
@@ -341,7 +342,9 @@ def process_tile(
             folder.mkdir(parents=True, exist_ok=True)
             trees.to_csv(folder / "trees.csv")
             sections.to_csv(folder / "sections.csv")
-    except Exception as exc:  # one bad tile never stops a run
+    except Exception as exc:  # one bad tile never stops a run; a Ctrl-C does
+        if interrupted():  # one that compiled code turned into its own error
+            raise KeyboardInterrupt from exc
         logger.warning("%s failed: %s", tile.name, exc)
         return TileOutcome(
             tile, empty, Table(), (), n_points, timings, peak_memory_mb(), crs_wkt,

@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 
 import click
 
+from .._interrupts import interrupted, noticing_interrupts
 from ..errors import InvalidInputError, MacifError
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -50,7 +51,11 @@ def friendly_errors(func: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
-        except (MacifError, OSError) as exc:
+        except Exception as exc:
+            if interrupted():  # a Ctrl-C that compiled code turned into its own error
+                raise KeyboardInterrupt from exc
+            if not isinstance(exc, MacifError | OSError):
+                raise
             message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             click.echo(f"macif: error: {message}", err=True)
             sys.exit(EXIT_FAILURE)
@@ -120,9 +125,11 @@ class Interrupted(click.ClickException):
 
 def report_usage_errors_and_interrupts(run: Callable[[], Any]) -> Any:
     """Run the command line ``run`` (click, not standalone): a usage error is one line and exit 2,
-    Ctrl-C is one line and exit 130, no traceback."""
+    Ctrl-C is one line and exit 130, no traceback (:func:`macif._interrupts.noticing_interrupts`
+    keeps a Ctrl-C one even when a compiled library reports it as an error of its own)."""
     try:
-        value = run()
+        with noticing_interrupts():
+            value = run()
     except click.exceptions.NoArgsIsHelpError as exc:  # "macif" alone: the help
         exc.show()
         sys.exit(exc.exit_code)
