@@ -96,14 +96,15 @@ def _gone(pids: list[int], timeout_s: float = 15.0) -> bool:
     return True
 
 
-@linux_only
-def test_ctrl_c_is_one_line_exit_130_and_stops_the_workers(small_plot, tmp_path):
+def _stop_busy_run(small_plot: Path, tmp_path: Path, stop) -> None:
+    """Start ``macif run`` with two busy workers, ``stop(process)`` it, and check that it ends
+    with the one Ctrl-C line, exit 130, its workers gone."""
     started = tmp_path / "started"
     process = _python(
         _BUSY_WORKERS, str(started), "run", str(small_plot), "-o", str(tmp_path / "o"), "--workers", "2"
     )
     workers = _wait_for(started, process)
-    os.killpg(process.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole group
+    stop(process)
     try:
         _, err = process.communicate(timeout=30)
     finally:
@@ -111,6 +112,19 @@ def test_ctrl_c_is_one_line_exit_130_and_stops_the_workers(small_plot, tmp_path)
     assert process.returncode == 130
     assert err.splitlines() == ["macif: interrupted; 0 of 1 inputs done"]
     assert _gone(workers), "workers left running"
+
+
+@linux_only
+def test_ctrl_c_is_one_line_exit_130_and_stops_the_workers(small_plot, tmp_path):
+    # what Ctrl-C in a terminal does: SIGINT to the whole process group
+    _stop_busy_run(small_plot, tmp_path, lambda process: os.killpg(process.pid, signal.SIGINT))
+
+
+@linux_only
+def test_sigterm_stops_a_run_as_ctrl_c_does(small_plot, tmp_path):
+    """A batch system's stop (SIGTERM, e.g. a job's time limit; `kill`) ends ``macif run`` as
+    Ctrl-C does."""
+    _stop_busy_run(small_plot, tmp_path, lambda process: process.send_signal(signal.SIGTERM))
 
 
 @linux_only
@@ -222,3 +236,13 @@ def test_an_ignored_ctrl_c_stays_ignored():
             signal.raise_signal(signal.SIGINT)  # nothing happens
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_the_library_leaves_sigterm_alone():
+    from macif._interrupts import noticing_interrupts
+
+    with noticing_interrupts():
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    with noticing_interrupts(sigterm=True):
+        assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

@@ -216,3 +216,38 @@ def test_tiles_on_dask_match_local_tiles(small_plot, cluster):
     assert len(local.tiles) == 2 and len(local.trees) == 4
     _same(local.trees, dask_run.trees)
     _same(local.sections, dask_run.sections)
+
+
+def test_a_batch_connects_to_its_scheduler_once_for_every_input(small_plot, tmp_path, cluster, monkeypatch):
+    import shutil
+
+    import macif.parallel
+    from macif.batch import run_batch
+
+    inputs = [tmp_path / "a.laz", tmp_path / "b.laz"]
+    for path in inputs:
+        shutil.copy(small_plot, path)
+    real, clients = macif.parallel._dask_client_class(), []
+
+    def counted(*args, **kwargs):
+        clients.append(real(*args, **kwargs))
+        return clients[-1]
+
+    monkeypatch.setattr(macif.parallel, "_dask_client_class", lambda: counted)
+    done = run_batch(inputs, tmp_path / "out", config=PlotConfig(method="lsq"), figures=False,
+                     scheduler=cluster.scheduler_address)  # fmt: skip
+    assert [i.status for i in done.inputs] == ["done", "done"]
+    assert len(clients) == 1 and clients[0].status == "closed"
+
+
+@pytest.mark.parametrize("address", ["no-port", "tcp://127.0.0.1:1"])
+def test_an_unreachable_scheduler_is_one_error_before_any_work(small_plot, tmp_path, address):
+    dask = pytest.importorskip("dask")
+    pytest.importorskip("dask.distributed")
+    from macif.batch import run_batch
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}), pytest.raises(
+        InvalidInputError, match="cannot reach the Dask scheduler at"
+    ):
+        run_batch([small_plot], tmp_path / "out", scheduler=address)
+    assert not (tmp_path / "out").exists()

@@ -215,3 +215,19 @@ def test_a_tile_fits_only_the_trees_standing_by_its_core(small_plot, monkeypatch
     np.testing.assert_array_equal(
         np.asarray(tiled.trees["dbh_m"])[ib], np.asarray(whole.trees["dbh_m"])[ia]
     )
+
+
+def test_tiles_much_smaller_than_their_buffer_are_warned_of(caplog):
+    from macif.tiles import MAX_TILE_OVERLAP, _warn_of_overlap
+
+    bounds = (0.0, 0.0, 30.0, 30.0)
+    with caplog.at_level("WARNING", logger="macif.tiles"):
+        _warn_of_overlap(plan_tiles(bounds, tile_size_m=1.0, buffer_m=10.0), bounds, 1.0, 10.0)
+    (record,) = caplog.records
+    assert "841 tiles of 1 m with a 10 m buffer process every point about" in record.message
+    assert float(record.message.split("about ")[1].split()[0]) > MAX_TILE_OVERLAP
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="macif.tiles"):  # the default tiles: nothing to say
+        _warn_of_overlap(plan_tiles(bounds, tile_size_m=50.0, buffer_m=10.0), bounds, 50.0, 10.0)
+        _warn_of_overlap(plan_tiles(bounds, tile_size_m=8.0, buffer_m=4.0), bounds, 8.0, 4.0)
+    assert not caplog.records

@@ -21,27 +21,38 @@ _noticed = threading.Event()
 
 def _record_then_interrupt(signum: int, frame: FrameType | None) -> None:
     _noticed.set()
-    signal.default_int_handler(signum, frame)  # raises KeyboardInterrupt, as without us
+    raise KeyboardInterrupt  # as Python's default SIGINT handler does
 
 
 @contextlib.contextmanager
-def noticing_interrupts() -> Iterator[None]:
+def noticing_interrupts(*, sigterm: bool = False) -> Iterator[None]:
     """Record every Ctrl-C (SIGINT) while the block runs; it still raises ``KeyboardInterrupt``
     as usual. Only in the main thread and over Python's default handler: a SIGINT that the
     process ignores (e.g. a background job of a script) or handles its own way stays so.
-    Nested blocks share the outermost one's record, which starts clear."""
-    if (
-        threading.current_thread() is not threading.main_thread()
-        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
-    ):
+    Nested blocks share the outermost one's record, which starts clear.
+
+    With ``sigterm``, a SIGTERM over its default action (the process ends at once) is taken as
+    a Ctrl-C too: what the command line does, so that a batch system's stop (a job's time
+    limit) ends a run the way Ctrl-C does, its workers stopped and the input being written
+    marked incomplete.
+    """
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    _noticed.clear()
-    previous = signal.signal(signal.SIGINT, _record_then_interrupt)
+    ours = [signal.SIGINT] if signal.getsignal(signal.SIGINT) is signal.default_int_handler else []
+    if sigterm and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        ours.append(signal.SIGTERM)
+    if not ours:
+        yield
+        return
+    if signal.SIGINT in ours:
+        _noticed.clear()
+    previous = {signum: signal.signal(signum, _record_then_interrupt) for signum in ours}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def interrupted() -> bool:

@@ -23,7 +23,7 @@ from ._atomic import atomic_write_text
 from ._interrupts import interrupted, noticing_interrupts
 from .errors import MacifError
 from .outputs import TreeCloudWriter, import_output_libraries, write_outputs
-from .parallel import ProcessMap, make_map, peak_memory_mb
+from .parallel import ProcessMap, connected_scheduler, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
 from .segmentation.stems import load_kernel as load_detection_kernel
 from .segmentation.trees import load_kernel as load_tree_kernel
@@ -120,10 +120,14 @@ def run_batch(
     and ``outdir/stand.csv``. With
     ``tile_size_m``, each input is processed in tiles (:func:`macif.tiles.process_tiled`, the
     tiles being the parallel work units); otherwise whole, with its trees as the work units.
-    ``run.json`` records each stage's time and the peak memory.
+    ``run.json`` records each stage's time and the peak memory. A ``scheduler`` (a Dask
+    scheduler address, or a ``Client``) runs every input's work units on that cluster; an address
+    is connected once, before any input (:func:`macif.parallel.connected_scheduler`).
 
     Raises
     ------
+    InvalidInputError
+        When the ``scheduler`` address cannot be reached, before any input is processed.
     BatchInterrupted
         On Ctrl-C (a KeyboardInterrupt), with the outcome of the inputs finished before it; the
         input being written keeps its ``INCOMPLETE`` marker and is redone by the next run.
@@ -141,8 +145,9 @@ def run_batch(
     out = Path(outdir)
     outcome = BatchOutcome()
     try:
-        with noticing_interrupts():
-            _run_all(paths, out, outcome, config, tiling, workers, scheduler, figures, force,
+        # one connection to a Dask scheduler for every input, made (or refused) before any work
+        with noticing_interrupts(), connected_scheduler(scheduler) as cluster:
+            _run_all(paths, out, outcome, config, tiling, workers, cluster, figures, force,
                      echo, progress_factory)  # fmt: skip
     except KeyboardInterrupt:
         raise BatchInterrupted(outcome, len(paths)) from None

@@ -404,6 +404,42 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
+def _dask_client_class() -> Any:
+    """``dask.distributed.Client``, or a MissingDependencyError that says how to install it."""
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise MissingDependencyError(
+            "running on a Dask scheduler needs dask.distributed: pip install 'macif[dask]'"
+        ) from None
+    return Client
+
+
+@contextlib.contextmanager
+def connected_scheduler(scheduler: Any) -> Iterator[Any]:
+    """``scheduler`` for the block as a connected ``dask.distributed.Client`` (closed after) when
+    it is an address; a Client, or None, as it is.
+
+    An address that cannot be reached (or is not one) is a one-line InvalidInputError here,
+    before any work, instead of a connection timeout (30 s by default) at every input's map.
+    """
+    if scheduler is None or hasattr(scheduler, "submit"):
+        yield scheduler
+        return
+    client_class = _dask_client_class()
+    try:
+        client = client_class(scheduler)
+    except (OSError, ValueError) as exc:  # refused, timed out (an OSError), malformed
+        raise InvalidInputError(
+            f"cannot reach the Dask scheduler at {scheduler!r}: {exc}; start it (dask scheduler) "
+            "or give its address (tcp://host:port)"
+        ) from None
+    try:
+        yield client
+    finally:
+        client.close()
+
+
 class DaskMap:
     """``function(*task)`` on a ``dask.distributed`` cluster at ``address``, results in task order.
 
@@ -412,13 +448,7 @@ class DaskMap:
     """
 
     def __init__(self, address: Any, *, progress: Callable[[int, int], None] | None = None) -> None:
-        try:
-            from dask.distributed import Client
-        except ImportError:
-            raise MissingDependencyError(
-                "running on a Dask scheduler needs dask.distributed: pip install 'macif[dask]'"
-            ) from None
-        self._client_factory = Client
+        self._client_factory = _dask_client_class()
         self.address = address
         self.progress = progress
         self._client: Any = None

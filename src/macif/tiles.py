@@ -439,6 +439,31 @@ class TiledResult:
         )
 
 
+#: Tiles whose buffered windows cover the plot more than this many times over: a warning.
+MAX_TILE_OVERLAP = 10.0
+
+
+def _warn_of_overlap(tiles: Sequence[Tile], bounds: Bounds, tile_size_m: float, buffer_m: float) -> None:
+    """Warn when the buffered windows of ``tiles`` (clipped to ``bounds``) cover the plot more
+    than :data:`MAX_TILE_OVERLAP` times: every point is then read and processed that many times
+    (e.g. 1 m tiles with the 10 m buffer on a 30 m plot), which a larger tile avoids."""
+    xmin, ymin, xmax, ymax = (float(v) for v in bounds[:4])
+    area = (xmax - xmin) * (ymax - ymin)
+    if area <= 0:
+        return
+    covered = sum(
+        max(0.0, min(t.buffered[2], xmax) - max(t.buffered[0], xmin))
+        * max(0.0, min(t.buffered[3], ymax) - max(t.buffered[1], ymin))
+        for t in tiles
+    )
+    if covered > MAX_TILE_OVERLAP * area:
+        logger.warning(
+            "%d tiles of %g m with a %g m buffer process every point about %.0f times; use tiles "
+            "larger than the buffer (the default is %g m)", len(tiles), tile_size_m, buffer_m,
+            covered / area, DEFAULT_TILE_SIZE_M,
+        )  # fmt: skip
+
+
 def process_tiled(
     path: str | Path,
     *,
@@ -498,6 +523,7 @@ def process_tiled(
     bounds = read_bounds(path)
     tiles = plan_tiles(bounds, tile_size_m=tile_size_m, buffer_m=buffer_m)
     logger.info("%s: %d tiles of %g m, buffer %g m", path, len(tiles), tile_size_m, buffer_m)
+    _warn_of_overlap(tiles, bounds, tile_size_m, buffer_m)
     timings: dict[str, float] = {}
     # one map for the DTM's chunks and the tiles; progress is reported for the tiles
     mapper = tile_map or make_map(workers=workers, scheduler=scheduler)

@@ -125,10 +125,11 @@ class Interrupted(click.ClickException):
 
 def report_usage_errors_and_interrupts(run: Callable[[], Any]) -> Any:
     """Run the command line ``run`` (click, not standalone): a usage error is one line and exit 2,
-    Ctrl-C is one line and exit 130, no traceback (:func:`macif._interrupts.noticing_interrupts`
-    keeps a Ctrl-C one even when a compiled library reports it as an error of its own)."""
+    Ctrl-C (or SIGTERM) is one line and exit 130, no traceback
+    (:func:`macif._interrupts.noticing_interrupts` keeps a Ctrl-C one even when a compiled
+    library reports it as an error of its own)."""
     try:
-        with noticing_interrupts():
+        with noticing_interrupts(sigterm=True):
             value = run()
     except click.exceptions.NoArgsIsHelpError as exc:  # "macif" alone: the help
         exc.show()

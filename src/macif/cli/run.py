@@ -240,6 +240,8 @@ def run(
     if not paths:
         raise click.UsageError("no point-cloud files found in the inputs given")
     prepare_kernels()
+    if scheduler:  # a wrong address takes Dask's connect timeout (30 s) to be refused: say so
+        click.echo(f"macif: connecting to the Dask scheduler at {scheduler} ...", err=True)
     outcome = run_batch(
         paths,
         outdir,
