@@ -12,6 +12,7 @@ import pytest
 import macif.batch
 import macif.pipeline
 from macif.batch import run_batch, warm_up_worker
+from macif.errors import InvalidInputError
 from macif.pipeline import PlotConfig
 
 CONFIG = PlotConfig(method="lsq")
@@ -129,3 +130,17 @@ def test_cli_tiled_run(two_plots, tmp_path):
     assert (out / "stand.csv").exists() and (out / "dbh_classes.csv").exists()
     bad = CliRunner().invoke(cli, ["run", str(two_plots[0]), "-o", str(out), "--buffer", "4"])
     assert bad.exit_code != 0 and "--tile-size" in bad.output
+
+
+def test_inputs_of_the_same_name_are_refused_and_one_given_twice_runs_once(two_plots, tmp_path):
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    shutil.copy(two_plots[1], other / "a.laz")  # a different file named as the first input
+    with pytest.raises(InvalidInputError, match=r"same name, so both would write into .*a"):
+        run_batch([two_plots[0], other / "a.laz"], tmp_path / "out", config=CONFIG)
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+    twice = [two_plots[0], two_plots[0].parent / ".." / "in" / "a.laz", two_plots[1]]
+    done = run_batch(twice, tmp_path / "out", config=CONFIG, figures=False)
+    assert [i.path.name for i in done.inputs] == ["a.laz", "b.laz"]
+    assert [i.status for i in done.inputs] == ["done", "done"]

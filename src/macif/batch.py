@@ -21,7 +21,7 @@ import numpy as np
 
 from ._atomic import atomic_write_text
 from ._interrupts import interrupted, noticing_interrupts
-from .errors import MacifError
+from .errors import InvalidInputError, MacifError
 from .outputs import TreeCloudWriter, import_output_libraries, write_outputs
 from .parallel import ProcessMap, connected_scheduler, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
@@ -142,6 +142,7 @@ def run_batch(
             "buffer_m": float(DEFAULT_BUFFER_M if buffer_m is None else buffer_m),
         }
     )
+    paths = _distinct_inputs(paths, Path(outdir))
     out = Path(outdir)
     outcome = BatchOutcome()
     try:
@@ -152,6 +153,26 @@ def run_batch(
     except KeyboardInterrupt:
         raise BatchInterrupted(outcome, len(paths)) from None
     return outcome
+
+
+def _distinct_inputs(paths: Sequence[str | Path], outdir: Path) -> list[Path]:
+    """The inputs, each once (a file given twice is run once), checked before any work: several
+    inputs write into ``outdir/<input stem>/``, so two files of the same name would share one
+    folder (the second one "already done") and are refused."""
+    inputs: dict[Path, Path] = {}
+    for raw in paths:
+        inputs.setdefault(Path(raw).resolve(), Path(raw))
+    if len(inputs) < len(paths):
+        logger.info("%d input(s) given more than once: each is run once", len(paths) - len(inputs))
+    by_stem: dict[str, Path] = {}
+    for path in inputs.values():
+        other = by_stem.setdefault(path.stem, path)
+        if other is not path:
+            raise InvalidInputError(
+                f"{other} and {path} have the same name, so both would write into "
+                f"{outdir / path.stem}; rename one, or run them into separate output folders"
+            )
+    return list(inputs.values())
 
 
 def _run_all(
