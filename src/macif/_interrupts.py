@@ -45,8 +45,7 @@ def noticing_interrupts(*, sigterm: bool = False) -> Iterator[None]:
     if not ours:
         yield
         return
-    if signal.SIGINT in ours:
-        _noticed.clear()
+    _noticed.clear()
     previous = {signum: signal.signal(signum, _record_then_interrupt) for signum in ours}
     try:
         yield

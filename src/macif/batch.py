@@ -142,8 +142,8 @@ def run_batch(
             "buffer_m": float(DEFAULT_BUFFER_M if buffer_m is None else buffer_m),
         }
     )
-    paths = _distinct_inputs(paths, Path(outdir))
     out = Path(outdir)
+    paths = _distinct_inputs(paths, out)
     outcome = BatchOutcome()
     try:
         # one connection to a Dask scheduler for every input, made (or refused) before any work

@@ -443,7 +443,9 @@ class TiledResult:
 MAX_TILE_OVERLAP = 10.0
 
 
-def _warn_of_overlap(tiles: Sequence[Tile], bounds: Bounds, tile_size_m: float, buffer_m: float) -> None:
+def _warn_of_overlap(
+    tiles: Sequence[Tile], bounds: Bounds, tile_size_m: float, buffer_m: float
+) -> None:
     """Warn when the buffered windows of ``tiles`` (clipped to ``bounds``) cover the plot more
     than :data:`MAX_TILE_OVERLAP` times: every point is then read and processed that many times
     (e.g. 1 m tiles with the 10 m buffer on a 30 m plot), which a larger tile avoids."""
