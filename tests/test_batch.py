@@ -144,3 +144,13 @@ def test_inputs_of_the_same_name_are_refused_and_one_given_twice_runs_once(two_p
     done = run_batch(twice, tmp_path / "out", config=CONFIG, figures=False)
     assert [i.path.name for i in done.inputs] == ["a.laz", "b.laz"]
     assert [i.status for i in done.inputs] == ["done", "done"]
+
+
+def test_a_skipped_input_reports_the_failures_its_run_recorded(two_plots, tmp_path):
+    out = tmp_path / "out"
+    run_batch(two_plots[:1], out, config=CONFIG, figures=False)
+    record = json.loads((out / "run.json").read_text())
+    record["failures"] = [{"tree_id": 1, "stage": "dbh", "reason": "x"}] * 2  # as a run with two
+    (out / "run.json").write_text(json.dumps(record))
+    again = run_batch(two_plots[:1], out, config=CONFIG, figures=False)
+    assert again.inputs[0].status == "skipped" and again.inputs[0].n_failures == 2

@@ -198,7 +198,8 @@ def _run_all(
         if done is not None:
             outcome.inputs.append(
                 InputOutcome(
-                    path, target, "skipped", done.get("n_trees", 0), done.get("n_dbh_measured", 0)
+                    path, target, "skipped", done.get("n_trees", 0), done.get("n_dbh_measured", 0),
+                    len(done.get("failures", ())),  # as the run that did it counted them
                 )
             )
             if echo:
