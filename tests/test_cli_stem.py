@@ -159,3 +159,24 @@ def test_the_warm_up_compiles_a_kernel_of_every_kernel_module(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["False", "True"]
+
+
+def test_a_stem_in_a_geographic_crs_is_refused(tmp_path):
+    """``macif stem`` and ``fit_stem`` refuse a cloud whose CRS says degrees, as ``macif run``
+    does (they measured it: a 'DBH' of a cloud 1 km wide in metres)."""
+    import macif
+
+    rng = np.random.default_rng(0)
+    t, z = rng.uniform(0, 2 * np.pi, 5000), rng.uniform(0.5, 2.5, 5000)
+    wkt = 'GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",6378137,298.257223563]],UNIT["degree",0.0174532925199433]]'
+    degrees = np.c_[-3.5 + 1.5e-6 * np.cos(t), 40.6 + 1.5e-6 * np.sin(t), z]
+    cloud = macif.PointCloud.from_xyz(degrees, crs_wkt=wkt)
+    with pytest.raises(macif.InvalidInputError, match="geographic CRS"):
+        macif.fit_stem(cloud)
+    macif.write_cloud(cloud, tmp_path / "geo.laz")
+    res = CliRunner().invoke(cli, ["stem", str(tmp_path / "geo.laz")])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines() == [
+        f"macif: error: {tmp_path / 'geo.laz'}: coordinates are in a geographic CRS (degrees); "
+        "reproject the cloud to a projected metric CRS (e.g. UTM) first"
+    ]

@@ -37,7 +37,7 @@ from .inventory import (
     plot_area,
     read_plot_boundary,
 )
-from .io import crs_is_geographic, read_cloud
+from .io import check_projected_crs, read_cloud
 from .isolation import ISOLATE_CHOICES
 from .parallel import release_free_memory
 from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
@@ -378,11 +378,7 @@ def tree_seed(seed: int, tree_id: int) -> int:
 
 
 def _check_projected(cloud: PointCloud) -> None:
-    if crs_is_geographic(cloud.crs_wkt):
-        raise InvalidInputError(
-            f"{cloud.source or 'cloud'}: coordinates are in a geographic CRS (degrees); "
-            "reproject the cloud to a projected metric CRS (e.g. UTM) first"
-        )
+    check_projected_crs(cloud.crs_wkt, cloud.source)
     if cloud.crs_wkt is None and len(cloud):
         # |x| is largest at an end of x's range: the bounds tell whether all are within 180
         lo, hi = column_min(cloud.xyz) + cloud.offset, column_max(cloud.xyz) + cloud.offset

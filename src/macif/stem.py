@@ -33,6 +33,7 @@ from .errors import InvalidInputError
 from .fit import CircleFit, canonical_method, fit_circle
 from .fit.hyper_rlts import SpawnedSeed, fit_circle_hyper_rlts
 from .fit.quality import checked_section_quality, section_quality
+from .io import check_projected_crs
 from .isolation import ISOLATE_CHOICES, MIN_RIM_CONTRAST, StemIsolation, isolate_stem, rim_contrast
 from .robust import robust_line
 from .sections import BREAST_HEIGHT_M, SECTION_STEP_M, SECTION_THICKNESS_M, section_grid
@@ -359,6 +360,7 @@ class StemResult:
 def input_points(cloud_or_xyz: PointCloud | npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Points with z = height above ground (a new array) and the x/y offset of the output frame."""
     if isinstance(cloud_or_xyz, PointCloud):
+        check_projected_crs(cloud_or_xyz.crs_wkt, cloud_or_xyz.source)
         xyz = np.array(cloud_or_xyz.xyz, dtype=np.float64)
         hfield = cloud_or_xyz.height_field
         if hfield is not None:

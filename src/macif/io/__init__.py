@@ -33,9 +33,10 @@ from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
 from . import _las, _pcd, _ply, _text
 from ._common import Bounds, cloud_from_file_xyz, in_window, window
-from ._crs import crs_is_geographic, epsg_code
+from ._crs import check_projected_crs, crs_is_geographic, epsg_code
 
 __all__ = [
+    "check_projected_crs",
     "crs_is_geographic",
     "epsg_code",
     "in_window",

@@ -6,6 +6,8 @@ import re
 from collections.abc import Iterable
 from typing import Any
 
+from ..errors import InvalidInputError
+
 #: Common geographic (degree) EPSG codes: WGS 84 (2-D, 3-D), ETRS89, NAD83 and realisations,
 #: NAD27, GDA94, GDA2020, SIRGAS 2000, CGCS2000, JGD2000/2011, ED50, OSGB36, DHDN, NZGD2000,
 #: RGF93, Hartebeesthoek94, Belge 1972.
@@ -50,6 +52,16 @@ def crs_is_geographic(wkt: str | None) -> bool:
     if keywords[0] in _COMPOUND_KEYWORDS:
         keywords = [k for k in keywords if k in _GEOGRAPHIC_KEYWORDS + _PROJECTED_KEYWORDS]
     return bool(keywords) and keywords[0] in _GEOGRAPHIC_KEYWORDS
+
+
+def check_projected_crs(crs_wkt: str | None, source: str | None) -> None:
+    """Refuse a cloud whose CRS is geographic (:func:`crs_is_geographic`): its x/y are degrees,
+    and every length macif measures would be wrong. An InvalidInputError naming ``source``."""
+    if crs_is_geographic(crs_wkt):
+        raise InvalidInputError(
+            f"{source or 'cloud'}: coordinates are in a geographic CRS (degrees); "
+            "reproject the cloud to a projected metric CRS (e.g. UTM) first"
+        )
 
 
 def epsg_code(crs: str | None) -> int | None:
