@@ -237,3 +237,35 @@ def test_numpy_integer_seed_is_accepted() -> None:
     a = fit_circle(circle_points(40, sigma_m=0.01), "rht", seed=np.int64(3))
     b = fit_circle(circle_points(40, sigma_m=0.01), "rht", seed=3)
     assert a.radius_m == b.radius_m
+
+
+def test_a_full_disk_while_compressing_a_laz_is_said_as_such(tmp_path, monkeypatch):
+    """lazrs reports a failed write of its output as ``LazrsError('Failed to call write')``;
+    the write's own OSError (here ENOSPC) is what comes out, and its one line says what to do."""
+    import errno
+    import io as stdio
+
+    from macif.cloud import PointCloud
+    from macif.errors import error_line
+    from macif.io import _las, write_cloud
+
+    class FullDisk(stdio.FileIO):
+        writes = 0
+
+        def write(self, data):
+            FullDisk.writes += 1
+            if FullDisk.writes > 3:  # the header is written, then the disk is full
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(data)
+
+    class Sink(_las._WriteSink, FullDisk):
+        pass
+
+    monkeypatch.setattr(_las, "_WriteSink", Sink)
+    rng = np.random.default_rng(0)
+    cloud = PointCloud.from_xyz(rng.uniform(0, 10, (200_000, 3)))
+    with pytest.raises(OSError) as raised:
+        write_cloud(cloud, tmp_path / "full.laz")
+    assert raised.value.errno == errno.ENOSPC and FullDisk.writes > 3
+    assert error_line(raised.value).startswith("no space left on the output folder's device")
+    assert not list(tmp_path.iterdir())  # no half-written file left

@@ -21,7 +21,7 @@ import numpy as np
 
 from ._atomic import atomic_write_text
 from ._interrupts import interrupted, noticing_interrupts
-from .errors import InvalidInputError, MacifError
+from .errors import InvalidInputError, MacifError, error_line
 from .outputs import TreeCloudWriter, import_output_libraries, write_outputs
 from .parallel import ProcessMap, connected_scheduler, make_map, peak_memory_mb
 from .pipeline import PlotConfig, measure_tree, process_plot
@@ -212,7 +212,7 @@ def _run_all(
         except Exception as exc:  # one bad input never stops a batch; a Ctrl-C does
             if interrupted():  # one that compiled code turned into its own error
                 raise KeyboardInterrupt from exc
-            message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            message = error_line(exc)
             if not isinstance(exc, MacifError | OSError | ValueError):
                 message = f"{type(exc).__name__}: {message}"
             if str(path) not in message and path.name not in message:

@@ -38,7 +38,7 @@ from ._plotting import pyplot
 from ._typing import FloatArray, IntArray
 from ._validation import check_choice
 from ._version import __version__
-from .errors import InvalidInputError, MacifError
+from .errors import InvalidInputError, MacifError, error_line
 from .io import read_cloud
 from .isolation import ISOLATE_CHOICES
 from .outputs import dumps_json
@@ -373,7 +373,7 @@ def _fit_one(
             "y_m": math.nan,
             "dbh_status": "error",
             "dbh_quality": "none",
-            "message": str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
+            "message": error_line(exc),
             "seconds": time.perf_counter() - start,
             "z_m": np.empty(0),
             "diameter_m": np.empty(0),

@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 import click
 
 from .._interrupts import interrupted, noticing_interrupts
-from ..errors import InvalidInputError, MacifError
+from ..errors import InvalidInputError, MacifError, error_line
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -56,8 +56,7 @@ def friendly_errors(func: F) -> F:
                 raise KeyboardInterrupt from exc
             if not isinstance(exc, MacifError | OSError):
                 raise
-            message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            click.echo(f"macif: error: {message}", err=True)
+            click.echo(f"macif: error: {error_line(exc)}", err=True)
             sys.exit(EXIT_FAILURE)
 
     return wrapper  # type: ignore[return-value]

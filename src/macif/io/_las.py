@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import logging
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -244,18 +245,48 @@ def write_las(
     compress = path.suffix.lower() == ".laz"
     one_thread = compress and not parallel and laspy.LazBackend.Lazrs.is_available()
     backend = laspy.LazBackend.Lazrs if one_thread else None  # None: laspy's default, parallel
-    with atomic_path(path) as tmp, laspy.open(
-        tmp, mode="w", header=header, do_compress=compress, laz_backend=backend
-    ) as out:
-        # packed a chunk at a time: the records and integers of the whole cloud are never held
-        for start in range(0, len(xyz_file), WRITE_CHUNK_POINTS):
-            part = slice(start, start + WRITE_CHUNK_POINTS)
-            points = laspy.ScaleAwarePointRecord.zeros(len(xyz_file[part]), header=header)
-            ints = np.round((xyz_file[part] - header.offsets) / header.scales)
-            points.X, points.Y, points.Z = (ints[:, i].astype(np.int32) for i in range(3))
-            for name, values in columns.items():
-                points[standard.get(name.lower()) or name] = values[part]
-            out.write_points(points)
+    with atomic_path(path) as tmp, _WriteSink(tmp, "wb") as sink:
+        try:
+            with laspy.open(
+                sink, mode="w", header=header, do_compress=compress, laz_backend=backend,
+                closefd=False,
+            ) as out:  # fmt: skip
+                # packed a chunk at a time: the records and integers of the cloud never held
+                for start in range(0, len(xyz_file), WRITE_CHUNK_POINTS):
+                    part = slice(start, start + WRITE_CHUNK_POINTS)
+                    points = laspy.ScaleAwarePointRecord.zeros(len(xyz_file[part]), header=header)
+                    ints = np.round((xyz_file[part] - header.offsets) / header.scales)
+                    points.X, points.Y, points.Z = (ints[:, i].astype(np.int32) for i in range(3))
+                    for name, values in columns.items():
+                        points[standard.get(name.lower()) or name] = values[part]
+                    out.write_points(points)
+        except Exception:
+            if sink.error is not None:  # what lazrs reported as "Failed to call write"
+                raise sink.error from None
+            raise
+
+
+class _WriteSink(io.FileIO):
+    """An output file that remembers the exception of a failed write or flush. lazrs calls
+    them while it compresses, and reports any exception they raise as its own
+    ``LazrsError('Failed to call write')`` (or ``flush``), without it: a full disk
+    (``ENOSPC``), or a Ctrl-C, would be lost."""
+
+    error: BaseException | None = None
+
+    def write(self, data: Any) -> int | None:
+        try:
+            return super().write(data)
+        except BaseException as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        try:
+            super().flush()
+        except BaseException as exc:
+            self.error = exc
+            raise
 
 
 def _fits_int32(ints: np.ndarray) -> bool:
