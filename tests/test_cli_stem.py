@@ -180,3 +180,26 @@ def test_a_stem_in_a_geographic_crs_is_refused(tmp_path):
         f"macif: error: {tmp_path / 'geo.laz'}: coordinates are in a geographic CRS (degrees); "
         "reproject the cloud to a projected metric CRS (e.g. UTM) first"
     ]
+
+
+def test_elevation_heights_come_from_the_ground_at_the_stem(tmp_path):
+    """A tapered stem on a 30 % slope, z as elevation: breast height is measured above the
+    cloud's ground at the stem (its DTM), not above the cloud's lowest corner 0.9 m below (38.4
+    cm) nor the lowest points beside the stem, downhill (36.5 cm)."""
+    import macif
+
+    rng = np.random.default_rng(0)
+    h = rng.uniform(0.0, 4.0, 40000)
+    t = rng.uniform(0, 2 * np.pi, h.size)
+    r = 0.20 - 0.02 * h  # 34.8 cm at 1.3 m above its ground, 38.4 cm at 0.4 m
+    stem = np.c_[r * np.cos(t), r * np.sin(t), 600.0 + h]
+    gx, gy = rng.uniform(-3, 3, (2, 30000))
+    ground = np.c_[gx, gy, 600.0 + 0.3 * gx]  # the stem's ground at z 600, the corner at 599.1
+    xyz = np.r_[stem, ground] + [5e5, 4.5e6, 0.0]
+    macif.write_cloud(macif.PointCloud.from_xyz(xyz), tmp_path / "slope.laz")
+    res = CliRunner().invoke(cli, ["stem", str(tmp_path / "slope.laz"), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert out["dbh_m"] == pytest.approx(0.348, abs=0.005)
+    assert out["heights_from"].startswith("the cloud's ground (cloth filter and DTM")
+    assert "note" not in out  # one tree: nothing to say about plots

@@ -23,9 +23,56 @@ from ._common import (
 
 #: A cloud whose lowest point is outside this range (metres) has elevations, not heights, as z.
 HEIGHT_Z_MIN_RANGE_M = (-1.0, 2.0)
-#: Heights of such a cloud are measured from this quantile of its z (its lowest points, robust
-#: to a few noise points below the ground).
+#: Heights of such a cloud are measured above its ground (:func:`macif.segmentation.
+#: height_above_ground`, the ground model of ``macif run``), or, when it has none (a stem cut
+#: above the ground), above this quantile of its z (its lowest points, robust to a few noise
+#: points below the ground).
 LOWEST_QUANTILE = 0.001
+#: A cloud wider than this (metres, x or y) holds more than one tree: the output says to use
+#: ``macif run`` for a plot.
+PLOT_EXTENT_M = 15.0
+
+
+def _elevation_heights(cloud: Any) -> tuple[Any, str]:
+    """The cloud with heights above its ground (its lowest points when it has no ground),
+    for a cloud whose z is elevation, and the words for where they come from."""
+    import numpy as np
+
+    from ..errors import InvalidInputError, NoTreesFoundError
+    from ..segmentation import height_above_ground
+
+    advice = "z looks like elevation; pass --z0-field for a height-above-ground field of your own"
+    try:
+        hag, _ = height_above_ground(cloud.xyz)
+        return cloud.with_attributes(HeightAboveGround=hag), (
+            f"the cloud's ground (cloth filter and DTM, as macif run): {advice}"
+        )
+    except (NoTreesFoundError, InvalidInputError):  # no ground in the cloud: its lowest points
+        z = np.asarray(cloud.xyz[:, 2], dtype=np.float64) + float(cloud.offset[2])
+        base = float(np.quantile(z, LOWEST_QUANTILE))
+        return cloud.with_attributes(HeightAboveGround=z - base), (
+            f"lowest points (z {base:.2f} m; the cloud has no ground): {advice}"
+        )
+
+
+def _plot_note(cloud: Any, result: Any) -> str | None:
+    """A note when the cloud is wider than one tree (:data:`PLOT_EXTENT_M`), else None."""
+    from .._arrays import column_max, column_min
+
+    if not len(cloud.xyz):
+        return None
+    dx, dy = (column_max(cloud.xyz) - column_min(cloud.xyz))[:2]
+    if max(dx, dy) <= PLOT_EXTENT_M:
+        return None
+    found = (
+        f"this is the stem found at x {result.x_m:.1f}, y {result.y_m:.1f}; "
+        if math.isfinite(result.x_m) and math.isfinite(result.y_m)
+        else ""
+    )
+    return (
+        f"the cloud spans {dx:.0f} x {dy:.0f} m, more than one tree: {found}for a plot, macif "
+        "run measures every tree"
+    )
 
 
 def _with_heights(cloud: Any, z0_field: str | None) -> tuple[Any, str]:
@@ -46,12 +93,7 @@ def _with_heights(cloud: Any, z0_field: str | None) -> tuple[Any, str]:
     z = np.asarray(cloud.xyz[:, 2], dtype=np.float64) + float(cloud.offset[2])
     lo, hi = HEIGHT_Z_MIN_RANGE_M
     if len(z) and not lo <= float(z.min()) <= hi:
-        base = float(np.quantile(z, LOWEST_QUANTILE))
-        return (
-            cloud.with_attributes(HeightAboveGround=z - base),
-            f"lowest points (z {base:.2f} m): z looks like elevation; pass --z0-field for a "
-            "height-above-ground field, or use macif run for a ground model",
-        )
+        return _elevation_heights(cloud)
     return cloud, "z"
 
 
@@ -109,14 +151,17 @@ def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
     """Measure one stem in FILE: DBH and the stem profile.
 
     Heights above ground come from --z0-field, a known height field (Z0, HeightAboveGround,
-    ...), or z; when z looks like elevation, from the cloud's lowest points (said in the output).
+    ...), or z; when z looks like elevation, from the cloud's ground (the cloth filter and DTM
+    of macif run), or its lowest points when it has no ground (said in the output).
     """
     from .. import fit_stem, read_cloud
 
     cloud, heights = _with_heights(read_cloud(file), z0_field)
     prepare_kernels()
     result = fit_stem(cloud, method, seed=seed, breast_height=breast_height, isolate=isolate)  # type: ignore[arg-type]
-    payload = json.dumps({**result.to_dict(), "heights_from": heights}, allow_nan=False)
+    note = _plot_note(cloud, result)
+    extra = {"heights_from": heights, **({"note": note} if note else {})}
+    payload = json.dumps({**result.to_dict(), **extra}, allow_nan=False)
     folder = None if outdir is None else Path(outdir)
     if folder is not None:
         from .._atomic import atomic_write_text
@@ -135,6 +180,8 @@ def stem(file: Path, method: str, isolate: str, seed: int, breast_height: float,
         click.echo(payload)
     else:
         click.echo(_summary(result, file.name))
+        if note:
+            click.echo(f"  note: {note}")
         click.echo(f"  heights from: {heights}")
         if folder is not None:
             click.echo(f"  wrote {folder / 'sections.csv'}, {folder / 'stem.json'}, {folder / 'stem.png'}")
