@@ -297,3 +297,18 @@ def test_console_script_ends_with_the_commands_code_and_flushed_output(
     assert done.returncode == code
     assert text in getattr(done, stream)
     assert "Traceback" not in done.stderr
+
+
+def test_workers_default_to_the_cores_this_process_may_use(plot_folder, tmp_path, batch_calls,
+                                                           monkeypatch):  # fmt: skip
+    """A batch job's allocation (its CPU affinity), not the node's core count: 3 of 64 here."""
+    import macif.parallel
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(macif.parallel, "usable_cores", lambda: 3)
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    assert batch_calls[-1]["workers"] == 3 and "more than" not in res.output
+    res = CliRunner().invoke(cli, ["run", str(plot_folder), "-o", str(tmp_path / "o"), "--workers", "5"])
+    assert batch_calls[-1]["workers"] == 5
+    assert "--workers 5 is more than the 3 CPU cores this process may use" in res.output

@@ -30,14 +30,20 @@ def serial_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -
     return [function(*task) for task in tasks]
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on: its affinity where the system has one (a batch
+    job's allocation, e.g. 4 cores of a 64-core node), else the machine's count."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+
+
 def cpu_threads() -> int:
     """Threads this process may run numeric work on: ``OMP_NUM_THREADS`` when set (1 in macif's
-    pool workers, whose pool already uses every core), else the cores it may run on."""
+    pool workers, whose pool already uses every core), else :func:`usable_cores`."""
     value = os.environ.get("OMP_NUM_THREADS", "")
     if value.isdigit() and int(value) > 0:
         return int(value)
-    affinity = getattr(os, "sched_getaffinity", None)
-    return len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+    return usable_cores()
 
 
 def thread_map(function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:

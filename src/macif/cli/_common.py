@@ -193,14 +193,28 @@ def method_option(func: F) -> F:
 
 
 def workers_option(func: F) -> F:
-    """``--workers``: local worker processes, one per CPU core unless given."""
+    """``--workers``: local worker processes, one per usable CPU core unless given
+    (:func:`macif.parallel.usable_cores`: a batch job's allocation, not the node's cores)."""
     return click.option(
         "--workers",
         type=click.IntRange(min=1),
         default=None,
-        callback=lambda _ctx, _param, value: value or os.cpu_count() or 1,
+        callback=_workers,
         help="Local worker processes (default: one per CPU core; results do not depend on it).",
     )(func)
+
+
+def _workers(_ctx: Any, _param: Any, value: int | None) -> int:
+    from ..parallel import usable_cores
+
+    cores = usable_cores()
+    if value is not None and value > cores:
+        click.echo(
+            f"macif: --workers {value} is more than the {cores} CPU cores this process may use: "
+            "the run gets no faster and each extra worker takes its own memory",
+            err=True,
+        )
+    return value or cores
 
 
 def check_writable_folder(path: str | Path, *, named: str | Path | None = None) -> None:
