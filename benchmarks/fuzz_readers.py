@@ -85,6 +85,9 @@ def _lzf_literals(data: bytes) -> bytes:
 
 
 def _pcd(xyz: np.ndarray, intensity: np.ndarray, kind: str) -> bytes:
+    # PCL's 32-bit float fields: coordinates local to the cloud, as PCL users shift them (at UTM
+    # magnitudes 32-bit floats step by 3-50 cm, which the readers refuse)
+    xyz = xyz - np.floor(xyz.min(axis=0))
     fields = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                        ("intensity", "<u2")])
     for i, c in enumerate("xyz"):
@@ -183,7 +186,8 @@ def write_corpus(folder: Path, xyz: np.ndarray, *, shared: Path | None = None,
     for name, blob in blobs.items():
         (folder / name).write_bytes(blob)
     plain = folder / "gen_plain.npy"
-    np.save(plain, np.c_[xyz, intensity].astype(np.float32))
+    local = xyz - np.floor(xyz.min(axis=0))  # float32 columns: local coordinates (as for PCD)
+    np.save(plain, np.c_[local, intensity].astype(np.float32))
     fields = np.empty(len(xyz), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
                                        ("intensity", "<u2"), ("rgb", "u1", (3,))])
     for i, c in enumerate("xyz"):

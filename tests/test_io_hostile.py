@@ -269,3 +269,45 @@ def test_a_full_disk_while_compressing_a_laz_is_said_as_such(tmp_path, monkeypat
     assert raised.value.errno == errno.ENOSPC and FullDisk.writes > 3
     assert error_line(raised.value).startswith("no space left on the output folder's device")
     assert not list(tmp_path.iterdir())  # no half-written file left
+
+
+@pytest.mark.parametrize("shift_m", [0.0, 5e5])
+def test_32_bit_coordinates_far_from_their_origin_are_refused(tmp_path, shift_m):
+    """A PLY of float32 UTM coordinates steps by 3 cm (x) to 50 cm (y): refused, with the fix;
+    the same stem in local float32 coordinates is read."""
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0, 2 * np.pi, 2000)
+    xyz = np.c_[shift_m + 0.15 * np.cos(t), 9 * shift_m + 0.15 * np.sin(t), rng.uniform(0, 3, 2000)]
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 2000\n"
+        "property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    path = tmp_path / "stem.ply"
+    path.write_bytes(header.encode() + xyz.astype("<f4").tobytes())
+    if shift_m:
+        with pytest.raises(InvalidInputError, match=r"x is stored as 32-bit floats up to 500000 m, "
+                           r"which step by 3\.1 cm there.*export the coordinates as doubles"):  # fmt: skip
+            read_cloud(path)
+    else:
+        np.testing.assert_allclose(read_cloud(path).xyz, xyz.astype(np.float32), atol=1e-4)
+
+
+def test_ascii_coordinates_keep_their_digits_whatever_float_size_the_header_declares(tmp_path):
+    """An ascii PLY or PCD that declares 32-bit floats holds its values as text: a UTM easting
+    is read to the mm, not rounded to a float32 (3 cm there) and then refused."""
+    rows = "".join(f"{500000.1234 + i * 0.001:.4f} 4500000.5678 600.25\n" for i in range(50))
+    ply = tmp_path / "utm.ply"
+    ply.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 50\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n" + rows
+    )
+    pcd = tmp_path / "utm.pcd"
+    pcd.write_text(
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 50\nHEIGHT 1\n"
+        "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 50\nDATA ascii\n" + rows
+    )
+    for path in (ply, pcd):
+        cloud = read_cloud(path)
+        xyz = np.asarray(cloud.xyz) + cloud.offset
+        np.testing.assert_allclose(xyz[:, 0], 500000.1234 + np.arange(50) * 0.001, atol=1e-6)
+        np.testing.assert_allclose(xyz[:, 1], 4500000.5678, atol=1e-6)

@@ -95,12 +95,44 @@ def check_finite(xyz: np.ndarray, path: Path) -> None:
         )
 
 
-def stack_xyz(columns: Sequence[np.ndarray]) -> FloatArray:
+#: The coarsest step between neighbouring coordinate values a stem can be measured with,
+#: metres: 32-bit floats reach it at 8192 m from their origin (UTM eastings step by 3.1 cm,
+#: northings by 25-50 cm).
+COARSEST_STEP_M = 1e-3
+
+
+def coordinates_as_doubles(dtype: np.dtype) -> np.dtype:
+    """``dtype`` with its x, y, z fields (any case) as doubles, for an ascii file: its digits
+    hold more than the 32-bit floats its header may declare (a UTM easting to the mm)."""
+    fields: list[Any] = []
+    for name in dtype.names or ():
+        sub = dtype[name]
+        base = np.dtype(np.float64) if name.lower() in ("x", "y", "z") and sub.base.kind == "f" else sub.base
+        fields.append((name, base, sub.shape) if sub.shape else (name, base))
+    return np.dtype(fields)
+
+
+def stack_xyz(columns: Sequence[np.ndarray], path: Path) -> FloatArray:
     """The x, y, z columns as one float64 ``(n, 3)`` array, without numpy's cast warnings: a
     signalling float32 NaN becomes a NaN, a float128 beyond float64 an infinity, both of which
-    :func:`check_finite` refuses."""
+    :func:`check_finite` refuses. Columns stored with fewer bits than a double are refused where
+    their values are too far from the origin to resolve :data:`COARSEST_STEP_M`."""
     with np.errstate(invalid="ignore", over="ignore"):
-        return np.column_stack([np.asarray(c, dtype=np.float64) for c in columns])
+        xyz = np.column_stack([np.asarray(c, dtype=np.float64) for c in columns])
+    for i, column in enumerate(columns):
+        kind = np.asarray(column).dtype
+        if kind.kind != "f" or kind.itemsize >= 8 or not len(xyz):
+            continue
+        values = np.abs(xyz[:, i])
+        largest = float(values[np.isfinite(values)].max(initial=0.0))
+        step = float(np.spacing(kind.type(largest)))
+        if step > COARSEST_STEP_M:
+            raise InvalidInputError(
+                f"{path}: {'xyz'[i]} is stored as {8 * kind.itemsize}-bit floats up to {largest:.0f} "
+                f"m, which step by {100 * step:.1f} cm there: too coarse to measure a stem; "
+                "export the coordinates as doubles, or shifted to a local origin"
+            )
+    return xyz
 
 
 def one_line(exc: BaseException | str) -> str:

@@ -9,7 +9,7 @@ from typing import BinaryIO
 import numpy as np
 
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import load_text_table, one_line, split_columns, stack_xyz
+from ._common import coordinates_as_doubles, load_text_table, one_line, split_columns, stack_xyz
 
 _TYPE_CODES = {"F": "f", "I": "i", "U": "u"}
 _MAX_HEADER_BYTES = 1 << 16
@@ -136,7 +136,7 @@ def read_pcd(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             raise UnsupportedFormatError(
                 f"{path}: PCD DATA {kind!r} is not supported (ascii, binary, binary_compressed)"
             )
-    xyz = stack_xyz([data[c] for c in "xyz"])
+    xyz = stack_xyz([data[c] for c in "xyz"], path)
     attributes: dict[str, np.ndarray] = {}
     for name in dtype.names:
         if name not in "xyz" and not name.startswith("_"):
@@ -151,7 +151,7 @@ def _read_ascii(path: Path, f: BinaryIO, dtype: np.dtype, n_points: int,
     if 2 * n_points * width > n_bytes:  # a value and its separator take >= 2 bytes
         raise _bad(path, f"truncated PCD: {n_points} points of {width} values declared in "
                          f"{n_bytes} bytes")
-    data = np.empty(n_points, dtype=dtype)
+    data = np.empty(n_points, dtype=coordinates_as_doubles(dtype))
     if n_points == 0:
         return data
     table = load_text_table(

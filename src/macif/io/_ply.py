@@ -13,7 +13,7 @@ from .._atomic import atomic_path
 from .._version import __version__
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from ._common import load_text_table, output_columns, stack_xyz
+from ._common import coordinates_as_doubles, load_text_table, output_columns, stack_xyz
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -106,7 +106,7 @@ def read_ply(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             skip = sum(e[1] * np.dtype([(p, order + t) for p, t in e[2]]).itemsize
                        for e in elements[:index])
             data = _binary_vertices(path, f, skip, dtype, n_points, n_bytes)
-    xyz = stack_xyz([data[lower[c]] for c in "xyz"])
+    xyz = stack_xyz([data[lower[c]] for c in "xyz"], path)
     coords = {lower[c] for c in "xyz"}
     attributes = {
         name: data[name].astype(data.dtype[name].newbyteorder("="))
@@ -122,7 +122,7 @@ def _ascii_vertices(path: Path, f: BinaryIO, skip: int, dtype: np.dtype, n_point
     # a row holds >= 1 value, a value and its separator take >= 2 bytes
     if 2 * (skip + n_points * len(dtype.names)) > n_bytes:
         raise _bad(path, f"truncated PLY: {n_points} vertices declared in {n_bytes} bytes")
-    data = np.empty(n_points, dtype=dtype)
+    data = np.empty(n_points, dtype=coordinates_as_doubles(dtype))
     if n_points == 0:
         return data
     table = load_text_table(

@@ -48,7 +48,7 @@ def _xyz_and_rest(
             f"{path}: no x, y, z columns among {names}; name them x, y, z (or drop the header)"
         )
     picked = [lower[c] for c in "xyz"]
-    xyz = stack_xyz([columns[i] for i in picked])
+    xyz = stack_xyz([columns[i] for i in picked], path)
     attributes: dict[str, np.ndarray] = {}
     for i, name in enumerate(names):
         if i not in picked:
