@@ -62,7 +62,15 @@ def test_stand_table_by_hand():
     assert row["mean_height_m"] == pytest.approx(15.0)
     assert row["lorey_height_m"] == pytest.approx((g1 * 10 + g2 * 20 + g3 * 15) / (g1 + g2 + g3))
     assert row["volume_m3_per_ha"] == pytest.approx(120.0)
+    # the failed DBH has no volume: the stand's volume says it leaves that tree out
+    assert row["volume_method"] == (
+        "sum of section discs over the measured stem; 1 of 3 trees without a volume left out"
+    )
     assert (row["input"], row["area_source"]) == ("p.laz", "circle")
+    measured = _trees().select(np.array([True, True, False, True]))
+    assert stand_table(measured, 0.01, area_source="circle").rows()[0]["volume_method"] == (
+        "sum of section discs over the measured stem"
+    )
 
 
 def _sections(tree_id, z_m, diameter_m, status):

@@ -626,6 +626,13 @@ def _profile_diameters(
     return out
 
 
+def _volume_method(method: str, n_with_volume: int, n_trees: int) -> str:
+    """``method``, and the trees the volume leaves out when some have none (a failed DBH)."""
+    if n_with_volume == n_trees:
+        return method
+    return f"{method}; {n_trees - n_with_volume} of {n_trees} trees without a volume left out"
+
+
 def stand_table(
     trees: Table,
     area_ha: float,
@@ -649,7 +656,8 @@ def stand_table(
     Mensuration*) over the trees with a diameter and a height (modelled heights included:
     ``n_heights_modelled`` of them, from the Näslund curve ``naslund_a``, ``naslund_b`` of
     :func:`model_heights`); ``volume_m3_per_ha`` sums the trees' ``volume_m3`` where it is
-    known (``volume_method`` says how it was computed).
+    known (``volume_method`` says how it was computed, and how many trees lack a volume: the
+    stand's volume leaves them out, an underestimate by their share).
 
     Parameters
     ----------
@@ -695,7 +703,7 @@ def stand_table(
         "mean_height_m": float(np.mean(h[tall])) if tall.any() else math.nan,
         "lorey_height_m": float(np.sum(g[tall] * h[tall]) / np.sum(g[tall])) if tall.any() else math.nan,
         "volume_m3_per_ha": float(np.nansum(v)) * per_ha,
-        "volume_method": volume_method,
+        "volume_method": _volume_method(volume_method, int(np.isfinite(v).sum()), n),
         "n_heights_modelled": int(np.sum(np.asarray(sel["height_status"]).astype(str) == "modelled"))
         if n and "height_status" in sel else 0,
         "naslund_a": (height_curve or {}).get("a"),
