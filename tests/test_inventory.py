@@ -148,6 +148,26 @@ def test_circle_partly_outside_the_cloud_warns(caplog):
     assert "reaches past" in caplog.text
 
 
+def test_a_plot_wholly_outside_the_cloud_is_refused_before_any_work(small_plot, monkeypatch):
+    """A centre in local coordinates for a cloud in UTM: refused with the fix, before the
+    ground filter runs (not a stand of 0 trees after the whole run)."""
+    import macif.pipeline
+
+    with pytest.raises(InvalidInputError, match=r"lies outside the cloud's extent.*cloud's coordinates"):
+        plot_area(extent_m=EXTENT, radius_m=5.0, center_m=(100.0, 100.0))
+    ring = np.array([[40.0, 0.0], [50.0, 0.0], [50.0, 10.0]])
+    with pytest.raises(InvalidInputError, match=r"the plot boundary b\.geojson lies outside"):
+        plot_area(extent_m=EXTENT, boundary_m=ring, boundary_name="b.geojson")
+
+    def no_ground(*args, **kwargs):
+        raise AssertionError("the ground filter ran")
+
+    monkeypatch.setattr(macif.pipeline, "height_above_ground", no_ground)
+    config = PlotConfig(plot_radius_m=5.0, plot_center_m=(0.0, 0.0))
+    with pytest.raises(InvalidInputError, match="lies outside the cloud's extent"):
+        macif.pipeline.process_plot(small_plot, config=config)
+
+
 def test_polygon_area_contains_and_ground_footprint():
     ring = [[0, 0], [10, 0], [10, 10], [5, 15], [0, 10]]
     assert polygon_area_m2(ring) == pytest.approx(125.0)

@@ -255,6 +255,12 @@ def plot_area(
     PlotArea
         With a warning (also logged) when the circle or polygon reaches past ``extent_m``: its
         area is still the stated one, though part of it holds no points.
+
+    Raises
+    ------
+    InvalidInputError
+        When the circle or polygon lies wholly outside ``extent_m`` (e.g. a centre given in
+        local coordinates for a cloud in UTM).
     """
     xmin, ymin, xmax, ymax = (float(v) for v in extent_m)
     if radius_m is not None:
@@ -273,6 +279,11 @@ def plot_area(
         if cells is None:
             raise InvalidInputError("the ground footprint needs the ground's cells")
         return PlotArea(len(cells) * cell_m**2 / M2_PER_HA, "ground footprint")
+    if hi[0] < xmin or lo[0] > xmax or hi[1] < ymin or lo[1] > ymax:
+        raise InvalidInputError(
+            f"{what} lies outside the cloud's extent x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}.."
+            f"{ymax:.2f}: no tree can stand in it; give it in the cloud's coordinates"
+        )
     if lo[0] < xmin or lo[1] < ymin or hi[0] > xmax or hi[1] > ymax:
         message = (
             f"{what} reaches past the cloud's extent x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}.."

@@ -345,7 +345,16 @@ def make_run_record(
     }
 
 
-def plot_area_of(config: PlotConfig, extent_m: Any, cells: np.ndarray) -> PlotArea:
+def stated_plot(config: PlotConfig, extent_m: Any) -> PlotArea | None:
+    """The circle or boundary plot of ``config`` (:func:`plot_area_of`), checked against the
+    cloud's ``extent_m`` before any work: a plot wholly outside the cloud is an error there, not
+    after the fits. None for a ground-footprint plot, known only after the ground filter."""
+    if config.plot_radius_m is None and config.plot_boundary is None:
+        return None
+    return plot_area_of(config, extent_m, None)
+
+
+def plot_area_of(config: PlotConfig, extent_m: Any, cells: np.ndarray | None) -> PlotArea:
     """The plot of a run's settings (:func:`macif.inventory.plot_area`): the circle or boundary
     of ``config``, else the footprint of the ground's ``cells``; ``extent_m`` is the cloud's
     ``(xmin, ymin, xmax, ymax)`` in the file frame (the centre of a circle by default)."""
@@ -659,6 +668,9 @@ def _process(
             f"{cloud.source or 'cloud'}: only {len(cloud)} points; a plot needs thousands"
         )
     _check_projected(cloud)
+    xy_local, offset_xy = cloud.xyz[:, :2], cloud.offset[:2]  # no shifted copy of the cloud
+    extent = (*(column_min(xy_local) + offset_xy), *(column_max(xy_local) + offset_xy))
+    plot = stated_plot(cfg, extent)
     hag, dtm = _heights(cloud, cfg, timings, dtm)
     ids, stems, heights, seed_keys = _segment(cloud, hag, cfg, timings)
     if not stems:
@@ -678,8 +690,6 @@ def _process(
     section_tables: list[Table] = []
     failures: list[TreeFailure] = []
     ground_at = dtm.height_at if dtm is not None else None
-    xy_local, offset_xy = cloud.xyz[:, :2], cloud.offset[:2]  # no shifted copy of the cloud
-    extent = (*(column_min(xy_local) + offset_xy), *(column_max(xy_local) + offset_xy))
     tops = _tree_tops(cloud, hag, np.asarray(ids), heights)
     top_status = dict(zip(tops, height_status([n for n, _ in tops.values()],
                                               [xy for _, xy in tops.values()], extent)))  # fmt: skip
@@ -710,7 +720,7 @@ def _process(
                     initial_y_m=np.asarray(sec["initial_y_m"]) + cloud.offset[1],
                 )
             )
-    plot = plot_area_of(cfg, extent, ground_cells(xy_local, hag, offset_m=offset_xy))
+    plot = plot or plot_area_of(cfg, extent, ground_cells(xy_local, hag, offset_m=offset_xy))
     timings["total"] = time.perf_counter() - t_start
     # in_plot, a placeholder of from_rows, is set from the trees' positions
     trees, curve = model_heights(mark_in_plot(Table.from_rows(rows, columns=TREE_COLUMNS), plot))

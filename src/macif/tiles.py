@@ -66,6 +66,7 @@ from .pipeline import (
     make_run_record,
     plot_area_of,
     process_plot,
+    stated_plot,
 )
 from .report import write_run_report
 from .segmentation import Dtm, dtm_from_file
@@ -523,6 +524,7 @@ def process_tiled(
     config = config or PlotConfig()
     t_start = time.perf_counter()
     bounds = read_bounds(path)
+    plot = stated_plot(config, bounds[:4])
     tiles = plan_tiles(bounds, tile_size_m=tile_size_m, buffer_m=buffer_m)
     logger.info("%s: %d tiles of %g m, buffer %g m", path, len(tiles), tile_size_m, buffer_m)
     _warn_of_overlap(tiles, bounds, tile_size_m, buffer_m)
@@ -568,7 +570,7 @@ def process_tiled(
             if k != "total":
                 timings[k] = timings.get(k, 0.0) + v
     trees = Table.concat([o.trees for o in outcomes if len(o.trees)])
-    plot = plot_area_of(config, bounds[:4], merge_cells([o.ground_cells for o in outcomes]))
+    plot = plot or plot_area_of(config, bounds[:4], merge_cells([o.ground_cells for o in outcomes]))
     # the plot and the height curve of the whole plot, as untiled: on the merged trees
     trees, curve = model_heights(
         mark_in_plot(trees if len(trees) else Table.from_rows([], columns=TREE_COLUMNS), plot)
