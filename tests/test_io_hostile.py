@@ -286,7 +286,7 @@ def test_32_bit_coordinates_far_from_their_origin_are_refused(tmp_path, shift_m)
     path.write_bytes(header.encode() + xyz.astype("<f4").tobytes())
     if shift_m:
         with pytest.raises(InvalidInputError, match=r"x is stored as 32-bit floats up to 500000 m, "
-                           r"which step by 3\.1 cm there.*export the coordinates as doubles"):  # fmt: skip
+                           r"which step by 3\.1 cm: .*export the coordinates as doubles"):  # fmt: skip
             read_cloud(path)
     else:
         np.testing.assert_allclose(read_cloud(path).xyz, xyz.astype(np.float32), atol=1e-4)
@@ -311,3 +311,25 @@ def test_ascii_coordinates_keep_their_digits_whatever_float_size_the_header_decl
         xyz = np.asarray(cloud.xyz) + cloud.offset
         np.testing.assert_allclose(xyz[:, 0], 500000.1234 + np.arange(50) * 0.001, atol=1e-6)
         np.testing.assert_allclose(xyz[:, 1], 4500000.5678, atol=1e-6)
+
+
+@pytest.mark.parametrize(("scale_m", "refused"), [(0.001, False), (0.02, False), (0.05, True)])
+def test_a_las_scale_too_coarse_for_a_stem_is_refused(tmp_path, scale_m, refused):
+    """LAS coordinates are integers times the header's scale: 5 cm steps cannot give a DBH (the
+    TreeLS pine re-quantised so had none), 2 cm steps still can."""
+    import laspy
+
+    header = laspy.LasHeader(version="1.4", point_format=6)
+    header.scales, header.offsets = [scale_m] * 3, [0.0, 0.0, 0.0]
+    las = laspy.LasData(header)
+    rng = np.random.default_rng(0)
+    las.x, las.y, las.z = rng.uniform(0, 1, (3, 500))
+    path = tmp_path / "coarse.laz"
+    las.write(path)
+    if refused:
+        with pytest.raises(InvalidInputError, match=r"x is stored as integers of scale 0\.05 m, "
+                           r"which step by 5\.0 cm: .*finer scale"):  # fmt: skip
+            read_cloud(path)
+    else:
+        assert len(read_cloud(path)) == 500
+

@@ -95,10 +95,21 @@ def check_finite(xyz: np.ndarray, path: Path) -> None:
         )
 
 
-#: The coarsest step between neighbouring coordinate values a stem can be measured with,
-#: metres: 32-bit floats reach it at 8192 m from their origin (UTM eastings step by 3.1 cm,
-#: northings by 25-50 cm).
-COARSEST_STEP_M = 1e-3
+#: The coarsest step between neighbouring coordinate values a stem is measured with, metres.
+#: The TreeLS pine re-quantised: 25.2 cm at 1 cm steps, 26.1 cm (interpolated, interval 24.5-27.7)
+#: at 2 cm, one-sided at 3 cm, no DBH at 5 cm (field: 25.3 cm). 32-bit floats pass it up to
+#: 131 km from their origin (UTM eastings step by 3.1 cm, northings by 25-50 cm); a LAS scale is
+#: its step.
+COARSEST_STEP_M = 0.02
+
+
+def check_step(step_m: float, axis: str, stored_as: str, path: Path, fix: str) -> None:
+    """Refuse coordinates whose values step by more than :data:`COARSEST_STEP_M` (metres)."""
+    if step_m > COARSEST_STEP_M:
+        raise InvalidInputError(
+            f"{path}: {axis} is stored as {stored_as}, which step by {100 * step_m:.1f} cm: too "
+            f"coarse to measure a stem; {fix}"
+        )
 
 
 def coordinates_as_doubles(dtype: np.dtype) -> np.dtype:
@@ -125,13 +136,11 @@ def stack_xyz(columns: Sequence[np.ndarray], path: Path) -> FloatArray:
             continue
         values = np.abs(xyz[:, i])
         largest = float(values[np.isfinite(values)].max(initial=0.0))
-        step = float(np.spacing(kind.type(largest)))
-        if step > COARSEST_STEP_M:
-            raise InvalidInputError(
-                f"{path}: {'xyz'[i]} is stored as {8 * kind.itemsize}-bit floats up to {largest:.0f} "
-                f"m, which step by {100 * step:.1f} cm there: too coarse to measure a stem; "
-                "export the coordinates as doubles, or shifted to a local origin"
-            )
+        check_step(
+            float(np.spacing(kind.type(largest))), "xyz"[i],
+            f"{8 * kind.itemsize}-bit floats up to {largest:.0f} m", path,
+            "export the coordinates as doubles, or shifted to a local origin",
+        )  # fmt: skip
     return xyz
 
 

@@ -26,6 +26,7 @@ from ._common import (
     Bounds,
     check_finite,
     check_not_empty,
+    check_step,
     in_window,
     local_offset,
     log_window,
@@ -154,6 +155,9 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
     with laspy.open(path) as reader:
         header = reader.header
         check_not_empty(header.point_count, path)
+        for axis, scale in zip("xyz", header.scales):
+            check_step(float(scale), axis, f"integers of scale {float(scale):g} m", path,
+                       "re-export it with a finer scale (0.001 m)")  # fmt: skip
         offset = _header_offset(header)
         names = [d for d in header.point_format.dimension_names if d not in ("X", "Y", "Z")]
         xyz_parts: list[np.ndarray] = []
