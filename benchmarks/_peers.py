@@ -21,6 +21,20 @@ THREEDFIN_EXE = "/tmp/venv-peer/bin/3DFin"
 THREEDFIN_DEFAULT_INI = "/tmp/venv-peer/lib/python3.11/site-packages/three_d_fin/3DFinconfig.ini"
 
 
+def compile_macif_bytecode() -> None:
+    """Write the bytecode of the imported macif package, as ``pip install .`` does on install.
+
+    An editable install under ``PYTHONDONTWRITEBYTECODE`` (the development machine sets it)
+    has none, so every ``macif`` process, and each of its workers, would compile macif's
+    modules from source again: a cost no installed macif, and no installed peer, pays.
+    """
+    import compileall
+
+    import macif
+
+    compileall.compile_dir(Path(macif.__file__).parent, quiet=1)
+
+
 def run_measured(cmd: list[str], *, poll_s: float = 0.05, **popen: Any) -> dict[str, Any]:
     """Run ``cmd`` to completion; wall time (perf_counter) and peak memory of its process tree.
 

@@ -31,7 +31,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _peers import THREEDFIN_EXE, first_error_line, read_3dfin_trees, run_3dfin, run_measured
+from _peers import (
+    THREEDFIN_EXE,
+    compile_macif_bytecode,
+    first_error_line,
+    read_3dfin_trees,
+    run_3dfin,
+    run_measured,
+)
 
 import macif
 from macif.comparison import compare_trees
@@ -330,6 +337,7 @@ def main() -> None:
         f"bench_plot: macif {macif.__version__}, seed {args.seed}, workers {args.workers}, "
         f"{info['nproc']} cores ({info['cpu']}), load {os.getloadavg()[0]:.2f}"
     )
+    compile_macif_bytecode()
     plots: dict[str, dict[str, Any]] = {}
     runs: list[dict[str, Any]] = []
     for preset in presets:

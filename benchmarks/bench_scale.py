@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _peers import run_measured
+from _peers import compile_macif_bytecode, run_measured
 
 RUN_ONE = r"""
 import json, sys, time
@@ -216,6 +216,7 @@ def main() -> None:
         "also given per round and as the median of the rounds)",
     )
     args = parser.parse_args()
+    compile_macif_bytecode()
     if args.build:
         built = build_plot(args.plot[-1], args.build)
         print(

@@ -299,6 +299,35 @@ def test_console_script_ends_with_the_commands_code_and_flushed_output(
     assert "Traceback" not in done.stderr
 
 
+@pytest.mark.parametrize(("preset", "expected"), [(None, "1 1"), ("3", "3 1")])
+def test_the_command_gives_blas_one_thread_before_numpy_loads_unless_told(preset, expected):
+    """console_main sets OPENBLAS_NUM_THREADS (and MKL's) before its command imports numpy; a
+    value the user set is kept. ``import macif`` alone loads no numpy, so this can hold."""
+    import subprocess
+    import sys
+
+    import macif
+
+    src = str(Path(macif.__file__).resolve().parents[1])
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["PYTHONPATH"] = os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])
+    if preset is not None:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    script = (
+        "import os, sys, macif, macif.cli\n"
+        "assert 'numpy' not in sys.modules, 'import macif loaded numpy'\n"
+        "def command():\n"
+        "    import numpy\n"
+        "    print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])\n"
+        "macif.cli.main = command\n"
+        "macif.cli.console_main()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == expected.split()
+
+
 def test_workers_default_to_the_cores_this_process_may_use(plot_folder, tmp_path, batch_calls,
                                                            monkeypatch):  # fmt: skip
     """A batch job's allocation (its CPU affinity), not the node's core count: 3 of 64 here."""

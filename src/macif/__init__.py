@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 
 from ._version import __version__
-from .cloud import PointCloud
 from .errors import (
     InvalidInputError,
     MacifError,
@@ -18,16 +17,21 @@ from .errors import (
     NoTreesFoundError,
     UnsupportedFormatError,
 )
-from .fit import METHODS as CIRCLE_METHODS
-from .fit import CircleFit, fit_circle
-from .geometry import circle_iou
-from .robust import mad, robust_z
-from .sections import SectionGrid, section_grid
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
-# Heavier parts of the API load on first use, so ``import macif`` (and the CLI) start fast.
+# The API loads on first use, so ``import macif`` (and the CLI) start fast, and the ``macif``
+# command can set up its process before numpy loads (macif.cli.console_main).
 _LAZY = {
+    "PointCloud": "macif.cloud",
+    "CIRCLE_METHODS": "macif.fit",
+    "CircleFit": "macif.fit",
+    "fit_circle": "macif.fit",
+    "circle_iou": "macif.geometry",
+    "mad": "macif.robust",
+    "robust_z": "macif.robust",
+    "SectionGrid": "macif.sections",
+    "section_grid": "macif.sections",
     "read_cloud": "macif.io",
     "write_cloud": "macif.io",
     "fit_stem": "macif.stem",
@@ -41,16 +45,23 @@ _LAZY = {
     "simulate": "macif.simulate",
     "evaluate": "macif.evaluate",
 }
+#: Names whose module calls them otherwise (``macif.fit.METHODS``).
+_RENAMED = {"CIRCLE_METHODS": "METHODS"}
 
 
 def __getattr__(name: str) -> object:
-    module_name = _LAZY.get(name)
-    if module_name is None:
-        raise AttributeError(f"module 'macif' has no attribute {name!r}")
     import importlib
+    import importlib.util
 
+    module_name = _LAZY.get(name)
+    if module_name is None:  # a subpackage not imported yet: ``import macif; macif.fit``
+        if name.startswith("_") or importlib.util.find_spec(f"{__name__}.{name}") is None:
+            raise AttributeError(f"module 'macif' has no attribute {name!r}")
+        return importlib.import_module(f"{__name__}.{name}")
     module = importlib.import_module(module_name)
-    return module if module_name.endswith("." + name) else getattr(module, name)
+    if module_name.endswith("." + name):
+        return module
+    return getattr(module, _RENAMED.get(name, name))
 
 
 def __dir__() -> list[str]:

@@ -78,15 +78,36 @@ def main(argv: list[str] | None = None) -> Any:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+#: Thread settings of the BLAS libraries that numpy and scipy load (OpenBLAS; MKL in some builds).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """Give this process's BLAS one thread, where the environment does not set it (call before
+    numpy loads).
+
+    The command's own BLAS calls are small (3 x 3 solves, SVDs of thin matrices), too small for
+    a BLAS pool to share; such a pool only costs its start and its spin-waiting: numpy's and
+    scipy's OpenBLAS took 0.3 s of CPU to import on the development machine, against 0.1 s with
+    one thread, and a 30 m TLS plot's run 0.4 s less CPU in all (alternating runs, identical
+    outputs). macif parallelises over trees and tiles instead (``--workers``, whose processes
+    get one thread per library: :mod:`macif.parallel`).
+    """
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+
+
 def console_main() -> None:
-    """Entry point of the ``macif`` console script: :func:`main` in a process whose threads share
-    one malloc arena (:func:`macif.parallel.share_one_malloc_arena`), which then ends at once.
+    """Entry point of the ``macif`` console script: :func:`main` in a process with one BLAS
+    thread (:func:`one_blas_thread`) whose threads share one malloc arena
+    (:func:`macif.parallel.share_one_malloc_arena`), which then ends at once.
 
     The command's outputs are complete and closed by then (written under temporary names and
     renamed), its workers shut down; tearing the interpreter down module by module (numba,
     scipy, matplotlib) would add 0.2-0.3 s to every run for nothing. An unexpected exception
     still ends the normal way, with its traceback.
     """
+    one_blas_thread()  # before numpy loads
     from ..parallel import share_one_malloc_arena
 
     share_one_malloc_arena()  # before any thread: see its docstring
