@@ -228,16 +228,31 @@ def test_compiled_sorts_match_numpy():
 
 def test_prediction_radius_slope_is_bounded():
     """The taper prediction keeps the radius level by default; None follows the fitted slope."""
-    from macif.continuity import _Chain
+    from macif._continuity_kernel import chain_prediction
+    from macif.continuity import _prediction_args
 
     z = 0.9 + 0.035 * np.arange(10)
     circles = np.c_[np.zeros(10), 0.01 * (z - 0.9), 0.2 - 0.2 * (z - 0.9)]  # steep, as noise
-    level = _Chain(z, circles, MacifParams()).predict(2.0)
-    free = _Chain(z, circles, MacifParams(max_radius_slope=None)).predict(2.0)  # radius floor 1e-6
+
+    def predict(at, params):
+        return chain_prediction(z, circles, len(z), at, *_prediction_args(params))
+
+    level = predict(2.0, MacifParams())
+    free = predict(2.0, MacifParams(max_radius_slope=None))  # radius floor 1e-6
     assert level[2] == pytest.approx(np.median(circles[:, 2]))
-    assert _Chain(z, circles, MacifParams(max_radius_slope=None)).predict(1.5)[2] == pytest.approx(
-        0.2 - 0.2 * (1.5 - 0.9)
-    )
+    assert free[2] == 1e-6
+    assert predict(1.5, MacifParams(max_radius_slope=None))[2] == pytest.approx(0.2 - 0.2 * (1.5 - 0.9))
     assert level[1] == pytest.approx(free[1]) == pytest.approx(0.01 * (2.0 - 0.9))
+    # only the circles within prediction_span_m of the last one give the slope
+    bent = circles.copy()
+    bent[:3, 1] += 0.5
+    short = MacifParams(window=5, prediction_span_m=0.035 * 6.5)
+    wide = MacifParams(window=5)
+
+    def predict_bent(at, params):
+        return chain_prediction(z, bent, len(z), at, *_prediction_args(params))
+
+    assert predict_bent(2.0, short) == pytest.approx(predict(2.0, short))
+    assert predict_bent(2.0, wide)[1] < predict(2.0, wide)[1] - 0.01  # the bend pulls it down
     with pytest.raises(InvalidInputError, match="max_radius_slope"):
         MacifParams(max_radius_slope=-0.1)

@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from ._jit import JIT, atan2_bounded, disc_iou_compiled, hyper_points, near_sector_edge, shell_sort
+from .fit._quality_kernel import quality_values
 
 #: Angular sectors of the balanced band (4.5 degrees each).
 BAND_SECTORS = 80
@@ -125,3 +126,131 @@ def refine_circle(
             if moved < SETTLED_M:
                 break
     return a, b, r
+
+
+#: Section status codes of :func:`accept_sections` (the names of macif.continuity.STATUSES).
+ACCEPTED = 1
+
+
+@njit(**JIT)
+def chain_prediction(
+    chain_z, chain_c, n, z, window, span_m, max_radius_slope
+):  # pragma: no cover - compiled
+    """Centre and radius at height ``z`` from the first ``n`` circles ``chain_c`` (x, y, r) at
+    heights ``chain_z`` of a reference chain: the median of the last ``window`` circles plus the
+    least-squares slope over the circles within ``span_m`` of the last one (the radius slope
+    bounded by ``max_radius_slope``; NaN: unbounded), taken at ``z``. Sums in written order."""
+    z_last = chain_z[n - 1]
+    n_span = 0
+    z_sum = 0.0
+    z_min = np.inf
+    z_max = -np.inf
+    c_sum = np.zeros(3)
+    for i in range(n):
+        if abs(chain_z[i] - z_last) <= span_m:
+            n_span += 1
+            z_sum += chain_z[i]
+            z_min = min(z_min, chain_z[i])
+            z_max = max(z_max, chain_z[i])
+            for m in range(3):
+                c_sum[m] += chain_c[i, m]
+    slope = np.zeros(3)
+    if n_span >= 2 and z_max > z_min:
+        z_mean = z_sum / n_span
+        dzz = 0.0
+        dzc = np.zeros(3)
+        for i in range(n):
+            if abs(chain_z[i] - z_last) <= span_m:
+                dz = chain_z[i] - z_mean
+                dzz += dz * dz
+                for m in range(3):
+                    dzc[m] += dz * (chain_c[i, m] - c_sum[m] / n_span)
+        for m in range(3):
+            slope[m] = dzc[m] / dzz
+        if not math.isnan(max_radius_slope):
+            slope[2] = min(max(slope[2], -max_radius_slope), max_radius_slope)
+    start = max(0, n - window)
+    k = n - start
+    recent = np.empty(k)
+    z_recent = 0.0
+    for i in range(start, n):
+        z_recent += chain_z[i]
+    out = np.empty(3)
+    for m in range(3):
+        recent[:] = chain_c[start:n, m]
+        recent.sort()
+        median = (recent[(k - 1) // 2] + recent[k // 2]) / 2
+        out[m] = median + slope[m] * (z - z_recent / k)
+    return out[0], out[1], max(out[2], 1e-6)
+
+
+@njit(**JIT)
+def accept_sections(
+    x, y, starts, z, init, valid, empty, j, step, run, max_carried,
+    chain_z, chain_c, n_chain, window, span_m, max_radius_slope,
+    refine, band_m, rounds, min_points, min_iou,
+    by_prediction, taper, coverage, iou_threshold, radius_tolerance, radius_tolerance_m,
+    min_arc_coverage, quality_args,
+    out, status, iou_ref, quality, has_quality, predicted,
+):  # pragma: no cover - compiled
+    """MACiF's propagation (:func:`macif.continuity.correct_sections`) from section ``j`` in
+    direction ``step`` while each section's (refined) initial circle is accepted: it agrees
+    with the chain's prediction (or its last circle) and passes the guards. Fills ``out``,
+    ``status`` (:data:`ACCEPTED`), ``iou_ref``, ``quality``/``has_quality`` (sector occupancy,
+    inner points, arc coverage of the coverage guard) and grows the chain.
+
+    Section ``i``'s points are ``x, y[starts[i]:starts[i + 1]]``. Stops at the first section
+    that needs the Monte Carlo search, with its prediction in ``predicted``, or at the end of
+    the stem or the carried run. Returns ``(j, n_chain, run)``: the section reached, the
+    chain's length and the carried run (0 after an accepted section).
+    """
+    n = len(z)
+    while 0 <= j < n and run < max_carried:
+        if empty[j]:
+            j += step
+            continue
+        la = chain_c[n_chain - 1, 0]
+        lb = chain_c[n_chain - 1, 1]
+        lr = chain_c[n_chain - 1, 2]
+        pa, pb, pr = chain_prediction(chain_z, chain_c, n_chain, z[j], window, span_m,
+                                      max_radius_slope)  # fmt: skip
+        predicted[0] = pa
+        predicted[1] = pb
+        predicted[2] = pr
+        if not valid[j]:
+            return j, n_chain, run
+        xs = x[starts[j] : starts[j + 1]]
+        ys = y[starts[j] : starts[j + 1]]
+        a, b, r = init[j, 0], init[j, 1], init[j, 2]
+        if refine:
+            a, b, r = refine_circle(xs, ys, a, b, r, band_m, rounds, min_points, min_iou)
+        iou_ref[j] = disc_iou_compiled(la, lb, lr, a, b, r)
+        iou = disc_iou_compiled(pa, pb, pr, a, b, r) if by_prediction else iou_ref[j]
+        if not iou >= iou_threshold:
+            return j, n_chain, run
+        if taper and abs(r - pr) > max(radius_tolerance * pr, radius_tolerance_m):
+            return j, n_chain, run
+        if coverage:
+            occupancy, inner, arc = quality_values(
+                xs, ys, a, b, r, int(quality_args[0]), quality_args[1], quality_args[2],
+                quality_args[3], quality_args[4], int(quality_args[5]), int(quality_args[6]),
+                int(quality_args[7]),
+            )  # fmt: skip
+            if not arc >= min_arc_coverage:
+                return j, n_chain, run
+            quality[j, 0] = occupancy
+            quality[j, 1] = inner
+            quality[j, 2] = arc
+            has_quality[j] = True
+        out[j, 0] = a
+        out[j, 1] = b
+        out[j, 2] = r
+        status[j] = ACCEPTED
+        chain_z[n_chain] = z[j]
+        chain_c[n_chain, 0] = a
+        chain_c[n_chain, 1] = b
+        chain_c[n_chain, 2] = r
+        n_chain += 1
+        run = 0
+        j += step
+    return j, n_chain, run

@@ -49,7 +49,7 @@ from ._validation import check_choice, check_in_range, check_number, check_posit
 from .errors import InvalidInputError
 from .fit import CircleFit
 from .fit.hyper_rlts import hyper_rlts_runs
-from .fit.quality import section_quality
+from .fit.quality import quality_settings, section_quality
 from .robust import robust_z
 
 logger = logging.getLogger(__name__)
@@ -447,52 +447,32 @@ def repair_reference(
 
 
 class _Chain:
-    """The growing reference chain of one propagation direction; gives predictions."""
+    """The growing reference chain of one propagation direction: heights and circles, in
+    arrays the compiled propagation (:func:`macif._continuity_kernel.accept_sections`) grows
+    in place; room for every section of the stem."""
 
-    def __init__(self, z: FloatArray, circles: FloatArray, params: MacifParams) -> None:
+    def __init__(self, n_sections: int, z: FloatArray, circles: FloatArray) -> None:
+        self.z = np.empty(n_sections + len(z))
+        self.circles = np.empty((n_sections + len(z), 3))
         self.n = len(z)
-        self._z = np.empty(self.n + 64)  # grown by doubling
-        self._c = np.empty((self.n + 64, 3))
-        self._z[: self.n] = z
-        self._c[: self.n] = circles
-        self.params = params
+        self.z[: self.n] = z
+        self.circles[: self.n] = circles
 
     @property
     def last(self) -> tuple[float, float, float]:
-        a, b, r = self._c[self.n - 1]
+        a, b, r = self.circles[self.n - 1]
         return float(a), float(b), float(r)
 
     def append(self, z: float, circle: tuple[float, float, float]) -> None:
-        if self.n == len(self._z):
-            self._z = np.resize(self._z, 2 * self.n)
-            self._c = np.resize(self._c, (2 * self.n, 3))
-        self._z[self.n] = z
-        self._c[self.n] = circle
+        self.z[self.n] = z
+        self.circles[self.n] = circle
         self.n += 1
 
-    def predict(self, z: float) -> tuple[float, float, float]:
-        """Centre and radius at height ``z``: the median of the last ``window`` circles plus the
-        least-squares slope over the last ``prediction_span_m`` (the radius slope bounded by
-        ``max_radius_slope``)."""
-        zs = self._z[: self.n]
-        cs = self._c[: self.n]
-        recent = slice(max(0, self.n - self.params.window), self.n)
-        span = np.abs(zs - zs[-1]) <= self.params.prediction_span_m
-        z_span, c_span = zs[span], cs[span]
-        slope = np.zeros(3)
-        n_span = len(z_span)
-        if n_span >= 2 and z_span.max() > z_span.min():  # as _line, for the three columns at once
-            # the means as numpy's mean computes them (sum / count), without its overhead
-            dz = z_span - np.add.reduce(z_span) / n_span
-            slope = dz @ (c_span - np.add.reduce(c_span, axis=0) / n_span) / (dz @ dz)
-            if self.params.max_radius_slope is not None:
-                bound = self.params.max_radius_slope
-                slope[2] = min(max(slope[2], -bound), bound)
-        last = np.sort(cs[recent], axis=0)
-        k = len(last)
-        median = (last[(k - 1) // 2] + last[k // 2]) / 2  # np.median's values, without its overhead
-        out = median + slope * (z - float(zs[recent].sum()) / k)
-        return float(out[0]), float(out[1]), max(float(out[2]), 1e-6)
+
+def _prediction_args(params: MacifParams) -> tuple[int, float, float]:
+    """``window, span_m, max_radius_slope`` (NaN: unbounded) of the compiled prediction."""
+    bound = params.max_radius_slope
+    return int(params.window), float(params.prediction_span_m), math.nan if bound is None else float(bound)
 
 
 def _iou(c1: Sequence[float], c2: Sequence[float]) -> float:
@@ -594,6 +574,84 @@ def _refine(
     return float(a), float(b), float(r)
 
 
+def _propagate(
+    sections_xy: Sequence[FloatArray],
+    z_m: FloatArray,
+    init: FloatArray,
+    valid: np.ndarray,
+    empty: np.ndarray,
+    ref: tuple[int, ...],
+    repaired: FloatArray,
+    out: FloatArray,
+    iou_ref: FloatArray,
+    quality: list[dict[str, float] | None],
+    status: np.ndarray,
+    rngs: Sequence[np.random.Generator],
+    params: MacifParams,
+) -> np.ndarray:
+    """MACiF's propagation up and down the stem from the reference group, filling ``out``,
+    ``iou_ref``, ``quality`` and the statuses of the corrected and carried sections in place;
+    returns the mask of the accepted sections.
+
+    Each section's (refined) initial circle is accepted when it agrees with the chain's
+    prediction (IoU) and passes the guards, in compiled form
+    (:func:`macif._continuity_kernel.accept_sections`); the others get the Monte Carlo search
+    here (:func:`_monte_carlo`), else carry the prediction (or the last circle).
+    """
+    from ._continuity_kernel import ACCEPTED, accept_sections
+
+    n = len(z_m)
+    starts = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum([len(xy) for xy in sections_xy], out=starts[1:])
+    packed = np.concatenate([np.asarray(xy, dtype=np.float64).reshape(-1, 2) for xy in sections_xy])
+    x, y = np.ascontiguousarray(packed[:, 0]), np.ascontiguousarray(packed[:, 1])
+    codes = np.zeros(n, dtype=np.int64)
+    known = np.full((n, 3), np.nan)
+    has_known = np.zeros(n, dtype=bool)
+    predicted = np.empty(3)
+    guards = params.guards
+    quality_args = np.array(quality_settings(), dtype=np.float64)  # the coverage guard's
+    settings = (
+        *_prediction_args(params),
+        bool(params.refine), float(params.refine_band_m), int(params.refine_rounds),
+        int(params.min_points), float(params.refine_min_iou),
+        "prediction" in guards, "taper" in guards, "coverage" in guards,
+        float(params.iou_threshold), float(params.radius_tolerance),
+        float(params.radius_tolerance_m), float(params.min_arc_coverage), quality_args,
+    )  # fmt: skip
+    for direction in (1, -1):
+        chain = _Chain(n, z_m[np.array(ref)][::direction], repaired[::direction])
+        j = (ref[-1] + 1) if direction == 1 else (ref[0] - 1)
+        run = 0
+        while True:
+            j, chain.n, run = accept_sections(
+                x, y, starts, z_m, init, valid, empty, j, direction, run, int(params.max_carried),
+                chain.z, chain.circles, chain.n, *settings,
+                out, codes, iou_ref, known, has_known, predicted,
+            )  # fmt: skip
+            if not (0 <= j < n and run < params.max_carried):
+                break
+            # section j needs the Monte Carlo search: its initial circle was not accepted
+            last = chain.last
+            guess = (float(predicted[0]), float(predicted[1]), float(predicted[2]))
+            found = _monte_carlo(sections_xy[j], last, guess, rngs[j], params)
+            circle, quality[j] = found if found is not None else (None, None)
+            if circle is None:
+                out[j] = guess if "prediction" in guards else last
+                status[j] = "carried"
+                run += 1
+            else:
+                status[j] = "corrected"
+                run = 0
+                out[j] = circle
+                chain.append(float(z_m[j]), circle)
+            j += direction
+    for j in np.flatnonzero(has_known):
+        occupancy, inner, arc = known[j].tolist()
+        quality[j] = {"sector_occupancy_pct": occupancy, "inner_points": inner, "arc_coverage": arc}
+    return codes == ACCEPTED
+
+
 def correct_sections(
     sections_xy: Sequence[FloatArray],
     z_m: FloatArray,
@@ -654,40 +712,9 @@ def correct_sections(
     out[ref_idx] = repaired
     status[ref_idx] = np.where(changed, "corrected", "reference")
     quality: list[dict[str, float] | None] = [None] * n
-    for direction in (1, -1):
-        chain = _Chain(z_m[ref_idx][::direction], repaired[::direction], params)
-        j = (ref[-1] + 1) if direction == 1 else (ref[0] - 1)
-        run = 0
-        while 0 <= j < n and run < params.max_carried:
-            if not empty[j]:
-                last = chain.last
-                predicted = chain.predict(float(z_m[j]))
-                xy = sections_xy[j]
-                circle: tuple[float, float, float] | None = None
-                if valid[j]:
-                    c = (float(init[j, 0]), float(init[j, 1]), float(init[j, 2]))
-                    if params.refine:
-                        c = _refine(xy, c, params)
-                    iou_ref[j] = _iou(last, c)
-                    iou = _iou(predicted, c) if "prediction" in params.guards else iou_ref[j]
-                    if iou >= params.iou_threshold:
-                        passed, quality[j] = _plausible(xy, c, predicted, params)
-                        if passed:
-                            circle = c
-                            status[j] = "accepted"
-                if circle is None:
-                    found = _monte_carlo(xy, last, predicted, rngs[j], params)
-                    circle, quality[j] = found if found is not None else (None, None)
-                    status[j] = "corrected"
-                if circle is None:
-                    out[j] = predicted if "prediction" in params.guards else last
-                    status[j] = "carried"
-                    run += 1
-                else:
-                    run = 0
-                    out[j] = circle
-                    chain.append(float(z_m[j]), circle)
-            j += direction
+    accepted = _propagate(sections_xy, z_m, init, valid, empty, ref, repaired, out, iou_ref,
+                          quality, status, rngs, params)  # fmt: skip
+    status[accepted] = "accepted"
     return Correction(out[:, 0], out[:, 1], out[:, 2], status, iou_ref, ref, tuple(quality))
 
 

@@ -24,6 +24,10 @@ import numpy.typing as npt
 from .._typing import FloatArray
 from .._validation import check_xy
 
+#: 3DFin 0.6.0's occupancy check: ``number_sectors``, ``circle_width`` (m), ``diameter_proportion``.
+OCCUPANCY_SECTORS = 16
+RING_HALF_WIDTH_M = 0.02
+INNER_FRACTION = 0.5
 #: FSCT's circumferential completeness index: 80 sectors of 4.5 degrees ...
 CCI_SECTORS = 80
 #: Sparse sections use fewer, wider sectors: one per this many band points, at least 8.
@@ -39,9 +43,9 @@ def section_quality(
     y_m: float,
     radius_m: float,
     *,
-    n_sectors: int = 16,
-    width_m: float = 0.02,
-    times_r: float = 0.5,
+    n_sectors: int = OCCUPANCY_SECTORS,
+    width_m: float = RING_HALF_WIDTH_M,
+    times_r: float = INNER_FRACTION,
 ) -> dict[str, float]:
     """Coverage and inner-point values of the circle ``(x_m, y_m, radius_m)`` over points ``xy``.
 
@@ -88,15 +92,23 @@ def section_quality(
     )
 
 
+def quality_settings() -> tuple[float, ...]:
+    """The settings of :func:`section_quality`'s defaults in the order of the compiled
+    :func:`macif.fit._quality_kernel.quality_values` after the circle, as floats (for a kernel
+    that calls it)."""
+    return (OCCUPANCY_SECTORS, RING_HALF_WIDTH_M, INNER_FRACTION, *CCI_BAND, CCI_POINTS_PER_SECTOR,
+            CCI_MIN_SECTORS, CCI_SECTORS)  # fmt: skip
+
+
 def checked_section_quality(
     pts: FloatArray,
     x_m: float,
     y_m: float,
     radius_m: float,
     *,
-    n_sectors: int = 16,
-    width_m: float = 0.02,
-    times_r: float = 0.5,
+    n_sectors: int = OCCUPANCY_SECTORS,
+    width_m: float = RING_HALF_WIDTH_M,
+    times_r: float = INNER_FRACTION,
 ) -> dict[str, float]:
     """:func:`section_quality` of points macif already checked: a float64 array of shape
     ``(n_points, 2)``, finite, metres (e.g. a section's points inside a stem fit), not
