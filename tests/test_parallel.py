@@ -251,3 +251,21 @@ def test_an_unreachable_scheduler_is_one_error_before_any_work(small_plot, tmp_p
     ):
         run_batch([small_plot], tmp_path / "out", scheduler=address)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_callers_warm_up_runs_in_start_in_the_calling_thread():
+    """Before start returns, on the caller's own thread (not beside its work); a Ctrl-C there
+    ends the workers just launched."""
+    import threading
+
+    seen = []
+    with ProcessMap(2, caller_works=True, caller_warm_up=lambda: seen.append(threading.get_ident())):
+        assert seen == [threading.get_ident()]
+
+    def interrupted_warm_up():
+        raise KeyboardInterrupt
+
+    mapper = ProcessMap(2, caller_works=True, caller_warm_up=interrupted_warm_up)
+    with pytest.raises(KeyboardInterrupt):
+        mapper.start()
+    assert mapper._pool is None

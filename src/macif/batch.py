@@ -333,8 +333,8 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
 def warm_up_plot(config: PlotConfig) -> None:
     """:func:`warm_up_worker`, and the compiled kernels of the plot's own stages (the stem
     detection's verticality, the trees' nearest axis): what the process that runs a plot
-    loads, in a thread while it reads the cloud, and what the first run after installing
-    compiles up front."""
+    loads while its workers start, before it reads the cloud, and what the first run after
+    installing compiles up front."""
     warm_up_worker(config)
     load_detection_kernel()
     load_tree_kernel()

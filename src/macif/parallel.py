@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from typing import Any
 
+from ._interrupts import interrupted
 from .errors import InvalidInputError, MissingDependencyError
 
 logger = logging.getLogger(__name__)
@@ -70,10 +71,11 @@ class ProcessMap:
     ``caller_works``, the calling process is one of the ``workers``: the pool has one process
     fewer, and during a map the caller takes back the smallest tasks no worker has started and
     runs them itself (it would only wait otherwise); it then also runs ``caller_warm_up``
-    (default ``warm_up``), in a thread started by :meth:`start`, so its own first task does not
-    pay for the imports and kernels either (the thread shares the cores with the caller's work
-    before the map, e.g. reading the cloud; on a 30 m TLS plot the plot's total was 0.2-0.4 s
-    shorter with it, in alternating runs). Starts nest: the last matching
+    (default ``warm_up``) in :meth:`start`, once the workers are launched, so its own first task
+    does not pay for the imports and kernels either. It runs there, before the caller's own
+    work, and not in a thread beside it: a thread shared the interpreter lock with the caller's
+    reading and ground filter, and a 30 m TLS plot's run took 0.23-0.26 s longer and 0.6 s more
+    CPU that way (alternating runs, 10 each, twice). Starts nest: the last matching
     :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
     closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
     its own.
@@ -105,7 +107,6 @@ class ProcessMap:
         self.worker_peak_memory_mb: float | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._starts = 0
-        self._caller_warm_up: threading.Thread | None = None
 
     def start(self) -> None:
         """Launch the worker processes, unless started already (no-op with one worker)."""
@@ -113,13 +114,11 @@ class ProcessMap:
         if self._pool is None and self.workers > 1:
             self._pool = self._new_pool()
             if self.caller_works and self.caller_warm_up is not None:
-                self._caller_warm_up = threading.Thread(
-                    target=_warm_up_quietly,
-                    args=(self.caller_warm_up,),
-                    name="macif-warm-up",
-                    daemon=True,
-                )
-                self._caller_warm_up.start()
+                try:
+                    _warm_up_quietly(self.caller_warm_up)
+                except BaseException:  # a Ctrl-C: no worker outlives it
+                    self.terminate()
+                    raise
 
     def close(self) -> None:
         """End one :meth:`start`; the last shuts the workers down (waiting for their work)."""
@@ -203,9 +202,6 @@ class ProcessMap:
         # last worker does not start a big tree when the others are done
         order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
         futures = {pool.submit(_with_peak_memory, function, *tasks[i]): i for i in order}
-        if self._caller_warm_up is not None:
-            self._caller_warm_up.join()
-            self._caller_warm_up = None
         here = self._work_here(function, tasks, futures, results) if self.caller_works else 0
         for done, future in enumerate(as_completed(futures), here + 1):
             results[futures[future]], memory_mb = future.result()
@@ -238,10 +234,13 @@ class ProcessMap:
 
 def _warm_up_quietly(warm_up: Callable[[], None]) -> None:
     """Run ``warm_up``; a failure is logged, not raised (the work it prepares for then pays for
-    its imports itself, or reports the real error)."""
+    its imports itself, or reports the real error). A Ctrl-C raises, also when numba turned it
+    into a ``SystemError``."""
     try:
         warm_up()
     except Exception as exc:
+        if interrupted():
+            raise KeyboardInterrupt from exc
         logger.warning("warm-up failed: %s: %s", type(exc).__name__, exc)
 
 
