@@ -571,7 +571,7 @@ def acceptance(runs: list[dict], workers: int) -> list[dict]:
                 time_check,
                 tls["seconds"] <= MAX_TIME_SHARE * peer["seconds"],
                 f"macif {tls['seconds']:.1f} s vs 3DFin {peer['seconds']:.1f} s "
-                f"(ratio {tls['seconds'] / peer['seconds']:.2f}; medians of {n} rounds taking turns)",
+                f"(ratio {tls['seconds'] / peer['seconds']:.3f}; medians of {n} rounds taking turns)",
             )
             add(
                 memory_check,
