@@ -128,7 +128,7 @@ def refine_circle(
     return a, b, r
 
 
-#: Section status codes of :func:`accept_sections` (the names of macif.continuity.STATUSES).
+#: The code :func:`accept_sections` writes into ``status`` for an accepted section (else 0).
 ACCEPTED = 1
 
 
@@ -190,14 +190,15 @@ def accept_sections(
     chain_z, chain_c, n_chain, window, span_m, max_radius_slope,
     refine, band_m, rounds, min_points, min_iou,
     by_prediction, taper, coverage, iou_threshold, radius_tolerance, radius_tolerance_m,
-    min_arc_coverage, quality_args,
+    min_arc_coverage, n_sectors, width_m, times_r, band_lo, band_hi, per_sector, min_cci, max_cci,
     out, status, iou_ref, quality, has_quality, predicted,
 ):  # pragma: no cover - compiled
     """MACiF's propagation (:func:`macif.continuity.correct_sections`) from section ``j`` in
     direction ``step`` while each section's (refined) initial circle is accepted: it agrees
     with the chain's prediction (or its last circle) and passes the guards. Fills ``out``,
     ``status`` (:data:`ACCEPTED`), ``iou_ref``, ``quality``/``has_quality`` (sector occupancy,
-    inner points, arc coverage of the coverage guard) and grows the chain.
+    inner points, arc coverage of the coverage guard, whose settings ``n_sectors`` to ``max_cci``
+    are those of :func:`macif.fit._quality_kernel.quality_values`) and grows the chain.
 
     Section ``i``'s points are ``x, y[starts[i]:starts[i + 1]]``. Stops at the first section
     that needs the Monte Carlo search, with its prediction in ``predicted``, or at the end of
@@ -232,9 +233,8 @@ def accept_sections(
             return j, n_chain, run
         if coverage:
             occupancy, inner, arc = quality_values(
-                xs, ys, a, b, r, int(quality_args[0]), quality_args[1], quality_args[2],
-                quality_args[3], quality_args[4], int(quality_args[5]), int(quality_args[6]),
-                int(quality_args[7]),
+                xs, ys, a, b, r, n_sectors, width_m, times_r, band_lo, band_hi, per_sector,
+                min_cci, max_cci,
             )  # fmt: skip
             if not arc >= min_arc_coverage:
                 return j, n_chain, run

@@ -5,11 +5,11 @@ this module imports no kernel and no module that calls one, so no import cycle c
 it. The plain-float formulas of :mod:`macif._scalar` are compiled here once for all kernels.
 
 ``cache=True`` keeps the machine code in ``__pycache__`` (or numba's user cache directory), so
-only the first call on a machine compiles (the cache of a kernel is keyed on its own file: after
-editing a helper here, delete the ``__pycache__/*.nbi`` and ``*.nbc`` files of the kernels that
-call it, or a stale one may still call the old helper); ``error_model="numpy"`` gives IEEE results (inf, NaN)
+only the first call on a machine compiles; ``error_model="numpy"`` gives IEEE results (inf, NaN)
 instead of ``ZeroDivisionError``, as the numpy code does; ``nogil`` lets threads run kernels in
-parallel. Imported on first use of a kernel, so ``import macif`` does not load numba.
+parallel. A kernel's cache is keyed on its own file only: after editing a helper here, delete the
+``__pycache__/*.nbi`` and ``*.nbc`` files of the kernels that call it, or a stale one may still
+call the old helper. Imported on first use of a kernel, so ``import macif`` does not load numba.
 """
 
 from __future__ import annotations

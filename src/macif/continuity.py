@@ -610,14 +610,13 @@ def _propagate(
     has_known = np.zeros(n, dtype=bool)
     predicted = np.empty(3)
     guards = params.guards
-    quality_args = np.array(quality_settings(), dtype=np.float64)  # the coverage guard's
     settings = (
         *_prediction_args(params),
         bool(params.refine), float(params.refine_band_m), int(params.refine_rounds),
         int(params.min_points), float(params.refine_min_iou),
         "prediction" in guards, "taper" in guards, "coverage" in guards,
         float(params.iou_threshold), float(params.radius_tolerance),
-        float(params.radius_tolerance_m), float(params.min_arc_coverage), quality_args,
+        float(params.radius_tolerance_m), float(params.min_arc_coverage), *quality_settings(),
     )  # fmt: skip
     for direction in (1, -1):
         chain = _Chain(n, z_m[np.array(ref)][::direction], repaired[::direction])

@@ -94,8 +94,8 @@ def section_quality(
 
 def quality_settings() -> tuple[float, ...]:
     """The settings of :func:`section_quality`'s defaults in the order of the compiled
-    :func:`macif.fit._quality_kernel.quality_values` after the circle, as floats (for a kernel
-    that calls it)."""
+    :func:`macif.fit._quality_kernel.quality_values` after the circle (for a kernel that calls
+    it)."""
     return (OCCUPANCY_SECTORS, RING_HALF_WIDTH_M, INNER_FRACTION, *CCI_BAND, CCI_POINTS_PER_SECTOR,
             CCI_MIN_SECTORS, CCI_SECTORS)  # fmt: skip
 
