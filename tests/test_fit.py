@@ -600,3 +600,15 @@ def test_section_quality_equals_a_numpy_reference():
         }
         assert section_quality(xy, a, b, r) == pytest.approx(expected, abs=1e-12)
 
+
+
+def test_a_circle_fit_pickles_with_its_quality():
+    """Fits travel to and from worker processes (multiprocessing, joblib, Dask)."""
+    import pickle
+
+    xy = np.random.default_rng(0).normal(size=(60, 2))
+    fit = fit_circle(xy, "hyper_rlts", seed=0)
+    back = pickle.loads(pickle.dumps(fit))
+    assert back == fit and dict(back.quality) == dict(fit.quality) and back.quality["mse_m2"] > 0
+    failed = pickle.loads(pickle.dumps(fit_circle(xy[:2], "lsq")))
+    assert not failed and failed.message

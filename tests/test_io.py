@@ -515,3 +515,24 @@ def test_real_treescope_slices_match_header_and_reference():
         cloud = read_cloud(path)
         assert len(cloud) == n_header == int(row["n_points"]), row["file"]
         assert 1.0 < np.median(cloud.xyz[:, 2]) < 1.6
+
+
+def test_a_cloud_pickles_with_its_attributes_crs_and_header(tmp_path):
+    """A PointCloud travels to worker processes (multiprocessing, joblib, Dask) whole."""
+    import pickle
+
+    cloud = PointCloud.from_xyz(np.c_[500000 + np.arange(5.0), 4500000 + np.arange(5.0), np.arange(5.0)],
+                                attributes={"intensity": np.arange(5, dtype=np.uint16)},
+                                crs_wkt="EPSG:32633 as WKT", source="plot.laz")  # fmt: skip
+    back = pickle.loads(pickle.dumps(cloud))
+    np.testing.assert_array_equal(back.xyz, cloud.xyz)
+    np.testing.assert_array_equal(back.offset, cloud.offset)
+    np.testing.assert_array_equal(back.attributes["intensity"], cloud.attributes["intensity"])
+    assert back.attributes["intensity"].dtype == np.uint16
+    assert (back.crs_wkt, back.source) == (cloud.crs_wkt, cloud.source)
+    assert not back.xyz.flags.writeable
+    macif.write_cloud(cloud, tmp_path / "plot.laz")
+    read = macif.read_cloud(tmp_path / "plot.laz")
+    header = pickle.loads(pickle.dumps(read)).las_header
+    assert header.point_format.id == read.las_header.point_format.id
+    np.testing.assert_array_equal(header.scales, read.las_header.scales)

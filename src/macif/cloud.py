@@ -89,6 +89,12 @@ class PointCloud:
             attrs[name] = arr
         object.__setattr__(self, "attributes", MappingProxyType(attrs))
 
+    def __reduce__(self) -> tuple[type[PointCloud], tuple[Any, ...]]:
+        """Pickled with its attributes as a plain dict (a mappingproxy does not pickle), so a
+        cloud travels to worker processes (multiprocessing, joblib, Dask)."""
+        return (type(self), (self.xyz, self.offset, dict(self.attributes), self.scale,
+                             self.crs_wkt, self.source, self.las_header))  # fmt: skip
+
     @classmethod
     def from_xyz(cls, xyz: npt.ArrayLike, **kwargs: Any) -> PointCloud:
         """A cloud from file-frame coordinates: x and y are shifted to a local origin."""

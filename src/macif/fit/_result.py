@@ -60,6 +60,12 @@ class CircleFit:
     def __bool__(self) -> bool:
         return self.success
 
+    def __reduce__(self) -> tuple[type[CircleFit], tuple[Any, ...]]:
+        """Pickled with its quality as a plain dict (a mappingproxy does not pickle), so fits
+        travel to and from worker processes (multiprocessing, joblib, Dask)."""
+        return (type(self), (self.x_m, self.y_m, self.radius_m, self.rmse_m, self.n_points,
+                             self.method, self.success, self.message, dict(self.quality)))  # fmt: skip
+
     @property
     def center(self) -> FloatArray:
         """Centre as an array of shape (2,), metres."""
