@@ -13,7 +13,8 @@ import macif
 from macif import simulate
 from macif.outputs import write_outputs
 from macif.pipeline import TREE_COLUMNS
-from macif.stem import dbh_interval, fit_stem
+from macif.simulate import paper_datasets
+from macif.stem import DBH_GOOD_MAX_HALF_WIDTH, dbh_interval, fit_stem, interval_grade
 
 
 @pytest.fixture(scope="module")
@@ -90,3 +91,21 @@ def test_bounds_of_many_stems_at_once_are_each_stems_interval(stem):
     for r, lo, hi in zip(results, low, high):
         assert (lo, hi) == pytest.approx(dbh_interval(r.sections, 1.3, r.dbh_m, r.dbh_status))
         assert (lo, hi) == pytest.approx((r.dbh_ci_low_m, r.dbh_ci_high_m))
+
+
+def test_interval_grade_demotes_only_good_dbhs_with_a_wide_interval():
+    assert interval_grade("good", 0.30, (0.28, 0.32)) == "good"
+    assert interval_grade("good", 0.30, (0.30 - 0.031, 0.30 + 0.031)) == "wide_interval"
+    assert interval_grade("one_sided", 0.30, (0.2, 0.4)) == "one_sided"
+    assert interval_grade("none", math.nan, (math.nan, math.nan)) == "none"
+
+
+def test_a_sparse_uav_stem_is_not_graded_good(stem):
+    # paper_datasets seed 0, uav stem 17: sparse sections near breast height, interpolated DBH
+    # 27.6 cm for a true 30.8 cm, interval about 15.7-39.4 cm; it was graded "good"
+    sparse = paper_datasets(n_stems=17, seed=0, kinds=["uav"])["uav"][16]
+    res = fit_stem(sparse.xyz, seed=0)
+    reach = max(res.dbh_m - res.dbh_ci_low_m, res.dbh_ci_high_m - res.dbh_m)
+    assert res.dbh_status != "failed" and reach > DBH_GOOD_MAX_HALF_WIDTH * res.dbh_m
+    assert res.dbh_quality == "wide_interval"
+    assert fit_stem(stem.xyz, seed=0).dbh_quality == "good"  # a tight interval stays good

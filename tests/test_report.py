@@ -231,6 +231,17 @@ def test_doubtful_trees_gives_each_reason_and_leaves_good_trees_out():
     assert "short" in found[6][0] and "modelled" in found[7][0]
 
 
+def test_a_wide_interval_grade_is_given_once_with_its_interval():
+    trees = _trees(tree_id=[1, 2], dbh_m=[0.3, 0.1], dbh_quality=["wide_interval"] * 2,
+                   dbh_ci_low_m=[0.25, 0.088], dbh_ci_high_m=[0.35, 0.112])  # fmt: skip
+    found = dict(doubtful_trees(trees))
+    assert found[1] == [
+        "DBH quality wide_interval (95 % interval 25.0-35.0 cm, more than 10 % of the DBH on "
+        "either side)"
+    ]
+    assert found[2][0].startswith("DBH quality wide_interval (95 % interval 8.8-11.2 cm")
+
+
 def test_the_map_draws_a_polygon_plot_and_greys_the_trees_outside():
     square = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
     plot = PlotArea(area_ha=0.01, area_source="boundary plot.gpkg", boundary_m=square)

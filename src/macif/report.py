@@ -67,8 +67,9 @@ def doubtful_trees(
     """The trees a forester should look at, with the reasons.
 
     A tree is doubtful when its DBH failed (with the fit's message, and the diameter the stand
-    counts it with when ``imputed`` has it), its ``dbh_quality`` is not ``"good"``, its DBH's
-    95 % interval is wider than :data:`DOUBTFUL_CI_WIDTH_M`, its DBH was interpolated from the
+    counts it with when ``imputed`` has it), its ``dbh_quality`` is not ``"good"`` (a
+    ``"wide_interval"`` one is given with its interval), its DBH's 95 % interval is wider than
+    :data:`DOUBTFUL_CI_WIDTH_M`, its DBH was interpolated from the
     sections around breast height, or its height is ``"short"`` (a lower bound) or
     ``"modelled"`` (from the Näslund curve).
 
@@ -95,12 +96,16 @@ def doubtful_trees(
         elif row.get("dbh_status") == "interpolated":
             reasons.append("DBH interpolated from the sections around breast height")
         quality = row.get("dbh_quality")
-        if quality not in ("good", None) and row.get("dbh_status") != "failed":
+        low, high = row.get("dbh_ci_low_m"), row.get("dbh_ci_high_m")
+        interval = f"{100 * low:.1f}-{100 * high:.1f} cm" if low is not None and high is not None else ""
+        if quality == "wide_interval":
+            reasons.append(f"DBH quality wide_interval (95 % interval {interval}, more than "
+                           "10 % of the DBH on either side)")  # fmt: skip
+        elif quality not in ("good", None) and row.get("dbh_status") != "failed":
             note = _QUALITY_NOTES.get(str(quality))
             reasons.append(f"DBH quality {quality}" + (f" ({note})" if note else ""))
-        low, high = row.get("dbh_ci_low_m"), row.get("dbh_ci_high_m")
-        if low is not None and high is not None and high - low > DOUBTFUL_CI_WIDTH_M:
-            reasons.append(f"wide DBH interval: {100 * low:.1f}-{100 * high:.1f} cm")
+        if quality != "wide_interval" and interval and high - low > DOUBTFUL_CI_WIDTH_M:
+            reasons.append(f"wide DBH interval: {interval}")
         if row.get("height_status") == "short":
             reasons.append("height probably short (top not seen or at the cloud's edge)")
         elif row.get("height_status") == "modelled":

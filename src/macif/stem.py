@@ -252,8 +252,10 @@ class StemResult:
         and DBH comes from good sections within 0.5 m (``DBH_INTERP_MAX_M``); "failed": nothing
         to measure, or a circle without the evidence :func:`breast_height_estimate` asks for
         (the message says which).
-    dbh_quality : {"good", "one_sided", "few_sections", "low_support", "none"}
-        How much to trust the DBH (:func:`breast_height_estimate`); "none" when failed.
+    dbh_quality : {"good", "wide_interval", "one_sided", "few_sections", "low_support", "none"}
+        How much to trust the DBH (:func:`breast_height_estimate`); "wide_interval" for one that
+        would be "good" but whose 95 % interval reaches farther than 10 % of it
+        (:func:`interval_grade`); "none" when failed.
     unchecked_dbh_m : float
         The DBH before the evidence check: ``dbh_m``, or the circle the check rejected (for
         comparisons that include every prediction regardless of its quality, as the MACiF
@@ -395,6 +397,13 @@ DBH_MIN_ISOLATION_IOU = 0.5
 #: first value "low_support", below the second "one_sided".
 DBH_GOOD_NEIGHBOURS = 6
 DBH_COVERAGE_GRADES = (0.25, 0.6)
+#: A "good" DBH whose 95 % interval (:func:`dbh_interval`) reaches farther than this share of
+#: the DBH on either side is graded "wide_interval" instead: its sections near breast height
+#: scatter (or are sparse), so the number is not one to take without its interval. 0.10 flags
+#: 9 of the 323 "good" DBHs of the paper datasets (seeds 0 and 1), the TreeScope slices,
+#: pine.laz, the synthetic TLS, UAV and conifer plots (rng 0 and 1) and pine_plot (their
+#: median half-width 1.7 %, 90th percentile 7 %).
+DBH_GOOD_MAX_HALF_WIDTH = 0.10
 
 
 #: The 95 % DBH interval (:func:`dbh_interval`, ``docs/algorithms.md`` section 5.1): the
@@ -552,6 +561,19 @@ class IntervalEvidence:
     coverage: float
     roughness_m: float
     interpolated: bool
+
+
+def interval_grade(quality: str, dbh_m: float, interval_m: tuple[float, float]) -> str:
+    """``quality``, or "wide_interval" for a "good" DBH whose 95 % interval ``(low, high)``
+    (metres) reaches farther than :data:`DBH_GOOD_MAX_HALF_WIDTH` of ``dbh_m`` on either side.
+
+    >>> interval_grade("good", 0.30, (0.29, 0.31)), interval_grade("good", 0.30, (0.25, 0.34))
+    ('good', 'wide_interval')
+    """
+    if quality != "good":
+        return quality
+    reach = max(dbh_m - interval_m[0], interval_m[1] - dbh_m)
+    return "wide_interval" if reach > DBH_GOOD_MAX_HALF_WIDTH * dbh_m else quality
 
 
 def interval_evidence(sections: Table, breast_height_m: float, dbh_status: str) -> IntervalEvidence:
@@ -766,7 +788,7 @@ def fit_stem(
     if message:
         logger.info("fit_stem: %s", message)
     return StemResult(
-        dbh_m=dbh.dbh_m, dbh_status=dbh.status, dbh_quality=dbh.quality,
+        dbh_m=dbh.dbh_m, dbh_status=dbh.status, dbh_quality=interval_grade(dbh.quality, dbh.dbh_m, ci),
         unchecked_dbh_m=dbh.unchecked_dbh_m, dbh_ci_low_m=ci[0], dbh_ci_high_m=ci[1], x_m=dbh.x_m, y_m=dbh.y_m, **profile,
         method=s.method, seed=s.seed, params=s.all_params, version=__version__, message=message,
         sections=sections, axis=axis, isolation=isolation,
@@ -981,5 +1003,6 @@ __all__ = [
     "fit_stem",
     "interval_bounds",
     "interval_evidence",
+    "interval_grade",
     "stem_method",
 ]
