@@ -21,6 +21,15 @@ from macif.pipeline import PlotConfig
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
+
+@pytest.fixture(autouse=True)
+def _ctrl_c_raises():
+    """Ctrl-C raises in these tests, as in a terminal: a test run started as a background job
+    of a script (``pytest &``) inherits SIGINT ignored, which macif rightly leaves ignored."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
 #: Runs ``macif`` (argv[2:]) with the plot's processing replaced by two 60 s tasks in the
 #: workers; writes the workers' pids to argv[1] once they are busy. The kernels are compiled
 #: first, so a fresh install's one-off compile (its own lines, tens of seconds in the workers
