@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import macif
@@ -255,3 +256,27 @@ def test_the_library_leaves_sigterm_alone():
     with noticing_interrupts(sigterm=True):
         assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_a_ctrl_c_during_the_threaded_kd_tree_query_waits_for_it(monkeypatch):
+    # scipy's cKDTree.query(workers=2) joins its threads in Python: a Ctrl-C there freed the
+    # arrays its threads still wrote (a segfault under SIGTERM during the stem detection)
+    import scipy.spatial
+
+    from macif.segmentation.stems import _verticality
+
+    finished = []
+
+    class Tree(scipy.spatial.cKDTree):
+        def query(self, *args, **kwargs):
+            signal.raise_signal(signal.SIGINT)  # Ctrl-C while the query's threads would run
+            result = super().query(*args, **kwargs)
+            finished.append(kwargs.get("workers"))
+            return result
+
+    monkeypatch.setattr(scipy.spatial, "cKDTree", Tree)
+    points = np.random.default_rng(0).uniform(0.0, 1.0, (500, 3))
+    with pytest.raises(KeyboardInterrupt):
+        _verticality(points, 0.2)
+    assert len(finished) == 1  # the query returned before the interrupt was raised
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back

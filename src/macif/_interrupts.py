@@ -1,4 +1,4 @@
-"""Ctrl-C that compiled code turned into an error of its own.
+"""Ctrl-C that compiled code turned into an error of its own, or must not see at all.
 
 A ``KeyboardInterrupt`` raised in a Python callback of a compiled library can come back as that
 library's error, with the interrupt lost: lazrs calls the output file's ``write`` while it
@@ -6,6 +6,12 @@ compresses a LAZ, and a Ctrl-C then surfaces as ``LazrsError('Failed to call wri
 that reports each input's failure and goes on (:func:`macif.batch.run_batch`) would list the
 input as failed and start the next one. :func:`noticing_interrupts` records every Ctrl-C, so
 that such an error is known for what it is (:func:`interrupted`).
+
+scipy's ``cKDTree.query`` with ``workers > 1`` runs its threads from Python and joins them
+there: a Ctrl-C that interrupts the join frees the query's arrays while its threads still
+write them, and the process dies of a segmentation fault (SIGTERM sent 2.1-2.6 s into
+``macif run`` on the TLS benchmark plot, during the stem detection: 7 of 106 runs).
+:func:`interrupts_deferred` holds a Ctrl-C back until such a call has returned.
 """
 
 from __future__ import annotations
@@ -57,3 +63,37 @@ def noticing_interrupts(*, sigterm: bool = False) -> Iterator[None]:
 def interrupted() -> bool:
     """Whether a Ctrl-C came during the current (or last) :func:`noticing_interrupts` block."""
     return _noticed.is_set()
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back while the block runs, then act on them as the handlers in
+    place would have (e.g. raise ``KeyboardInterrupt``): for a compiled call whose own threads
+    keep using its arrays after an interrupted wait (see the module's docstring). Only Python
+    handlers are held back, in the main thread: a signal left to its default action (SIGTERM
+    ends the process) or ignored stays so.
+
+    >>> calls = []
+    >>> previous = signal.signal(signal.SIGINT, lambda signum, frame: calls.append(signum))
+    >>> with interrupts_deferred():
+    ...     signal.raise_signal(signal.SIGINT)  # held back
+    ...     during = list(calls)
+    >>> during, calls == [signal.SIGINT]
+    ([], True)
+    >>> _ = signal.signal(signal.SIGINT, previous)
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[tuple[int, FrameType | None]] = []
+    handlers = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
+    handlers = {signum: h for signum, h in handlers.items() if callable(h)}
+    for signum in handlers:
+        signal.signal(signum, lambda got, frame: held.append((got, frame)))
+    try:
+        yield
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        for signum, frame in held[:1]:  # one is enough: the first raises
+            handlers[signum](signum, frame)  # type: ignore[operator]

@@ -30,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from .._arrays import column_max, column_min
+from .._interrupts import interrupts_deferred
 from .._seeds import POSITION_CELL_M, position_cell
 from .._typing import FloatArray, RNGLike
 from .._validation import check_in_range, check_per_point, check_positive, check_xyz
@@ -161,7 +162,8 @@ def _median_spacing(points: FloatArray) -> float:
     # imported here: a pool worker that only fits stems does without scipy.spatial
     from scipy.spatial import cKDTree
 
-    distance, _ = cKDTree(points).query(points[sample], k=2, workers=cpu_threads())
+    with interrupts_deferred():  # its threads outlive an interrupted join
+        distance, _ = cKDTree(points).query(points[sample], k=2, workers=cpu_threads())
     nearest = distance[:, 1]
     positive = nearest[nearest > 0]
     return float(np.median(positive)) if len(positive) else 0.0
@@ -235,9 +237,10 @@ def _verticality(points: FloatArray, radius_m: float) -> FloatArray:
 
     points = np.ascontiguousarray(points, dtype=np.float64)
     k = min(PCA_NEIGHBOURS, len(points))
-    distance, index = cKDTree(points).query(
-        points, k=k, distance_upper_bound=radius_m, workers=cpu_threads()
-    )
+    with interrupts_deferred():  # its threads outlive an interrupted join
+        distance, index = cKDTree(points).query(
+            points, k=k, distance_upper_bound=radius_m, workers=cpu_threads()
+        )
     distance, index = distance.reshape(len(points), k), index.reshape(len(points), k)
     blocks = [
         (points, distance[i : i + VERTICALITY_BLOCK], index[i : i + VERTICALITY_BLOCK], i)
