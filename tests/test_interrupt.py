@@ -31,6 +31,7 @@ def _ctrl_c_raises():
     yield
     signal.signal(signal.SIGINT, previous)
 
+
 #: Runs ``macif`` (argv[2:]) with the plot's processing replaced by two 60 s tasks in the
 #: workers; writes the workers' pids to argv[1] once they are busy. The kernels are compiled
 #: first, so a fresh install's one-off compile (its own lines, tens of seconds in the workers
