@@ -174,6 +174,7 @@ def test_two_workers_give_the_same_table_as_one(small_plot, serial_result):
         small_plot, config=PlotConfig(method="macif", seed=7), tree_map=ProcessMap(2)
     )
     assert len(two.trees) == 4
+    np.testing.assert_array_equal(two.tree_id, serial_result.tree_id)  # stems found in a worker
     _same(serial_result.trees, two.trees)
     _same(serial_result.sections, two.sections)
 
@@ -253,19 +254,57 @@ def test_an_unreachable_scheduler_is_one_error_before_any_work(small_plot, tmp_p
     assert not (tmp_path / "out").exists()
 
 
-def test_the_callers_warm_up_runs_in_start_in_the_calling_thread():
-    """Before start returns, on the caller's own thread (not beside its work); a Ctrl-C there
-    ends the workers just launched."""
+def test_the_callers_warm_up_runs_once_in_the_calling_thread_when_asked_or_at_the_first_map():
+    """Not in start (the caller may hand a worker a task first, and warm up meanwhile): on the
+    caller's own thread (not beside its work), once; a Ctrl-C there ends the workers."""
     import threading
 
     seen = []
-    with ProcessMap(2, caller_works=True, caller_warm_up=lambda: seen.append(threading.get_ident())):
+    with ProcessMap(
+        2, caller_works=True, caller_warm_up=lambda: seen.append(threading.get_ident())
+    ) as mapper:
+        assert seen == [] and mapper.running
+        mapper.warm_up_caller()
+        mapper.warm_up_caller()
+        assert mapper(_pid, [(0,), (1,)])
         assert seen == [threading.get_ident()]
+    assert not mapper.running
+    with ProcessMap(2, caller_works=True, caller_warm_up=lambda: seen.append(0)) as mapper:
+        mapper(_pid, [(0,), (1,)])  # the first map warms the caller up
+        assert seen[-1] == 0
 
     def interrupted_warm_up():
         raise KeyboardInterrupt
 
     mapper = ProcessMap(2, caller_works=True, caller_warm_up=interrupted_warm_up)
+    mapper.start()
     with pytest.raises(KeyboardInterrupt):
-        mapper.start()
+        mapper.warm_up_caller()
     assert mapper._pool is None
+
+
+def _once_seen_after(folders: tuple[str, str], pause_s: float) -> bool:
+    """A first task: waits for the worker's warm-up, a little more, then says whether the
+    once-warm-up has run meanwhile."""
+    assert _wait_for(lambda: any(Path(folders[0]).iterdir()))
+    time.sleep(pause_s)
+    return any(Path(folders[1]).iterdir())
+
+
+@pytest.mark.parametrize("after_first_task", [True, False])
+def test_warm_up_once_can_wait_for_the_workers_first_task(tmp_path, after_first_task):
+    """With ``once_after_first_task`` the worker's first task (e.g. the stem detection) runs
+    before the once-warm-up (e.g. matplotlib), which then follows it; without, beside it."""
+    folders = (str(tmp_path / "all"), str(tmp_path / "once"))
+    for folder in folders:
+        Path(folder).mkdir()
+    mapper = ProcessMap(
+        2,
+        warm_up=partial(_mark_warm, folders[0]),
+        warm_up_once=partial(_mark_warm, folders[1]),
+        once_after_first_task=after_first_task,
+    )
+    with mapper:
+        seen = mapper.submit(_once_seen_after, folders, 0.5).result()
+        assert seen is not after_first_task
+        assert _wait_for(lambda: len(list(Path(folders[1]).iterdir())) == 1)

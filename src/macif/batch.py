@@ -291,9 +291,11 @@ def _run_one(
         ProcessMap(
             workers,
             progress=progress,
-            warm_up=partial(warm_up_worker, config),
-            # one worker draws the figures and writes trees.gpkg
+            warm_up=partial(warm_up_plot, config),  # it finds the stems too (process_plot)
+            # one worker draws the figures and writes trees.gpkg: it loads what they need once
+            # it has found the stems, which that would slow (it imports matplotlib)
             warm_up_once=partial(import_output_libraries, figures),
+            once_after_first_task=True,
             caller_works=True,  # this process fits trees too, instead of waiting for a worker
             caller_warm_up=partial(warm_up_plot, config),
         )
@@ -316,12 +318,9 @@ def _run_one(
 
 
 def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
-    """Load the stem fit's modules and compiled kernels in a new worker (by fitting a tiny
-    synthetic stem), and the output libraries when it will draw ``figures``
-    (:func:`macif.outputs.import_output_libraries`).
-
-    Run as the workers start, while the main process reads the cloud and finds the trees.
-    """
+    """Load the stem fit's modules and compiled kernels (by fitting a tiny synthetic stem),
+    and the output libraries with ``figures`` (:func:`macif.outputs.import_output_libraries`):
+    the stem fit's part of :func:`warm_up_plot`."""
     rng = np.random.default_rng(0)
     angle = rng.uniform(0.0, 2 * np.pi, 200)
     xy = 0.15 * np.c_[np.cos(angle), np.sin(angle)] + rng.normal(0.0, 0.003, (200, 2))
@@ -332,9 +331,10 @@ def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
 
 def warm_up_plot(config: PlotConfig) -> None:
     """:func:`warm_up_worker`, and the compiled kernels of the plot's own stages (the stem
-    detection's verticality, the trees' nearest axis): what the process that runs a plot
-    loads while its workers start, before it reads the cloud, and what the first run after
-    installing compiles up front."""
+    detection's verticality, the trees' nearest axis): what a plot's pool workers load as they
+    start, while the main process reads the cloud and filters the ground (one of them then finds
+    the stems), what the main process loads meanwhile, and what the first run after installing
+    compiles up front."""
     warm_up_worker(config)
     load_detection_kernel()
     load_tree_kernel()

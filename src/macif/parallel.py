@@ -67,18 +67,20 @@ class ProcessMap:
 
     :meth:`start` launches the workers ahead of the first map, each running ``warm_up`` once
     (imports, compiled kernels) while the caller goes on working, and the first of them also
-    ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures). With
-    ``caller_works``, the calling process is one of the ``workers``: the pool has one process
-    fewer, and during a map the caller takes back the smallest tasks no worker has started and
-    runs them itself (it would only wait otherwise); it then also runs ``caller_warm_up``
-    (default ``warm_up``) in :meth:`start`, once the workers are launched, so its own first task
-    does not pay for the imports and kernels either. It runs there, before the caller's own
-    work, and not in a thread beside it: a thread shared the interpreter lock with the caller's
-    reading and ground filter, and a 30 m TLS plot's run took 0.23-0.26 s longer and 0.6 s more
-    CPU that way (alternating runs, 10 each, twice). Starts nest: the last matching
-    :meth:`close` shuts the workers down, so a caller can keep them past a map that starts and
-    closes them itself, and :meth:`submit` more work. Without ``start``, each map uses a pool of
-    its own.
+    ``warm_up_once`` (what only one worker will need, e.g. matplotlib for the figures); with
+    ``once_after_first_task``, that worker runs it only once its first task is done (a task the
+    caller hands it ahead of the maps, e.g. the plot's stem detection, is not slowed by it).
+    With ``caller_works``, the calling process is one of the ``workers``: the pool has one
+    process fewer, and during a map the caller takes back the smallest tasks no worker has
+    started and runs them itself (it would only wait otherwise). It then also runs
+    ``caller_warm_up`` (default ``warm_up``) once, so its own first task does not pay for the
+    imports and kernels either: in its own thread, not in one beside its work (such a thread
+    shared the interpreter lock with the caller's reading and ground filter, and a 30 m TLS
+    plot's run took 0.23-0.26 s longer and 0.6 s more CPU that way), at the first map or
+    earlier when the caller calls :meth:`warm_up_caller`, e.g. while a worker runs a task it
+    :meth:`submit`-ted. Starts nest: the last matching :meth:`close` shuts the workers down, so
+    a caller can keep them past a map that starts and closes them itself, and submit more work.
+    Without ``start``, each map uses a pool of its own.
 
     Attributes
     ----------
@@ -93,6 +95,7 @@ class ProcessMap:
         progress: Callable[[int, int], None] | None = None,
         warm_up: Callable[[], None] | None = None,
         warm_up_once: Callable[[], None] | None = None,
+        once_after_first_task: bool = False,
         caller_works: bool = False,
         caller_warm_up: Callable[[], None] | None = None,
     ) -> None:
@@ -103,22 +106,37 @@ class ProcessMap:
         self.progress = progress
         self.warm_up = warm_up
         self.warm_up_once = warm_up_once
+        self.once_after_first_task = once_after_first_task
         self.caller_warm_up = caller_warm_up or warm_up
         self.worker_peak_memory_mb: float | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._starts = 0
+        self._caller_warm = False
+
+    @property
+    def running(self) -> bool:
+        """Whether started workers are up (never with one worker): :meth:`submit` works."""
+        return self._pool is not None
 
     def start(self) -> None:
         """Launch the worker processes, unless started already (no-op with one worker)."""
         self._starts += 1
         if self._pool is None and self.workers > 1:
             self._pool = self._new_pool()
-            if self.caller_works and self.caller_warm_up is not None:
-                try:
-                    _warm_up_quietly(self.caller_warm_up)
-                except BaseException:  # a Ctrl-C: no worker outlives it
-                    self.terminate()
-                    raise
+            self._caller_warm = False
+
+    def warm_up_caller(self) -> None:
+        """Run ``caller_warm_up`` in this thread, once per start, if the caller works and the
+        workers are up (else nothing); a Ctrl-C there stops the workers."""
+        if self._caller_warm or self._pool is None or not self.caller_works:
+            return
+        self._caller_warm = True
+        if self.caller_warm_up is not None:
+            try:
+                _warm_up_quietly(self.caller_warm_up)
+            except BaseException:  # a Ctrl-C: no worker outlives it
+                self.terminate()
+                raise
 
     def close(self) -> None:
         """End one :meth:`start`; the last shuts the workers down (waiting for their work)."""
@@ -149,7 +167,7 @@ class ProcessMap:
         """Run ``function(*args)`` in a worker of the started pool."""
         if self._pool is None:
             raise RuntimeError("ProcessMap.submit needs started workers (two or more)")
-        return self._pool.submit(function, *args)
+        return self._pool.submit(_run_task, function, *args)
 
     def __call__(self, function: Callable[..., Any], tasks: Sequence[tuple[Any, ...]]) -> list[Any]:
         if self._pool is not None:
@@ -181,7 +199,7 @@ class ProcessMap:
                 mp_context=context,
                 initializer=_start_worker,
                 initargs=(
-                    (self.warm_up, self.warm_up_once),
+                    (self.warm_up, self.warm_up_once, self.once_after_first_task),
                     context.Lock(),
                     context.Value("b", 0, lock=False),  # set by the worker that ran warm_up_once
                     os.getpid(),
@@ -202,6 +220,7 @@ class ProcessMap:
         # last worker does not start a big tree when the others are done
         order = sorted(range(len(tasks)), key=lambda i: -_task_size(tasks[i]))
         futures = {pool.submit(_with_peak_memory, function, *tasks[i]): i for i in order}
+        self.warm_up_caller()
         here = self._work_here(function, tasks, futures, results) if self.caller_works else 0
         for done, future in enumerate(as_completed(futures), here + 1):
             results[futures[future]], memory_mb = future.result()
@@ -312,16 +331,17 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _start_worker(
-    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
+    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None, bool],
     turn: Any,
     once_done: Any,
     parent_pid: int,
 ) -> None:
     """A worker's initializer: ignore Ctrl-C (the parent stops the workers), die with the parent,
     run the pool's ``warm_up`` (and ``warm_up_once`` unless ``once_done`` says another worker
-    did) in a daemon thread, so that a pool shut down early does not wait for it, niced by
-    :data:`BACKGROUND_NICENESS` and one worker at a time (holding the lock ``turn``) to leave the
-    cores to the caller; and let the worker skip the interpreter's teardown when it exits.
+    did, after the worker's first task if the third item says so) in a daemon thread, so that a
+    pool shut down early does not wait for it, niced by :data:`BACKGROUND_NICENESS` and one
+    worker at a time (holding the lock ``turn``) to leave the cores to the caller; and let the
+    worker skip the interpreter's teardown when it exits.
 
     A worker exits when the pool shuts down, its results sent; tearing down numba and
     matplotlib module by module would hold the shutdown up for most of a second.
@@ -330,7 +350,7 @@ def _start_worker(
     share_one_malloc_arena()  # before the warm-up thread
     _die_with_parent(parent_pid)
     atexit.register(os._exit, 0)
-    if any(w is not None for w in warm_ups):
+    if any(w is not None for w in warm_ups[:2]):
         threading.Thread(target=_warm_up, args=(warm_ups, turn, once_done), daemon=True).start()
 
 
@@ -353,29 +373,42 @@ def nice_this_thread(increment: int = BACKGROUND_NICENESS) -> None:
         os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
 
 
+#: Set in a worker once it has run its first task (see ``once_after_first_task``).
+_FIRST_TASK_DONE = threading.Event()
+
+
 def _warm_up(
-    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None],
+    warm_ups: tuple[Callable[[], None] | None, Callable[[], None] | None, bool],
     turn: Any,
     once_done: Any,
 ) -> None:
-    warm_up, once = warm_ups
+    warm_up, once, once_after_first_task = warm_ups
     nice_this_thread()
     with turn:
         if once is not None and not once_done.value:
             once_done.value = 1
         else:
             once = None
-        for step in (warm_up, once):
-            try:
-                if step is not None:
-                    step()
-            except Exception:  # the tasks will say what is wrong
-                logger.debug("worker warm-up failed", exc_info=True)
+        if warm_up is not None:
+            _warm_up_quietly(warm_up)
+    if once is not None:
+        if once_after_first_task:
+            _FIRST_TASK_DONE.wait()
+        with turn:
+            _warm_up_quietly(once)
+
+
+def _run_task(function: Callable[..., Any], *task: Any) -> Any:
+    """``function(*task)`` in a worker, which then counts its first task done."""
+    try:
+        return function(*task)
+    finally:
+        _FIRST_TASK_DONE.set()
 
 
 def _with_peak_memory(function: Callable[..., Any], *task: Any) -> tuple[Any, float]:
     """``function(*task)`` in a worker, and the worker's peak memory so far (MiB)."""
-    return function(*task), peak_memory_mb()
+    return _run_task(function, *task), peak_memory_mb()
 
 
 def _task_size(task: tuple[Any, ...]) -> int:

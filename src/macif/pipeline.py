@@ -12,6 +12,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +40,9 @@ from .inventory import (
 )
 from .io import check_projected_crs, read_cloud
 from .isolation import ISOLATE_CHOICES
-from .parallel import release_free_memory
-from .segmentation import Dtm, detect_stems, height_above_ground, individualize_trees
+from .parallel import ProcessMap, release_free_memory
+from .segmentation import Dtm, StemAxis, detect_stems, height_above_ground, individualize_trees
+from .segmentation.stems import MIN_STRIPE_POINTS, stripe_mask
 from .stem import GOOD_STATUSES, fit_stem, stem_method
 from .table import Table
 
@@ -434,7 +436,11 @@ def position_key(x_m: float, y_m: float) -> int:
 
 
 def _segment(
-    cloud: PointCloud, hag: FloatArray, config: PlotConfig, timings: dict[str, float]
+    cloud: PointCloud,
+    hag: FloatArray,
+    config: PlotConfig,
+    timings: dict[str, float],
+    tree_map: Callable[..., list[Any]] | None,
 ) -> tuple[np.ndarray, dict[int, np.ndarray], dict[int, float], dict[int, int]]:
     """Tree id per point, stem point indices, height and random-seed key per tree."""
     id_field = config.tree_id_field or cloud.tree_id_field
@@ -450,7 +456,7 @@ def _segment(
             heights[int(t)] = float(np.max(hag[members]))
         return ids, stems, heights, {t: t for t in stems}
     t0 = time.perf_counter()
-    axes = detect_stems(cloud.xyz, hag, stripe_m=config.stripe_m, rng=config.seed)
+    axes = _stem_axes(cloud.xyz, hag, config, tree_map)
     timings["stem_detection"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     seg = individualize_trees(cloud.xyz, hag, axes, stem_radius_m=config.stem_radius_m)
@@ -462,6 +468,30 @@ def _segment(
         for a in seg.stems
     }
     return seg.tree_id, stems, heights, keys
+
+
+def _stem_axes(
+    xyz: FloatArray, hag: FloatArray, config: PlotConfig, tree_map: Callable[..., list[Any]] | None
+) -> list[StemAxis]:
+    """:func:`macif.segmentation.detect_stems` of the plot; with a running
+    :class:`macif.parallel.ProcessMap`, in one of its workers (its kernels loaded while this
+    process read the cloud and filtered the ground), on the stripe's points alone, while this
+    process loads its own kernels for the stem fits (:meth:`~macif.parallel.ProcessMap.warm_up_caller`).
+    The axes are the same either way.
+
+    On the 30 m TLS plot of ``benchmarks/bench_plot.py``, alternating ``macif run --workers 2``
+    runs (10 rounds each): 4.40 s median against 4.82 s with the detection in this process,
+    after its warm-up (which then came before the reading).
+    """
+    detect = partial(detect_stems, stripe_m=config.stripe_m, rng=config.seed)
+    if not (isinstance(tree_map, ProcessMap) and tree_map.running):
+        return detect(xyz, hag)
+    in_stripe = stripe_mask(hag, config.stripe_m)
+    if in_stripe.sum() < MIN_STRIPE_POINTS:  # its error message gives the heights of every point
+        return detect(xyz, hag)
+    axes = tree_map.submit(detect, xyz[in_stripe], hag[in_stripe])
+    tree_map.warm_up_caller()
+    return axes.result()  # type: ignore[no-any-return]
 
 
 def _near_stem_axis(xyz: FloatArray, hag: FloatArray, config: PlotConfig) -> np.ndarray:
@@ -672,7 +702,7 @@ def _process(
     extent = (*(column_min(xy_local) + offset_xy), *(column_max(xy_local) + offset_xy))
     plot = stated_plot(cfg, extent)
     hag, dtm = _heights(cloud, cfg, timings, dtm)
-    ids, stems, heights, seed_keys = _segment(cloud, hag, cfg, timings)
+    ids, stems, heights, seed_keys = _segment(cloud, hag, cfg, timings, tree_map)
     if not stems:
         raise NoTreesFoundError(f"{cloud.source or 'cloud'}: no trees in the tree-id field")
     if segmented is not None:

@@ -143,6 +143,18 @@ def _check_stripe(stripe_m: tuple[float, float]) -> tuple[float, float]:
     return low, high
 
 
+#: Fewest points in the stripe for :func:`detect_stems` to search it.
+MIN_STRIPE_POINTS = 10
+
+
+def stripe_mask(hag: npt.ArrayLike, stripe_m: tuple[float, float]) -> np.ndarray:
+    """Which points lie in the height stripe ``stripe_m`` (low <= height < high, metres above
+    ground) that :func:`detect_stems` searches."""
+    low, high = _check_stripe(stripe_m)
+    hag = np.asarray(hag)
+    return (hag >= low) & (hag < high)  # type: ignore[no-any-return]
+
+
 def _footprint_m2(xy: FloatArray) -> float:
     """Area of the ``FOOTPRINT_CELL_M`` cells holding at least one point, m²."""
     if len(xy) == 0:
@@ -197,7 +209,7 @@ def estimate_density(
     low, high = _check_stripe(stripe_m)
     footprint = _footprint_m2(xyz[:, :2])
     n_ground = int((np.abs(hag) <= GROUND_BAND_M).sum())
-    stripe = xyz[(hag >= low) & (hag < high)]
+    stripe = xyz[stripe_mask(hag, stripe_m)]
     stripe_volume = _footprint_m2(stripe[:, :2]) * (high - low)
     return {
         "n_points": len(xyz),
@@ -518,9 +530,9 @@ def detect_stems(
     max_tilt_deg = check_positive(max_tilt_deg, "max_tilt_deg")
     rng = np.random.default_rng(rng)
 
-    in_stripe = (hag >= low) & (hag < high)
+    in_stripe = stripe_mask(hag, stripe_m)
     points, points_hag = xyz[in_stripe], hag[in_stripe]
-    if len(points) < 10:
+    if len(points) < MIN_STRIPE_POINTS:
         raise NoTreesFoundError(
             f"no stems found: {len(points)} points lie {low:g}-{high:g} m above ground (heights "
             f"of the cloud span {hag.min():.2f} to {hag.max():.2f} m); check the height above "
