@@ -335,9 +335,9 @@ def warm_up_plot(config: PlotConfig) -> None:
     start, while the main process reads the cloud and filters the ground (one of them then finds
     the stems), what the main process loads meanwhile, and what the first run after installing
     compiles up front."""
-    warm_up_worker(config)
-    load_detection_kernel()
+    load_detection_kernel()  # first: a pool worker's first task is the stem detection
     load_tree_kernel()
+    warm_up_worker(config)
 
 
 def merge_tables(
