@@ -707,6 +707,12 @@ def _process(
         raise NoTreesFoundError(f"{cloud.source or 'cloud'}: no trees in the tree-id field")
     if segmented is not None:
         segmented(cloud, np.asarray(ids), hag)
+    # before the fits, not after: a pool worker is still importing matplotlib now, but would
+    # wait for the figures then (0.1 s less on the 30 m TLS plot's run, --workers 2)
+    tops = _tree_tops(cloud, hag, np.asarray(ids), heights)
+    top_status = dict(zip(tops, height_status([n for n, _ in tops.values()],
+                                              [xy for _, xy in tops.values()], extent)))  # fmt: skip
+    plot = plot or plot_area_of(cfg, extent, ground_cells(xy_local, hag, offset_m=offset_xy))
 
     tree_ids = sorted(stems)
     tasks = [(cloud.xyz[stems[t]], hag[stems[t]], t, cfg, seed_keys[t]) for t in tree_ids]
@@ -720,9 +726,6 @@ def _process(
     section_tables: list[Table] = []
     failures: list[TreeFailure] = []
     ground_at = dtm.height_at if dtm is not None else None
-    tops = _tree_tops(cloud, hag, np.asarray(ids), heights)
-    top_status = dict(zip(tops, height_status([n for n, _ in tops.values()],
-                                              [xy for _, xy in tops.values()], extent)))  # fmt: skip
     for t, outcome in zip(tree_ids, results):
         if isinstance(outcome, BaseException):
             failures.append(TreeFailure(t, "stem_fitting", f"{type(outcome).__name__}: {outcome}"))
@@ -750,7 +753,6 @@ def _process(
                     initial_y_m=np.asarray(sec["initial_y_m"]) + cloud.offset[1],
                 )
             )
-    plot = plot or plot_area_of(cfg, extent, ground_cells(xy_local, hag, offset_m=offset_xy))
     timings["total"] = time.perf_counter() - t_start
     # in_plot, a placeholder of from_rows, is set from the trees' positions
     trees, curve = model_heights(mark_in_plot(Table.from_rows(rows, columns=TREE_COLUMNS), plot))
