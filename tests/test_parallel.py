@@ -179,6 +179,24 @@ def test_two_workers_give_the_same_table_as_one(small_plot, serial_result):
     _same(serial_result.sections, two.sections)
 
 
+def test_no_stems_found_by_a_worker_is_the_same_error_as_here():
+    """The stem detection runs in a started pool's worker: its NoTreesFoundError, with the
+    measured numbers, reaches the caller as it would from this process."""
+    from macif.cloud import PointCloud
+    from macif.errors import NoTreesFoundError
+    from macif.simulate import LABEL_GROUND, simulate_plot
+
+    plot = simulate_plot(rng=3, size_m=(10, 10), n_trees=3, preset="tls")
+    labels = np.asarray(plot.cloud.attributes["sim_label"])
+    cloud = PointCloud.from_xyz(plot.cloud.xyz[np.isin(labels, [LABEL_GROUND, 2])])
+    messages = []
+    for tree_map in (None, ProcessMap(2)):
+        with pytest.raises(NoTreesFoundError) as info:
+            process_plot(cloud, tree_map=tree_map)
+        messages.append(str(info.value))
+    assert "points 0.7-2.7 m above ground" in messages[0] and messages[1] == messages[0]
+
+
 @pytest.fixture(scope="module")
 def cluster():
     distributed = pytest.importorskip("dask.distributed")
@@ -281,6 +299,28 @@ def test_the_callers_warm_up_runs_once_in_the_calling_thread_when_asked_or_at_th
     with pytest.raises(KeyboardInterrupt):
         mapper.warm_up_caller()
     assert mapper._pool is None
+
+
+def test_a_ctrl_c_during_the_callers_warm_up_is_held_until_it_returns():
+    """Raised inside numba's kernel loading, a KeyboardInterrupt could be swallowed (and the
+    run go on): it comes once the warm-up is done, and the workers stop."""
+    import signal
+
+    steps = []
+
+    def warm_up():
+        signal.raise_signal(signal.SIGINT)
+        steps.append("finished")
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        mapper = ProcessMap(2, caller_works=True, caller_warm_up=warm_up)
+        mapper.start()
+        with pytest.raises(KeyboardInterrupt):
+            mapper.warm_up_caller()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert steps == ["finished"] and not mapper.running
 
 
 def _once_seen_after(folders: tuple[str, str], pause_s: float) -> bool:

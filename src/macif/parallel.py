@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from typing import Any
 
-from ._interrupts import interrupted
+from ._interrupts import interrupted, interrupts_deferred
 from .errors import InvalidInputError, MissingDependencyError
 
 logger = logging.getLogger(__name__)
@@ -127,13 +127,20 @@ class ProcessMap:
 
     def warm_up_caller(self) -> None:
         """Run ``caller_warm_up`` in this thread, once per start, if the caller works and the
-        workers are up (else nothing); a Ctrl-C there stops the workers."""
+        workers are up (else nothing); a Ctrl-C there stops the workers.
+
+        The Ctrl-C (or SIGTERM) is held back until the warm-up returns (a fraction of a second
+        with the kernels cached): raised inside llvmlite while numba loads a kernel, it was
+        swallowed by an object's ``__del__``, which printed a traceback, and the run went on
+        (1 of 30 SIGTERMs sent 1.0-1.9 s into ``macif run`` on the TLS benchmark plot).
+        """
         if self._caller_warm or self._pool is None or not self.caller_works:
             return
         self._caller_warm = True
         if self.caller_warm_up is not None:
             try:
-                _warm_up_quietly(self.caller_warm_up)
+                with interrupts_deferred():
+                    _warm_up_quietly(self.caller_warm_up)
             except BaseException:  # a Ctrl-C: no worker outlives it
                 self.terminate()
                 raise
