@@ -71,6 +71,32 @@ def test_workers_give_the_same_outputs_and_record_their_memory(two_plots, tmp_pa
     assert "worker_max" not in json.loads((tmp_path / "one" / "run.json").read_text())["peak_memory_mb"]
 
 
+def test_a_batch_keeps_its_workers_for_every_input_and_renews_them_after_a_failure(
+    two_plots, tmp_path, monkeypatch
+):
+    """One pool of workers serves the inputs in turn (their imports and kernels load once);
+    an input that fails stops it, and the next input starts a new one. The results are those
+    of one process."""
+    from macif.parallel import ProcessMap
+
+    pools = []
+    new_pool = ProcessMap._new_pool
+    monkeypatch.setattr(ProcessMap, "_new_pool", lambda self: pools.append(1) or new_pool(self))
+    broken = two_plots[0].parent / "broken.laz"
+    broken.write_bytes(b"not a LAZ file")
+    kept = run_batch(two_plots, tmp_path / "kept", config=CONFIG, workers=2, figures=False)
+    assert [i.status for i in kept.inputs] == ["done", "done"] and len(pools) == 1
+    renewed = run_batch(
+        [two_plots[0], broken, two_plots[1]], tmp_path / "renewed", config=CONFIG, workers=2,
+        figures=False,
+    )  # fmt: skip
+    assert [i.status for i in renewed.inputs] == ["done", "failed", "done"] and len(pools) == 3
+    alone = run_batch(two_plots[1:], tmp_path / "alone", config=CONFIG, figures=False)
+    for out in (tmp_path / "kept" / "b", tmp_path / "renewed" / "b"):
+        assert (out / "trees.csv").read_bytes() == (tmp_path / "alone" / "trees.csv").read_bytes()
+    assert alone.inputs[0].n_trees == 4
+
+
 @pytest.mark.parametrize(("method", "figures"), [("macif", False), ("lsq", True)])
 def test_the_worker_warm_up_runs(method, figures):
     warm_up_worker(PlotConfig(method=method), figures)  # a failure would be silent in a worker

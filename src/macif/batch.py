@@ -119,7 +119,8 @@ def run_batch(
     tree tables and stand rows are also merged into ``outdir/trees.csv`` (with a ``source`` column)
     and ``outdir/stand.csv``. With
     ``tile_size_m``, each input is processed in tiles (:func:`macif.tiles.process_tiled`, the
-    tiles being the parallel work units); otherwise whole, with its trees as the work units.
+    tiles being the parallel work units); otherwise whole, with its trees as the work units,
+    on ``workers`` local processes (this one among them) that serve every input in turn.
     ``run.json`` records each stage's time and the peak memory. A ``scheduler`` (a Dask
     scheduler address, or a ``Client``) runs every input's work units on that cluster; an address
     is connected once, before any input (:func:`macif.parallel.connected_scheduler`).
@@ -188,6 +189,38 @@ def _run_all(
     echo: Callable[[str], None] | None,
     progress_factory: Callable[[str, int], Callable[[int, int], None]] | None,
 ) -> None:
+    pool = _plot_pool(config, workers, figures) if tiling is None and scheduler is None else None
+    try:
+        _run_inputs(paths, out, outcome, config, tiling, workers, scheduler, figures, force,
+                    echo, progress_factory, pool)  # fmt: skip
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+        raise
+    if pool is not None:
+        pool.close()
+    if len(paths) > 1:
+        merge_tables(outcome.inputs, "trees.csv", out / "trees.csv", source_column=True)
+        merge_tables(outcome.inputs, "stand.csv", out / "stand.csv", source_column=False)
+
+
+def _run_inputs(
+    paths: Sequence[str | Path],
+    out: Path,
+    outcome: BatchOutcome,
+    config: PlotConfig,
+    tiling: dict[str, float] | None,
+    workers: int,
+    scheduler: Any,
+    figures: bool,
+    force: bool,
+    echo: Callable[[str], None] | None,
+    progress_factory: Callable[[str, int], Callable[[int, int], None]] | None,
+    pool: ProcessMap | None,
+) -> None:
+    """The inputs one by one, their outcomes appended to ``outcome``; a whole-plot ``pool`` is
+    started for the first input run and kept for the next ones (one that failed stops it, and
+    the next input starts it anew)."""
     import time
 
     several = len(paths) > 1
@@ -207,8 +240,11 @@ def _run_all(
             continue
         t0 = time.perf_counter()
         progress = progress_factory(path.name, 0) if progress_factory else None
+        if pool is not None and not pool.running:
+            pool.start()  # kept for every input: its workers load their kernels and imports once
         try:
-            result = _run_one(path, target, config, tiling, workers, scheduler, figures, progress)
+            result = _run_one(path, target, config, tiling, workers, scheduler, figures, progress,
+                              pool)  # fmt: skip
         except Exception as exc:  # one bad input never stops a batch; a Ctrl-C does
             if interrupted():  # one that compiled code turned into its own error
                 raise KeyboardInterrupt from exc
@@ -239,9 +275,6 @@ def _run_all(
         )
         if echo:
             echo(f"{path.name}: {result.n_trees} trees -> {target}")
-    if several:
-        merge_tables(outcome.inputs, "trees.csv", out / "trees.csv", source_column=True)
-        merge_tables(outcome.inputs, "stand.csv", out / "stand.csv", source_column=False)
 
 
 @contextlib.contextmanager
@@ -270,8 +303,11 @@ def _run_one(
     scheduler: Any,
     figures: bool,
     progress: Callable[[int, int], None] | None,
+    pool: ProcessMap | None,
 ) -> Any:
-    """Process one input (whole or tiled) and write its outputs; the result, for the summary."""
+    """Process one input (whole or tiled) and write its outputs; the result, for the summary.
+    A whole input's trees are fitted by the local ``pool`` (see :func:`_plot_pool`) unless a
+    ``scheduler`` is given."""
     if tiling is not None:
         with _writing(target):  # the tiles' tables are written into target as they come
             tiled = process_tiled(
@@ -286,22 +322,9 @@ def _run_one(
             write_tiled_outputs(tiled, target, figures=figures)
         return tiled
 
-    # local workers are kept past the stem fits: one draws the figures while the clouds are written
-    pool = (
-        ProcessMap(
-            workers,
-            progress=progress,
-            warm_up=partial(warm_up_plot, config),  # it finds the stems too (process_plot)
-            # one worker draws the figures and writes trees.gpkg: it loads what they need once
-            # it has found the stems, which that would slow (it imports matplotlib)
-            warm_up_once=partial(import_output_libraries, figures),
-            once_after_first_task=True,
-            caller_works=True,  # this process fits trees too, instead of waiting for a worker
-            caller_warm_up=partial(warm_up_plot, config),
-        )
-        if workers > 1 and scheduler is None
-        else None
-    )
+    if pool is not None:
+        pool.progress = progress
+        pool.worker_peak_memory_mb = None
     tree_map = make_map(scheduler=scheduler, progress=progress) if scheduler is not None else pool
     # the tree cloud is written while the stems are fitted
     with pool if pool is not None else contextlib.nullcontext(), TreeCloudWriter(target) as early:
@@ -315,6 +338,25 @@ def _run_one(
         with _writing(target):
             write_outputs(result, target, figures=figures, executor=pool, tree_cloud=early)
     return result
+
+
+def _plot_pool(config: PlotConfig, workers: int, figures: bool) -> ProcessMap | None:
+    """The local worker processes of a batch's whole-plot runs (None for one worker), started
+    by the first input and kept for the others: their imports and kernels load once. Kept past
+    each input's stem fits too: one worker draws the figures while the clouds are written. (A
+    worker's peak memory, as this process's, is then its largest so far in the batch.)"""
+    if workers <= 1:
+        return None
+    return ProcessMap(
+        workers,
+        warm_up=partial(warm_up_plot, config),  # a worker finds the stems too (process_plot)
+        # one worker draws the figures and writes trees.gpkg: it loads what they need once it
+        # has found the first input's stems, which that would slow (it imports matplotlib)
+        warm_up_once=partial(import_output_libraries, figures),
+        once_after_first_task=True,
+        caller_works=True,  # this process fits trees too, instead of waiting for a worker
+        caller_warm_up=partial(warm_up_plot, config),
+    )
 
 
 def warm_up_worker(config: PlotConfig, figures: bool = False) -> None:
