@@ -189,92 +189,83 @@ def _run_all(
     echo: Callable[[str], None] | None,
     progress_factory: Callable[[str, int], Callable[[int, int], None]] | None,
 ) -> None:
+    """The inputs one by one, their outcomes appended to ``outcome``; a whole-plot pool of
+    workers (:func:`_plot_pool`) is started for the first input run and kept for the next ones
+    (one that failed stops it, and the next input starts it anew)."""
+    import time
+
+    several = len(paths) > 1
     pool = _plot_pool(config, workers, figures) if tiling is None and scheduler is None else None
+    with _stopped_at_the_end(pool):
+        for raw in paths:
+            path = Path(raw)
+            target = out / path.stem if several else out
+            done = None if force else _completed(target, config, tiling)
+            if done is not None:
+                outcome.inputs.append(
+                    InputOutcome(
+                        path, target, "skipped", done.get("n_trees", 0),
+                        done.get("n_dbh_measured", 0),
+                        len(done.get("failures", ())),  # as the run that did it counted them
+                    )
+                )
+                if echo:
+                    echo(f"{path.name}: already done in {target} (use --force to redo)")
+                continue
+            t0 = time.perf_counter()
+            progress = progress_factory(path.name, 0) if progress_factory else None
+            if pool is not None and not pool.running:
+                pool.start()  # kept for every input: its workers load kernels and imports once
+            try:
+                result = _run_one(path, target, config, tiling, workers, scheduler, figures,
+                                  progress, pool)  # fmt: skip
+            except Exception as exc:  # one bad input never stops a batch; a Ctrl-C does
+                if interrupted():  # one that compiled code turned into its own error
+                    raise KeyboardInterrupt from exc
+                message = error_line(exc)
+                if not isinstance(exc, MacifError | OSError | ValueError):
+                    message = f"{type(exc).__name__}: {message}"
+                if str(path) not in message and path.name not in message:
+                    message = f"{path}: {message}"
+                # the outcome carries the message (the CLI prints it once); the log has the details
+                logger.info("%s", message, exc_info=logger.isEnabledFor(logging.DEBUG))
+                outcome.inputs.append(
+                    InputOutcome(
+                        path, target, "failed", seconds=time.perf_counter() - t0, error=message
+                    )
+                )
+                continue
+            rec = result.run_record()
+            outcome.inputs.append(
+                InputOutcome(
+                    path,
+                    target,
+                    "done",
+                    result.n_trees,
+                    rec["n_dbh_measured"],
+                    len(result.failures),
+                    time.perf_counter() - t0,
+                )
+            )
+            if echo:
+                echo(f"{path.name}: {result.n_trees} trees -> {target}")
+    if several:
+        merge_tables(outcome.inputs, "trees.csv", out / "trees.csv", source_column=True)
+        merge_tables(outcome.inputs, "stand.csv", out / "stand.csv", source_column=False)
+
+
+@contextlib.contextmanager
+def _stopped_at_the_end(pool: ProcessMap | None) -> Iterator[None]:
+    """Shut ``pool`` down after the block (its workers' work done), or stop it at once when the
+    block raises (e.g. a Ctrl-C); nothing without a pool or one never started."""
     try:
-        _run_inputs(paths, out, outcome, config, tiling, workers, scheduler, figures, force,
-                    echo, progress_factory, pool)  # fmt: skip
+        yield
     except BaseException:
         if pool is not None:
             pool.terminate()
         raise
     if pool is not None:
         pool.close()
-    if len(paths) > 1:
-        merge_tables(outcome.inputs, "trees.csv", out / "trees.csv", source_column=True)
-        merge_tables(outcome.inputs, "stand.csv", out / "stand.csv", source_column=False)
-
-
-def _run_inputs(
-    paths: Sequence[str | Path],
-    out: Path,
-    outcome: BatchOutcome,
-    config: PlotConfig,
-    tiling: dict[str, float] | None,
-    workers: int,
-    scheduler: Any,
-    figures: bool,
-    force: bool,
-    echo: Callable[[str], None] | None,
-    progress_factory: Callable[[str, int], Callable[[int, int], None]] | None,
-    pool: ProcessMap | None,
-) -> None:
-    """The inputs one by one, their outcomes appended to ``outcome``; a whole-plot ``pool`` is
-    started for the first input run and kept for the next ones (one that failed stops it, and
-    the next input starts it anew)."""
-    import time
-
-    several = len(paths) > 1
-    for raw in paths:
-        path = Path(raw)
-        target = out / path.stem if several else out
-        done = None if force else _completed(target, config, tiling)
-        if done is not None:
-            outcome.inputs.append(
-                InputOutcome(
-                    path, target, "skipped", done.get("n_trees", 0), done.get("n_dbh_measured", 0),
-                    len(done.get("failures", ())),  # as the run that did it counted them
-                )
-            )
-            if echo:
-                echo(f"{path.name}: already done in {target} (use --force to redo)")
-            continue
-        t0 = time.perf_counter()
-        progress = progress_factory(path.name, 0) if progress_factory else None
-        if pool is not None and not pool.running:
-            pool.start()  # kept for every input: its workers load their kernels and imports once
-        try:
-            result = _run_one(path, target, config, tiling, workers, scheduler, figures, progress,
-                              pool)  # fmt: skip
-        except Exception as exc:  # one bad input never stops a batch; a Ctrl-C does
-            if interrupted():  # one that compiled code turned into its own error
-                raise KeyboardInterrupt from exc
-            message = error_line(exc)
-            if not isinstance(exc, MacifError | OSError | ValueError):
-                message = f"{type(exc).__name__}: {message}"
-            if str(path) not in message and path.name not in message:
-                message = f"{path}: {message}"
-            # the outcome carries the message (the CLI prints it once); the log has the details
-            logger.info("%s", message, exc_info=logger.isEnabledFor(logging.DEBUG))
-            outcome.inputs.append(
-                InputOutcome(
-                    path, target, "failed", seconds=time.perf_counter() - t0, error=message
-                )
-            )
-            continue
-        rec = result.run_record()
-        outcome.inputs.append(
-            InputOutcome(
-                path,
-                target,
-                "done",
-                result.n_trees,
-                rec["n_dbh_measured"],
-                len(result.failures),
-                time.perf_counter() - t0,
-            )
-        )
-        if echo:
-            echo(f"{path.name}: {result.n_trees} trees -> {target}")
 
 
 @contextlib.contextmanager
