@@ -367,10 +367,15 @@ def warm_up_plot(config: PlotConfig) -> None:
     detection's verticality, the trees' nearest axis): what a plot's pool workers load as they
     start, while the main process reads the cloud and filters the ground (one of them then finds
     the stems), what the main process loads meanwhile, and what the first run after installing
-    compiles up front."""
-    load_detection_kernel()  # first: a pool worker's first task is the stem detection
-    load_tree_kernel()
+    compiles up front.
+
+    In the order a pool worker needs them: the detection (its first task), the stem fits (its
+    next ones), the trees' kernel last (the main process individualises a whole plot's trees;
+    workers only a tile's).
+    """
+    load_detection_kernel()
     warm_up_worker(config)
+    load_tree_kernel()
 
 
 def merge_tables(

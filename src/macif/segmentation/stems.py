@@ -273,8 +273,17 @@ def _block_verticality(
 
 
 def load_kernel() -> None:
-    """Load the compiled verticality kernel (compile it, the first time on a machine) with a
-    call on one point: what a process does ahead of its first plot."""
+    """Load what the stem detection loads on its first call, ahead of it: the compiled
+    verticality kernel (compiled, the first time on a machine), with a call on one point, and
+    scipy's neighbour search and connected components.
+
+    A plot's pool worker runs it before its first task, the detection: imported there, on the
+    critical path, scipy's modules took ~0.1 s of it (``macif run --workers 2`` on the 30 m TLS
+    plot: detection 0.41 s against 0.52 s, traced).
+    """
+    import scipy.sparse.csgraph  # noqa: F401  (_pieces)
+    import scipy.spatial  # noqa: F401  (_verticality, _median_spacing, _pieces)
+
     one = np.zeros((1, 3))
     _block_verticality(one, np.zeros((1, 1)), np.zeros((1, 1), dtype=np.intp), 0)
 
