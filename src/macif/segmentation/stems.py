@@ -281,8 +281,9 @@ def load_kernel() -> None:
     critical path, scipy's modules took ~0.1 s of it (``macif run --workers 2`` on the 30 m TLS
     plot: detection 0.41 s against 0.52 s, traced).
     """
-    import scipy.sparse.csgraph  # noqa: F401  (_pieces)
-    import scipy.spatial  # noqa: F401  (_verticality, _median_spacing, _pieces)
+    # what _verticality, _median_spacing and _pieces import
+    import scipy.sparse.csgraph
+    import scipy.spatial  # noqa: F401
 
     one = np.zeros((1, 3))
     _block_verticality(one, np.zeros((1, 1)), np.zeros((1, 1), dtype=np.intp), 0)
