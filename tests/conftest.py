@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
+import hypothesis
 import numpy as np
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+# The property tests draw the same examples on every run and machine (as SciPy's do), so a
+# failure can be reproduced and CI does not fail by chance; MACIF_HYPOTHESIS_PROFILE=random
+# explores new examples.
+hypothesis.settings.register_profile("deterministic", derandomize=True, database=None)
+hypothesis.settings.register_profile("random", database=None)
+hypothesis.settings.load_profile(os.environ.get("MACIF_HYPOTHESIS_PROFILE", "deterministic"))
 
 
 def shared_data(*parts: str) -> Path:

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import macif
@@ -119,6 +119,14 @@ BASE = circle_points(150, x_m=0.4, y_m=-0.3, radius_m=0.15, sigma_m=0.004,
                      rng=np.random.default_rng(7))
 
 
+#: Centre and radius slack of the equivariance, metres per unit scale. MINPACK's Levenberg-Marquardt
+#: of the LS fit (and of 3DFin's, which uses it) differentiates the reduced residuals by forward
+#: differences, as dendromatics does; on rare inputs it stops short of the minimum, at a higher
+#: sum of squares: 1.5e-5 m at shift (0, 2), angle 1.4288, scale 2 (found by hypothesis; in 3000
+#: random transforms at most 1.5e-7 m). The other fits are exact to rounding (<= 3e-11 m).
+EQUIVARIANCE_TOL_M = {m: 1e-7 for m in METHODS} | {"lsq": 1e-4, "3dfin": 1e-4}
+
+
 @pytest.mark.parametrize("method", METHODS)
 @settings(max_examples=12, deadline=None)
 @given(
@@ -126,6 +134,7 @@ BASE = circle_points(150, x_m=0.4, y_m=-0.3, radius_m=0.15, sigma_m=0.004,
     angle=st.floats(0, 2 * np.pi),
     scale=st.floats(0.5, 2.0),
 )
+@example(shift=(0.0, 2.0), angle=1.4288016363878333, scale=2.0)
 def test_equivariance(method, shift, angle, scale):
     allowed = TRANSFORMS[method]
     angle = angle if "rotate" in allowed else 0.0
@@ -134,8 +143,7 @@ def test_equivariance(method, shift, angle, scale):
     ref = fit(BASE, method)
     moved = fit(scale * BASE @ rot.T + shift, method)
     expected_centre = scale * rot @ ref.center + shift
-    # MINPACK stops within xtol ~1.5e-8 (relative); rounding at a 1e5 m shift is ~1e-11 m
-    tol = 1e-7 * scale
+    tol = EQUIVARIANCE_TOL_M[method] * scale
     np.testing.assert_allclose(moved.center, expected_centre, rtol=0, atol=tol)
     assert abs(moved.radius_m - scale * ref.radius_m) <= tol
 
