@@ -184,6 +184,15 @@ def test_a_missing_input_is_said_once(tmp_path, batch_calls):
     assert batch_calls == []
 
 
+def test_a_missing_outdir_is_a_usage_error(plot_folder, batch_calls):
+    """``-o`` is required: one line and exit 2 (click 8.3+ took the option's explicit
+    ``default=None`` for a default, and a TypeError escaped from the batch)."""
+    res = CliRunner().invoke(cli, ["run", str(plot_folder)])
+    assert res.exit_code == 2
+    assert _lines(res) == ["macif: error: Missing option '-o' / '--outdir'."]
+    assert batch_calls == []
+
+
 def test_a_failed_input_is_reported_once(tmp_path):
     bad = tmp_path / "bad.laz"
     bad.write_bytes(b"not a laz file")

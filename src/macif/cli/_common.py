@@ -246,11 +246,12 @@ def outdir_option(help_: str, *, required: bool = False) -> Callable[[F], F]:
             check_writable_folder(value)
         return value
 
+    # no default=None: click 8.3+ takes an explicit None for a default, and a required option
+    # with a default is never missing (``macif run PLOT`` without -o then raised a TypeError)
     return click.option(
         "-o",
         "--outdir",
         required=required,
-        default=None,
         type=click.Path(file_okay=False),
         callback=check,
         help=help_,
