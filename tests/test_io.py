@@ -394,6 +394,8 @@ def test_missing_file_and_unknown_extension(tmp_path):
     with pytest.raises(InvalidInputError, match="file not found") as err:
         read_cloud(tmp_path / "nope.laz")
     assert "nope.laz" in str(err.value)
+    with pytest.raises(InvalidInputError, match="is a folder, not a point-cloud file"):
+        read_cloud(tmp_path)
     (tmp_path / "scan.e57").write_bytes(b"x")
     with pytest.raises(UnsupportedFormatError, match=r"\.laz.*\.ply.*\.pcd") as err:
         read_cloud(tmp_path / "scan.e57")

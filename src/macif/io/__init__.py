@@ -72,6 +72,8 @@ def _format_of(path: Path, format: str | None, *, supported: tuple[str, ...]) ->
 
 def _existing(path: str | os.PathLike[str]) -> Path:
     path = Path(path)
+    if path.is_dir():
+        raise InvalidInputError(f"{path} is a folder, not a point-cloud file; give one of its files")
     if not path.is_file():
         raise InvalidInputError(f"file not found: {path}; check the path and the working directory")
     return path
