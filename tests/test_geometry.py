@@ -89,6 +89,8 @@ def test_robust_z_and_mad():
     assert z[4] > 2.5
     z = robust_z([5.0, 5.0, 5.0, 7.0])
     assert z[0] == 0 and np.isinf(z[3])
+    # no values: no score and no spread, without numpy's empty-slice warnings (errors here)
+    assert robust_z([]).shape == (0,) and math.isnan(mad([]))
 
 
 def test_section_grid_centred_on_breast_height():

@@ -9,6 +9,7 @@ https://doi.org/10.1016/j.patcog.2014.10.014
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import numpy as np
@@ -24,9 +25,11 @@ def mad(values: npt.ArrayLike, *, scale: Literal["normal"] | float = "normal") -
     """Median absolute deviation of ``values``.
 
     ``scale="normal"`` multiplies by 1.4826 (consistent with a Gaussian sigma); pass ``scale=1``
-    for the raw MAD.
+    for the raw MAD. No values: NaN.
     """
     v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return math.nan
     factor = MAD_NORMAL_SCALE if scale == "normal" else float(scale)
     return float(factor * np.median(np.abs(v - np.median(v))))
 
@@ -35,9 +38,12 @@ def robust_z(values: npt.ArrayLike) -> FloatArray:
     """Robust z-score ``|v - median(v)| / MAD(v)`` with the 1.4826 normal scale.
 
     When the MAD is zero (half or more of the values identical) the score is 0 for values equal
-    to the median and +inf for every other value, so those are flagged by any cutoff.
+    to the median and +inf for every other value, so those are flagged by any cutoff. No values:
+    an empty array.
     """
     v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return np.empty(v.shape)
     deviation = np.abs(v - np.median(v))
     spread = MAD_NORMAL_SCALE * np.median(deviation)
     if spread > 0:
