@@ -126,6 +126,24 @@ def test_columns_named_and_units(lists, tmp_path):
     assert len(result.output.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("delimiter", [";", "\t"])
+def test_a_spreadsheet_list_with_semicolons_or_tabs_and_decimal_commas(tmp_path, delimiter):
+    """A field list as a spreadsheet saves it where the decimal mark is a comma (semicolons, or
+    tabs) reads as the same list with commas and points."""
+    rows = [["tree_id", "x", "y", "dbh_cm", "height_m"], ["7", "1,25", "-3,5", "25,3", "18,0"],
+            ["8", "4", "2,75", "", "20,5"]]  # fmt: skip
+    local = tmp_path / "field_local.csv"
+    local.write_text("\n".join(delimiter.join(r) for r in rows) + "\n", encoding="utf-8")
+    plain = tmp_path / "field.csv"
+    plain.write_text("\n".join(",".join(c.replace(",", ".") for c in r) for r in rows) + "\n")
+    got, expected = read_tree_list(local), read_tree_list(plain)
+    assert got.columns == expected.columns
+    for name in ("x_m", "y_m", "dbh_m", "height_m"):
+        np.testing.assert_array_equal(got[name], expected[name])
+    assert list(got["tree_id"]) == ["7", "8"]
+    np.testing.assert_allclose(got["dbh_m"][:1], [0.253])
+
+
 def _bench_plot():
     here = Path(__file__).resolve().parents[1] / "benchmarks"
     sys.path.insert(0, str(here))  # bench_plot imports its sibling _peers

@@ -15,6 +15,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -67,13 +68,30 @@ def _find_column(header: list[str], wanted: str, given: str | None, path: Path) 
     return next((lower[a] for a in COLUMN_ALIASES[wanted] if a in lower), None)
 
 
-def _numbers(rows: list[dict[str, str]], column: str | None, path: Path) -> np.ndarray:
-    """A column as floats (empty cells NaN); a cell that is not a number is an error."""
+#: Field delimiters a tree list may use: a spreadsheet in a locale with decimal commas saves its
+#: CSV with semicolons (R's ``read.csv2``), some exports with tabs.
+CSV_DELIMITERS = (",", ";", "\t")
+
+
+def _delimiter(header_line: str) -> str:
+    """The delimiter of a CSV from its header row: the most frequent of :data:`CSV_DELIMITERS`
+    (a comma when none occurs)."""
+    counts = [header_line.count(d) for d in CSV_DELIMITERS]
+    return CSV_DELIMITERS[counts.index(max(counts))] if max(counts) else ","
+
+
+def _numbers(
+    rows: list[dict[str, str]], column: str | None, path: Path, *, decimal_comma: bool = False
+) -> np.ndarray:
+    """A column as floats (empty cells NaN; ``decimal_comma``: ``25,3`` is 25.3); a cell that is
+    not a number is an error."""
     if column is None:
         return np.full(len(rows), np.nan)
     out = np.empty(len(rows))
     for i, row in enumerate(rows):
         text = (row.get(column) or "").strip()
+        if decimal_comma:
+            text = text.replace(",", ".")
         try:
             out[i] = float(text) if text else np.nan
         except ValueError:
@@ -123,7 +141,9 @@ def read_tree_list(
     Parameters
     ----------
     path : str or Path
-        The CSV file (UTF-8, one header row).
+        The CSV file (UTF-8, one header row), its fields separated by commas, or by semicolons
+        or tabs (found from the header row); with semicolons or tabs, numbers may use decimal
+        commas (``25,3``), as spreadsheets save them in many locales.
     x, y, dbh, height, tree_id : str, optional
         Column names overriding the aliases.
     dbh_unit : {"m", "cm"}, optional
@@ -139,11 +159,14 @@ def read_tree_list(
     path = Path(path)
     try:
         with path.open(encoding="utf-8-sig", newline="") as fh:
-            reader = csv.DictReader(fh)
+            delimiter = _delimiter(fh.readline())
+            fh.seek(0)
+            reader = csv.DictReader(fh, delimiter=delimiter)
             header = list(reader.fieldnames or [])
             rows = list(reader)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InvalidInputError(f"{path}: {exc}") from None
+    number = partial(_numbers, path=path, decimal_comma=delimiter != ",")
     columns = {
         key: _find_column(header, key, given, path)
         for key, given in (("x", x), ("y", y), ("dbh", dbh), ("height", height), ("tree_id", tree_id))
@@ -154,7 +177,7 @@ def read_tree_list(
                 f"{path}: no {key} column (looked for {', '.join(COLUMN_ALIASES[key])}); the "
                 f"columns are {', '.join(header) or 'none'}; name it with --ref-{key}"
             )
-    d = _numbers(rows, columns["dbh"], path)
+    d = number(rows, columns["dbh"])
     if columns["dbh"] is not None:
         d = d * _dbh_scale(columns["dbh"], dbh_unit, d, path)
     lower = {c.strip().lower(): c for c in header}
@@ -164,10 +187,10 @@ def read_tree_list(
     return Table(
         {
             "tree_id": np.array(ids, dtype=object),
-            "x_m": _numbers(rows, columns["x"], path),
-            "y_m": _numbers(rows, columns["y"], path),
+            "x_m": number(rows, columns["x"]),
+            "y_m": number(rows, columns["y"]),
             "dbh_m": d,
-            "height_m": _numbers(rows, columns["height"], path),
+            "height_m": number(rows, columns["height"]),
             "has_dbh": np.isfinite(d) & (np.nan_to_num(d) > 0) & ~failed,
             "in_plot": in_plot,
         }
