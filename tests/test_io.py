@@ -15,6 +15,7 @@ import macif
 from conftest import shared_data
 from macif import InvalidInputError, PointCloud, UnsupportedFormatError
 from macif.io import crs_is_geographic, read_bounds, read_cloud, write_cloud
+from macif.io._crs import crs_length_unit, geokey_directory
 from macif.io._pcd import lzf_decompress
 
 UTM = np.array([512_345.678, 5_123_456.789, 312.5])
@@ -479,6 +480,45 @@ def test_crs_is_geographic():
     assert not crs_is_geographic('PROJCRS["ETRS89 / UTM 32N",BASEGEOGCRS["ETRS89"]]')
     assert not crs_is_geographic("EPSG:25832")
     assert not crs_is_geographic(None) and not crs_is_geographic("")
+
+
+WKT_FTUS = (
+    'PROJCS["NAD83 / North Carolina (ftUS)",GEOGCS["NAD83",DATUM["North_American_Datum_1983",'
+    'SPHEROID["GRS 1980",6378137,298.257222101]],PRIMEM["Greenwich",0],'
+    'UNIT["degree",0.0174532925199433]],PROJECTION["Lambert_Conformal_Conic_2SP"],'
+    'UNIT["US survey foot",0.3048006096012192],AUTHORITY["EPSG","2264"]]'
+)
+
+
+def test_crs_length_unit():
+    assert crs_length_unit(WKT_FTUS) == ("US survey foot", 0.3048006096012192)
+    assert crs_length_unit('PROJCRS["x",BASEGEOGCRS["y",ANGLEUNIT["degree",0.0174532925199433]],'
+                           'CS[Cartesian,2],LENGTHUNIT["foot",0.3048]]') == ("foot", 0.3048)
+    # metres across, feet only in the vertical part of a compound CRS
+    assert crs_length_unit(f'COMPD_CS["x",{WKT_UTM33},VERT_CS["NAVD88",UNIT["foot",0.3048]]]') == (
+        "foot", 0.3048)
+    assert crs_length_unit(WKT_UTM33) is None
+    assert crs_length_unit('GEOGCS["WGS 84",UNIT["degree",0.0174532925199433]]') is None
+    assert crs_length_unit("EPSG:2264") is None and crs_length_unit(None) is None
+
+
+def test_a_cloud_in_feet_is_refused_before_any_work(tmp_path, small_plot):
+    """Coordinates in feet (by the WKT, or LAS GeoTIFF unit keys) would make every length
+    wrong: process_plot and fit_stem refuse them in one line; the same cloud in metres runs."""
+    cloud = read_cloud(small_plot)
+    feet = tmp_path / "feet.laz"
+    write_cloud(PointCloud(cloud.xyz, offset=cloud.offset, crs_wkt=WKT_FTUS), feet)
+    keyed = make_las(tmp_path / "keyed.las", utm_points(3000), version="1.2", point_format=3,
+                     vlrs=[geokey_directory([(1024, 1), (3072, 2264), (3076, 9003)])])  # fmt: skip
+    for path in (feet, keyed):
+        for run in (macif.process_plot, macif.fit_stem):
+            with pytest.raises(InvalidInputError, match=r"in US survey foot .*macif measures in "
+                               r"metres: reproject the cloud") as err:  # fmt: skip
+                run(read_cloud(path))
+            assert str(path) in str(err.value) and "\n" not in str(err.value)
+    metric = make_las(tmp_path / "metric.las", utm_points(3000), version="1.2", point_format=3,
+                      vlrs=[geokey_directory([(1024, 1), (3072, 32633), (3076, 9001)])])  # fmt: skip
+    assert isinstance(macif.fit_stem(read_cloud(metric)), macif.StemResult)  # metres: not refused
 
 
 def test_public_names_are_exported_lazily():

@@ -389,7 +389,7 @@ def tree_seed(seed: int, tree_id: int) -> int:
 
 
 def _check_projected(cloud: PointCloud) -> None:
-    check_projected_crs(cloud.crs_wkt, cloud.source)
+    check_projected_crs(cloud.crs_wkt, cloud.source, cloud.las_header)
     if cloud.crs_wkt is None and len(cloud):
         # |x| is largest at an end of x's range: the bounds tell whether all are within 180
         lo, hi = column_min(cloud.xyz) + cloud.offset, column_max(cloud.xyz) + cloud.offset

@@ -362,7 +362,7 @@ class StemResult:
 def input_points(cloud_or_xyz: PointCloud | npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Points with z = height above ground (a new array) and the x/y offset of the output frame."""
     if isinstance(cloud_or_xyz, PointCloud):
-        check_projected_crs(cloud_or_xyz.crs_wkt, cloud_or_xyz.source)
+        check_projected_crs(cloud_or_xyz.crs_wkt, cloud_or_xyz.source, cloud_or_xyz.las_header)
         xyz = np.array(cloud_or_xyz.xyz, dtype=np.float64)
         hfield = cloud_or_xyz.height_field
         if hfield is not None:

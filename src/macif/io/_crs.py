@@ -1,4 +1,5 @@
-"""Coordinate reference systems: is a CRS geographic (degrees), and the CRS of LAS VLRs."""
+"""Coordinate reference systems: is a CRS geographic (degrees), its length unit, and the CRS of
+LAS VLRs."""
 
 from __future__ import annotations
 
@@ -54,13 +55,86 @@ def crs_is_geographic(wkt: str | None) -> bool:
     return bool(keywords) and keywords[0] in _GEOGRAPHIC_KEYWORDS
 
 
-def check_projected_crs(crs_wkt: str | None, source: str | None) -> None:
-    """Refuse a cloud whose CRS is geographic (:func:`crs_is_geographic`): its x/y are degrees,
-    and every length macif measures would be wrong. An InvalidInputError naming ``source``."""
+#: WKT length-unit entries: ``LENGTHUNIT["name", metres per unit`` (WKT2) and ``UNIT["name",
+#: factor`` (WKT1, where angle units are ``UNIT`` too).
+_UNIT = re.compile(r'\b(LENGTHUNIT|ANGLEUNIT|SCALEUNIT|TIMEUNIT|UNIT)\s*\[\s*"([^"]*)"\s*,\s*([-+0-9.eE]+)')
+_ANGLE_UNIT_NAMES = ("degree", "radian", "grad", "gon", "arc", "minute", "second", "mil")
+#: GeoTIFF keys (OGC 19-008r4) of the projected and vertical length units, and the EPSG unit
+#: codes of lengths other than the metre (9001) that LAS files use.
+PROJ_LINEAR_UNITS_GEOKEY = 3076
+VERTICAL_UNITS_GEOKEY = 4099
+FOOT_UNITS: dict[int, tuple[str, float]] = {
+    9002: ("foot", 0.3048),
+    9003: ("US survey foot", 1200 / 3937),
+    9005: ("Clarke's foot", 0.3047972654),
+    9070: ("British foot (1865)", 0.30480083333333335),
+    9095: ("British foot (Sears 1922)", 0.3047994715386762),
+}
+
+
+def crs_length_unit(wkt: str | None) -> tuple[str, float] | None:
+    """The first length unit of a WKT CRS (WKT1 or WKT2, its vertical part included) that is
+    not the metre: its name and metres per unit; None when every length is in metres or the
+    text names no unit (an ``"EPSG:NNNN"`` code).
+
+    >>> crs_length_unit('PROJCS["NAD83 / North Carolina (ftUS)",GEOGCS["NAD83",'
+    ...                 'UNIT["degree",0.0174532925199433]],UNIT["US survey foot",0.3048006096012192]]')
+    ('US survey foot', 0.3048006096012192)
+    >>> crs_length_unit('PROJCS["WGS 84 / UTM zone 33N",GEOGCS["WGS 84"],UNIT["metre",1]]') is None
+    True
+    """
+    for kind, name, factor in _UNIT.findall(wkt or ""):
+        kind = kind.upper()
+        if kind in ("ANGLEUNIT", "SCALEUNIT", "TIMEUNIT"):
+            continue
+        if kind == "UNIT" and any(a in name.lower() for a in _ANGLE_UNIT_NAMES):
+            continue
+        try:
+            metres = float(factor)
+        except ValueError:
+            continue
+        if abs(metres - 1.0) > 1e-9:
+            return name, metres
+    return None
+
+
+def geokey_length_unit(vlrs: Iterable[Any]) -> tuple[str, float] | None:
+    """The non-metre length unit (:data:`FOOT_UNITS`) that LAS GeoTIFF keys give the projected or
+    the vertical coordinates, else None."""
+    from laspy.vlrs.known import GeoKeyDirectoryVlr
+
+    for vlr in vlrs:
+        if isinstance(vlr, GeoKeyDirectoryVlr):
+            for key in vlr.geo_keys:
+                if key.id in (PROJ_LINEAR_UNITS_GEOKEY, VERTICAL_UNITS_GEOKEY) and (
+                    key.tiff_tag_location == 0 and key.value_offset in FOOT_UNITS
+                ):
+                    return FOOT_UNITS[key.value_offset]
+    return None
+
+
+def all_vlrs(header: Any) -> list[Any]:
+    """The VLRs and EVLRs of a LAS header (laspy)."""
+    return [*header.vlrs, *(header.evlrs or [])]
+
+
+def check_projected_crs(crs_wkt: str | None, source: str | None, las_header: Any = None) -> None:
+    """Refuse a cloud whose CRS is geographic (:func:`crs_is_geographic`: its x/y are degrees) or
+    measures lengths in feet (:func:`crs_length_unit`, or the GeoTIFF unit keys of its LAS
+    header's VLRs): every length macif measures (sections, DBH, heights) would be wrong. An
+    InvalidInputError naming ``source``."""
+    vlrs = all_vlrs(las_header) if las_header is not None else []
     if crs_is_geographic(crs_wkt):
         raise InvalidInputError(
             f"{source or 'cloud'}: coordinates are in a geographic CRS (degrees); "
             "reproject the cloud to a projected metric CRS (e.g. UTM) first"
+        )
+    unit = crs_length_unit(crs_wkt) or geokey_length_unit(vlrs)
+    if unit is not None:
+        raise InvalidInputError(
+            f"{source or 'cloud'}: its CRS gives coordinates in {unit[0]} ({unit[1]:.7g} m); "
+            "macif measures in metres: reproject the cloud, heights included, to a metric CRS "
+            "(e.g. UTM) first"
         )
 
 
@@ -76,11 +150,16 @@ def epsg_code(crs: str | None) -> int | None:
 
 def geokey_vlr(code: int) -> Any:
     """A GeoTIFF GeoKeyDirectory VLR naming EPSG ``code`` (projected unless it is geographic)."""
+    geographic = crs_is_geographic(f"EPSG:{code}")
+    return geokey_directory([(GT_MODEL_TYPE_GEOKEY, 2 if geographic else 1),
+                             (GEOGRAPHIC_TYPE_GEOKEY if geographic else PROJECTED_CS_TYPE_GEOKEY, code)])
+
+
+def geokey_directory(keys: Iterable[tuple[int, int]]) -> Any:
+    """A GeoTIFF GeoKeyDirectory VLR of ``(key id, value)`` pairs, each value in its key."""
     from laspy.vlrs.known import GeoKeyDirectoryVlr, GeoKeyEntryStruct
 
-    geographic = crs_is_geographic(f"EPSG:{code}")
-    keys = [(GT_MODEL_TYPE_GEOKEY, 2 if geographic else 1),
-            (GEOGRAPHIC_TYPE_GEOKEY if geographic else PROJECTED_CS_TYPE_GEOKEY, code)]
+    keys = list(keys)
     vlr = GeoKeyDirectoryVlr()
     vlr.geo_keys = []
     for key_id, value in keys:

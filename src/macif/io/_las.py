@@ -32,7 +32,7 @@ from ._common import (
     log_window,
     output_columns,
 )
-from ._crs import crs_from_vlrs, epsg_code, geokey_vlr
+from ._crs import all_vlrs, crs_from_vlrs, epsg_code, geokey_vlr
 from ._lasfile import check_las_structure, corrupt_las
 
 logger = logging.getLogger(__name__)
@@ -81,10 +81,6 @@ def _reading(path: Path) -> Iterator[None]:
         raise
     except _LAS_ERRORS as exc:
         raise corrupt_las(path, exc) from None
-
-
-def _all_vlrs(header: laspy.LasHeader) -> list[Any]:
-    return [*header.vlrs, *(header.evlrs or [])]
 
 
 def _header_offset(header: laspy.LasHeader) -> np.ndarray:
@@ -191,7 +187,7 @@ def _read_las(path: Path, *, win: Bounds | None, chunk_size: int) -> PointCloud:
         offset=offset,
         attributes=attributes,
         scale=np.array(header.scales, dtype=np.float64),
-        crs_wkt=crs_from_vlrs(_all_vlrs(header)),
+        crs_wkt=crs_from_vlrs(all_vlrs(header)),
         source=str(path),
         las_header=header,
     )
@@ -321,7 +317,7 @@ def _crs_vlrs(source: laspy.LasHeader | None, crs_wkt: str | None, path: Path) -
     WKT needs pyproj) goes into GeoTIFF keys, which LAS 1.4 reserves for point formats 0-5 but
     which laspy, PDAL and lidR read for every format.
     """
-    vlrs = [] if source is None else [v for v in _all_vlrs(source) if isinstance(v, _CRS_VLR_TYPES)]
+    vlrs = [] if source is None else [v for v in all_vlrs(source) if isinstance(v, _CRS_VLR_TYPES)]
     if not crs_wkt or crs_from_vlrs(vlrs) == crs_wkt:
         return vlrs
     code = epsg_code(crs_wkt)
