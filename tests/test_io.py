@@ -504,7 +504,10 @@ def test_crs_length_unit():
 
 def test_a_cloud_in_feet_is_refused_before_any_work(tmp_path, small_plot):
     """Coordinates in feet (by the WKT, or LAS GeoTIFF unit keys) would make every length
-    wrong: process_plot and fit_stem refuse them in one line; the same cloud in metres runs."""
+    wrong: process_plot, fit_stem and process_tiled refuse them in one line; the same cloud in
+    metres runs."""
+    from macif.tiles import process_tiled
+
     cloud = read_cloud(small_plot)
     feet = tmp_path / "feet.laz"
     write_cloud(PointCloud(cloud.xyz, offset=cloud.offset, crs_wkt=WKT_FTUS), feet)
@@ -516,6 +519,9 @@ def test_a_cloud_in_feet_is_refused_before_any_work(tmp_path, small_plot):
                                r"metres: reproject the cloud") as err:  # fmt: skip
                 run(read_cloud(path))
             assert str(path) in str(err.value) and "\n" not in str(err.value)
+        with pytest.raises(InvalidInputError, match=r"in US survey foot"):
+            process_tiled(path, tile_size_m=10.0, outdir=tmp_path / "tiles")  # before any tile
+        assert not (tmp_path / "tiles").exists()
     metric = make_las(tmp_path / "metric.las", utm_points(3000), version="1.2", point_format=3,
                       vlrs=[geokey_directory([(1024, 1), (3072, 32633), (3076, 9001)])])  # fmt: skip
     assert isinstance(macif.fit_stem(read_cloud(metric)), macif.StemResult)  # metres: not refused

@@ -55,7 +55,7 @@ from .cloud import PointCloud
 from .errors import InvalidInputError, NoTreesFoundError
 from .figures import write_figures
 from .inventory import PlotArea, ground_cells, mark_in_plot, merge_cells, model_heights
-from .io import in_window, read_bounds, read_cloud
+from .io import check_projected_crs, in_window, read_bounds, read_cloud
 from .outputs import dumps_json, write_geojson, write_geopackage, write_inventory
 from .parallel import DaskMap, ProcessMap, make_map, peak_memory_mb
 from .pipeline import (
@@ -532,6 +532,7 @@ def process_tiled(
     # one map for the DTM's chunks and the tiles; progress is reported for the tiles
     mapper = tile_map or make_map(workers=workers, scheduler=scheduler)
     fields = _fields_of(path, bounds)
+    check_projected_crs(fields.crs_wkt, str(path), fields.las_header)  # before any tile
     with contextlib.ExitStack() as stack:
         if isinstance(mapper, (ProcessMap, DaskMap)):
             stack.enter_context(mapper)  # workers (connection) kept from the DTM to the tiles
