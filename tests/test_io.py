@@ -397,10 +397,10 @@ def test_missing_file_and_unknown_extension(tmp_path):
     assert "nope.laz" in str(err.value)
     with pytest.raises(InvalidInputError, match="is a folder, not a point-cloud file"):
         read_cloud(tmp_path)
-    (tmp_path / "scan.e57").write_bytes(b"x")
+    (tmp_path / "scan.fls").write_bytes(b"x")  # a FARO scan: convert it to E57 or LAZ
     with pytest.raises(UnsupportedFormatError, match=r"\.laz.*\.ply.*\.pcd") as err:
-        read_cloud(tmp_path / "scan.e57")
-    assert "scan.e57" in str(err.value)
+        read_cloud(tmp_path / "scan.fls")
+    assert "scan.fls" in str(err.value)
     with pytest.raises(UnsupportedFormatError, match=r"scan\.pcd"):
         write_cloud(PointCloud(np.zeros((3, 3))), tmp_path / "scan.pcd")
 

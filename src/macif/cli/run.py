@@ -23,7 +23,7 @@ from ._common import (
 )
 
 #: Suffixes ``macif run`` picks up when given a folder.
-CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".xyz", ".txt", ".csv", ".npy")
+CLOUD_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".xyz", ".txt", ".csv", ".npy", ".e57")
 #: Files a folder of clouds may hold that are not clouds: the truth tables ``macif simulate``
 #: writes beside its clouds and ``macif run``'s own outputs (when OUTDIR is the input folder).
 SIDE_FILE_PATTERNS = ("*_truth.csv", "trees.csv", "sections.csv", "*_trees.laz", "*_circles.laz")

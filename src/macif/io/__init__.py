@@ -1,4 +1,5 @@
-"""Reading and writing point clouds: LAS/LAZ, PLY, PCD, XYZ/TXT/CSV and NPY.
+"""Reading and writing point clouds: LAS/LAZ, PLY, PCD, XYZ/TXT/CSV and NPY; reading E57 (with
+pye57 installed).
 
 Every reader returns a :class:`~macif.cloud.PointCloud` in float64 whose x and y are shifted to a
 local origin (``cloud.xyz + cloud.offset`` are the file's coordinates, ``offset[2] == 0``). The
@@ -31,7 +32,7 @@ import numpy as np
 from .._arrays import column_max, column_min
 from ..cloud import PointCloud
 from ..errors import InvalidInputError, UnsupportedFormatError
-from . import _las, _pcd, _ply, _text
+from . import _e57, _las, _pcd, _ply, _text
 from ._common import Bounds, cloud_from_file_xyz, in_window, window
 from ._crs import check_projected_crs, crs_is_geographic, epsg_code
 
@@ -49,9 +50,10 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _FORMATS = {"las": "las", "laz": "las", "ply": "ply", "pcd": "pcd", "xyz": "text",
-            "txt": "text", "csv": "text", "pts": "text", "npy": "npy"}
+            "txt": "text", "csv": "text", "pts": "text", "npy": "npy", "e57": "e57"}
 _READERS: dict[str, Callable[[Path], tuple[np.ndarray, dict[str, np.ndarray]]]] = {
     "ply": _ply.read_ply, "pcd": _pcd.read_pcd, "text": _text.read_text, "npy": _text.read_npy,
+    "e57": _e57.read_e57,
 }
 _WRITERS: dict[str, Callable[[PointCloud, Path, Mapping[str, Any] | None], None]] = {
     "las": _las.write_las, "ply": _ply.write_ply, "text": _text.write_text,
