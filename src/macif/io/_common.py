@@ -132,16 +132,21 @@ def stack_xyz(columns: Sequence[np.ndarray], path: Path) -> FloatArray:
         xyz = np.column_stack([np.asarray(c, dtype=np.float64) for c in columns])
     for i, column in enumerate(columns):
         kind = np.asarray(column).dtype
-        if kind.kind != "f" or kind.itemsize >= 8 or not len(xyz):
-            continue
-        values = np.abs(xyz[:, i])
-        largest = float(values[np.isfinite(values)].max(initial=0.0))
-        check_step(
-            float(np.spacing(kind.type(largest))), "xyz"[i],
-            f"{8 * kind.itemsize}-bit floats up to {largest:.0f} m", path,
-            "export the coordinates as doubles, or shifted to a local origin",
-        )  # fmt: skip
+        if kind.kind == "f" and kind.itemsize < 8:
+            check_float_resolution(xyz[:, i], kind, "xyz"[i], path)
     return xyz
+
+
+def check_float_resolution(values: np.ndarray, kind: np.dtype, axis: str, path: Path) -> None:
+    """Refuse an ``axis`` stored as floats of ``kind`` (fewer bits than a double) whose
+    ``values`` lie too far from the origin for them to resolve :data:`COARSEST_STEP_M`."""
+    magnitudes = np.abs(values)
+    largest = float(magnitudes[np.isfinite(magnitudes)].max(initial=0.0))
+    check_step(
+        float(np.spacing(kind.type(largest))), axis,
+        f"{8 * kind.itemsize}-bit floats up to {largest:.0f} m", path,
+        "export the coordinates as doubles, or shifted to a local origin",
+    )  # fmt: skip
 
 
 def one_line(exc: BaseException | str) -> str:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InvalidInputError, MissingDependencyError
-from ._common import check_step, one_line, stack_xyz
+from ._common import check_float_resolution, check_step, one_line, stack_xyz
 
 #: E57 point fields kept as attributes (when every scan has them), by their macif names.
 E57_ATTRIBUTES = {"intensity": "intensity", "colorRed": "red", "colorGreen": "green",
@@ -74,8 +74,6 @@ def _scan(pye57: Any, e57: Any, index: int, path: Path) -> dict[str, np.ndarray]
     prototype = libe57.StructureNode(header.points.prototype())
     for axis in "XYZ":
         node = prototype.get(f"cartesian{axis}")
-        values = np.abs(scan[f"cartesian{axis}"])
-        largest = float(values.max(initial=0.0))
         if node.type() == libe57.NodeType.E57_SCALED_INTEGER:
             step = libe57.ScaledIntegerNode(node).scale()
             check_step(step, axis.lower(), f"integers of scale {step:g} m", path,
@@ -83,9 +81,7 @@ def _scan(pye57: Any, e57: Any, index: int, path: Path) -> dict[str, np.ndarray]
         elif node.type() == libe57.NodeType.E57_FLOAT and (
             libe57.FloatNode(node).precision() == libe57.FloatPrecision.E57_SINGLE
         ):
-            step = float(np.spacing(np.float32(largest)))
-            check_step(step, axis.lower(), f"32-bit floats up to {largest:.0f} m", path,
-                       "re-export it with double precision, or in a local frame")  # fmt: skip
+            check_float_resolution(scan[f"cartesian{axis}"], np.dtype(np.float32), axis.lower(), path)
     if header.has_pose():
         xyz = e57.to_global(np.c_[scan["cartesianX"], scan["cartesianY"], scan["cartesianZ"]],
                             header.rotation, header.translation)  # fmt: skip
